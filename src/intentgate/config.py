@@ -1,0 +1,233 @@
+"""Frozen, versioned configurations with stable content hashes (SPEC §6).
+
+Every experiment names a preset (``v1``, ``v2a``, ``v2b``) and writes the preset's content hash into
+every log row and result. Configs are ``frozen=True, slots=True`` dataclasses: nothing can change a
+parameter after an experiment starts; a variant is a *new* object with a new hash
+(``dataclasses.replace``).
+
+>>> get_config("v2b").gate.theta_on
+0.35
+>>> get_config("v2b").content_hash() == get_config("v2b").content_hash()
+True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from .types import LABELS, MODES
+
+SCORE_VARIANTS: tuple[str, ...] = ("full", "d_only", "conf_only", "geometry_only", "fused")
+ELIGIBILITIES: tuple[str, ...] = ("deployed", "pure")
+
+#: The frozen v1 consistency table d(pi_pred, label), rows MODES, columns LABELS (SPEC §6).
+D_TABLE_V1: tuple[tuple[float, ...], ...] = (
+    (0.0, 0.6, 0.6, 0.3, 0.5),  # opens_gap
+    (0.6, 0.0, 0.4, 0.5, 0.5),  # closes_gap
+    (0.6, 0.5, 0.0, 0.8, 0.5),  # crosses_lane
+    (0.4, 0.7, 0.7, 0.0, 0.5),  # passes_clear
+    (0.0, 0.0, 0.0, 0.0, 0.0),  # ambiguous
+)
+#: v2: the uncertain column is zero (abstention never contributes disagreement).
+D_TABLE_V2: tuple[tuple[float, ...], ...] = tuple(row[:4] + (0.0,) for row in D_TABLE_V1)
+
+
+def _canonical(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {"__type__": type(obj).__name__,
+                **{f.name: _canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)}}
+    if isinstance(obj, (tuple, list)):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, float):
+        return repr(obj)
+    return obj
+
+
+def content_hash(obj: Any) -> str:
+    """Stable 12-hex-digit SHA-256 of a config's canonical JSON.
+
+    >>> content_hash(GateConfig()) == content_hash(GateConfig())
+    True
+    """
+    blob = json.dumps(_canonical(obj), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+class _Hashable:
+    def content_hash(self) -> str:
+        return content_hash(self)
+
+
+@dataclass(frozen=True, slots=True)
+class GateConfig(_Hashable):
+    """Divergence score, smoothing, thresholds and risk states (SPEC §6)."""
+
+    version: str = "v1"  # preset name this gate belongs to
+    lam: float = 1.0  # λ, weight of the consistency term d_t
+    alpha: float = 0.7  # α, EWMA memory (per cycle)
+    theta_on: float = 0.55  # θ (v1) / θ_on (v2): raise threshold on s̄
+    yellow_offset: float = 0.10  # θ_off = θ_on − yellow_offset; Yellow band and hysteresis release
+    abstention: bool = False  # v2: an `uncertain` MAP cycle cannot raise Red
+    hysteresis: bool = False  # v2b: clear only when s̄ < θ_off
+    d_table: tuple[tuple[float, ...], ...] = D_TABLE_V1  # (5 modes, 5 labels)
+    score: str = "full"  # one of SCORE_VARIANTS
+    eligibility: str = "deployed"  # "deployed" (config's veto applies) or "pure" (no veto)
+    fused_weight: float = 0.5  # weight of the geometry cue in the `fused` score
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.alpha < 1.0:
+            raise ValueError(f"alpha must be in [0, 1), got {self.alpha}")
+        if self.lam < 0:
+            raise ValueError(f"lam must be >= 0, got {self.lam}")
+        if not 0.0 < self.yellow_offset < self.theta_on:
+            raise ValueError("yellow_offset must be in (0, theta_on)")
+        if self.score not in SCORE_VARIANTS:
+            raise ValueError(f"score must be one of {SCORE_VARIANTS}, got {self.score!r}")
+        if self.eligibility not in ELIGIBILITIES:
+            raise ValueError(f"eligibility must be one of {ELIGIBILITIES}, got {self.eligibility!r}")
+        if len(self.d_table) != len(MODES) or any(len(r) != len(LABELS) for r in self.d_table):
+            raise ValueError("d_table must be 5 x 5 (MODES x LABELS)")
+        if any(not 0.0 <= v <= 1.0 for r in self.d_table for v in r):
+            raise ValueError("d_table entries must lie in [0, 1]")
+        if any(v != 0.0 for v in self.d_table[MODES.index("ambiguous")]):
+            raise ValueError("the ambiguous row of d_table must be 0")
+
+    @property
+    def theta_off(self) -> float:
+        """Release / Yellow threshold θ_off = θ_on − 0.10."""
+        return self.theta_on - self.yellow_offset
+
+    def d(self, pi_pred: str, label: str) -> float:
+        """Consistency-table entry d(π_pred, label)."""
+        return self.d_table[MODES.index(pi_pred)][LABELS.index(label)]
+
+
+@dataclass(frozen=True, slots=True)
+class SerializerConfig(_Hashable):
+    """Fixed-schema text record (SPEC §2)."""
+
+    version: int = 1  # 1: paper's frozen serializer (prints everything); 2: marks noise
+    max_abs_closing_speed: float = 60.0  # m/s, v2 plausibility bound
+    max_range: float = 80.0  # m, v2 plausibility bound on |x|, |y| (monocular)
+    max_abs_lateral: float = 30.0  # m, v2 plausibility bound on |y|
+
+    def __post_init__(self) -> None:
+        if self.version not in (1, 2):
+            raise ValueError(f"serializer version must be 1 or 2, got {self.version}")
+
+
+@dataclass(frozen=True, slots=True)
+class ForecastConfig(_Hashable):
+    """Geometric forecast π_pred (SPEC §5)."""
+
+    lateral_rate_threshold: float = 0.6  # m/s, committed ego lateral rate → crosses_lane
+    min_history_s: float = 0.3  # s, shorter track history → ambiguous
+    closing_threshold: float = 0.5  # m/s, |closing| below this = holding the gap
+    agent_lateral_threshold: float = 0.4  # m/s, agent lateral rate toward ego lane → crosses_lane
+    lane_half_width: float = 1.75  # m, ego lane half-width used for lateral conflicts
+    horizon_s: float = 2.0  # s, forecast horizon
+
+
+@dataclass(frozen=True, slots=True)
+class PlannerConfig(_Hashable):
+    """Surrogate planner: pure pursuit + lateral-offset correction on a kinematic bicycle (SPEC §7)."""
+
+    dt: float = 0.1  # s, planning cycle
+    horizon_s: float = 1.0  # s, committed horizon
+    step_s: float = 0.05  # s, integration / waypoint step
+    wheelbase: float = 2.8  # m
+    lookahead_s: float = 1.0  # s, pure-pursuit lookahead time
+    offset_gain: float = 2.5  # 1/s, lateral-offset correction: commanded lateral rate per m offset
+    max_lateral_rate: float = 4.0  # m/s, saturation of the commanded lateral rate
+    max_lateral_accel: float = 8.0  # m/s², bound on v * yaw rate
+    heading_gain: float = 4.0  # 1/s, heading tracking gain of the low-level steering
+    commit_window_s: float = 0.5  # s, window for the committed lateral rate
+    repair_rate: float = 0.5  # m/s, bounded lateral rate of plan repair (SPEC §7)
+
+    def __post_init__(self) -> None:
+        if self.dt <= 0 or self.step_s <= 0 or self.horizon_s < self.dt:
+            raise ValueError("dt, step_s must be positive and horizon_s >= dt")
+        if abs(round(self.dt / self.step_s) * self.step_s - self.dt) > 1e-9:
+            raise ValueError("dt must be a multiple of step_s")
+
+
+@dataclass(frozen=True, slots=True)
+class EnvelopeConfig(_Hashable):
+    """Corridor safety envelope (SPEC §7)."""
+
+    half_width: float = 1.7  # m, corridor half-width around the trusted lane centre
+    yellow_tightening: float = 0.2  # m, corridor shrink under Yellow
+    red_tightening: float = 0.4  # m, corridor shrink under Red
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeConfig(_Hashable):
+    """Cycle-loop runtime rules."""
+
+    intent_budget_ms: float = 60.0  # ms, per-cycle intent budget (deadline wrapper)
+    late_factor: float = 1.5  # a cycle whose gap exceeds late_factor * dt is logged `late`
+    agent_hold_s: float = 3.0  # s, a vanished agent is carried (occluded) this long, then dropped
+
+
+@dataclass(frozen=True, slots=True)
+class ExperimentConfig(_Hashable):
+    """Everything that determines a replay's decisions."""
+
+    name: str
+    gate: GateConfig
+    serializer: SerializerConfig = field(default_factory=SerializerConfig)
+    forecast: ForecastConfig = field(default_factory=ForecastConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    tau: float = 1.0  # temperature applied to model logits when the model carries none
+
+    def __post_init__(self) -> None:
+        if self.tau <= 0:
+            raise ValueError("tau must be positive")
+
+    def with_gate(self, **changes: Any) -> ExperimentConfig:
+        """A new config (new hash) with gate fields changed, e.g. ``score="d_only"``."""
+        return dataclasses.replace(self, gate=dataclasses.replace(self.gate, **changes))
+
+    def short(self) -> str:
+        return f"{self.name}[{self.content_hash()}]"
+
+
+GATE_V1 = GateConfig(version="v1", lam=1.0, alpha=0.7, theta_on=0.55)
+GATE_V2A = GateConfig(version="v2a", lam=1.0, alpha=0.7, theta_on=0.35, abstention=True,
+                      d_table=D_TABLE_V2)
+GATE_V2B = dataclasses.replace(GATE_V2A, version="v2b", hysteresis=True)
+
+_PRESETS: dict[str, ExperimentConfig] = {}
+
+
+def register_config(cfg: ExperimentConfig) -> None:
+    """Register a named preset; duplicates are refused."""
+    if cfg.name in _PRESETS:
+        raise ValueError(f"config {cfg.name!r} already registered")
+    _PRESETS[cfg.name] = cfg
+
+
+def get_config(name: str) -> ExperimentConfig:
+    """Look up a preset by name; unknown names raise a `KeyError` listing the known ones."""
+    try:
+        return _PRESETS[name]
+    except KeyError:
+        raise KeyError(f"unknown config {name!r}; known: {sorted(_PRESETS)}") from None
+
+
+def config_names() -> tuple[str, ...]:
+    return tuple(_PRESETS)
+
+
+register_config(ExperimentConfig(name="v1", gate=GATE_V1, serializer=SerializerConfig(version=1)))
+register_config(ExperimentConfig(name="v2a", gate=GATE_V2A, serializer=SerializerConfig(version=1)))
+register_config(ExperimentConfig(name="v2b", gate=GATE_V2B, serializer=SerializerConfig(version=1)))
+# Ours, the "next freeze" the paper announces: v2b gate + serializer v2 (implausible values → noise).
+register_config(ExperimentConfig(name="v2c", gate=dataclasses.replace(GATE_V2B, version="v2c"),
+                                 serializer=SerializerConfig(version=2)))

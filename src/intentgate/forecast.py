@@ -1,0 +1,45 @@
+"""Geometric forecast π_pred from current kinematics and the committed maneuver (SPEC §5).
+
+Rules, in precedence order:
+
+1. too-short history (``history_s < min_history_s``), lane ``offroad``/``unknown`` → ``ambiguous``;
+2. a committed lateral excursion of the ego (``|committed_lateral_rate| > lateral_rate_threshold``)
+   → ``crosses_lane``;
+3. an agent outside the ego lane moving laterally toward it faster than
+   ``agent_lateral_threshold`` → ``crosses_lane``;
+4. an agent in the ego lane ahead: closing (``closing ≥ −closing_threshold``) → ``closes_gap``,
+   receding → ``opens_gap``;
+5. an agent in the ego lane behind: closing → ``closes_gap``, else ``opens_gap``;
+6. any other agent out of the ego lane → ``passes_clear``.
+
+>>> from intentgate.types import AgentDescriptor, EgoState
+>>> a = AgentDescriptor("1", 20.0, 0.0, 0.2, 0.0, "ego", False, "pre")
+>>> forecast(a, EgoState(15.0, 0.0, 0.0), ForecastConfig())
+'closes_gap'
+>>> forecast(a, EgoState(15.0, 0.0, 1.2), ForecastConfig())
+'crosses_lane'
+"""
+
+from __future__ import annotations
+
+from .config import ForecastConfig
+from .types import AgentDescriptor, EgoState
+
+
+def forecast(agent: AgentDescriptor, ego: EgoState, cfg: ForecastConfig) -> str:
+    """π_pred for one agent given the ego's committed maneuver."""
+    if agent.history_s < cfg.min_history_s or agent.lane in ("offroad", "unknown"):
+        return "ambiguous"
+    if abs(ego.committed_lateral_rate) > cfg.lateral_rate_threshold:
+        return "crosses_lane"
+    if agent.lane != "ego":
+        toward = -agent.lateral_rate if agent.y > 0 else agent.lateral_rate
+        if agent.lane != "oncoming" and toward > cfg.agent_lateral_threshold:
+            return "crosses_lane"
+        return "passes_clear"
+    return "closes_gap" if agent.closing_speed >= -cfg.closing_threshold else "opens_gap"
+
+
+def ego_forecast(ego: EgoState, cfg: ForecastConfig) -> str:
+    """π_pred of the ego alone (used when no agent is present): crosses_lane or ambiguous."""
+    return "crosses_lane" if abs(ego.committed_lateral_rate) > cfg.lateral_rate_threshold else "ambiguous"
