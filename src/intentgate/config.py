@@ -143,8 +143,8 @@ class PlannerConfig(_Hashable):
     lookahead_s: float = 1.0  # s, pure-pursuit lookahead time
     offset_gain: float = 2.5  # 1/s, lateral-offset correction: commanded lateral rate per m offset
     max_lateral_rate: float = 4.0  # m/s, saturation of the commanded lateral rate
-    max_lateral_accel: float = 8.0  # m/s², bound on v * yaw rate
-    heading_gain: float = 4.0  # 1/s, heading tracking gain of the low-level steering
+    max_lateral_accel: float = 14.0  # m/s², bound on v * yaw rate (aggressive: the incident ends in a rollover)
+    heading_gain: float = 6.0  # 1/s, heading tracking gain of the low-level steering
     commit_window_s: float = 0.5  # s, window for the committed lateral rate
     repair_rate: float = 0.5  # m/s, bounded lateral rate of plan repair (SPEC §7)
 

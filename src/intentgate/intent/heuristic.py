@@ -32,18 +32,18 @@ class HeuristicConfig:
     """Scales of the rule margins (all margins are clipped to ±margin_clip)."""
 
     uncertain_logit: float = 0.0  # logit of `uncertain`
-    margin_clip: float = 3.0  # bound on every margin
-    absent: float = -3.0  # margin of a rule whose preconditions fail
-    merge_heading_deg: float = 3.0  # deg toward the ego lane where merge evidence starts
-    merge_scale_deg: float = 3.0  # deg per unit of merge margin
+    margin_clip: float = 5.0  # bound on every margin
+    absent: float = -5.0  # margin of a rule whose preconditions fail
+    merge_heading_deg: float = 1.0  # deg toward the ego lane where merge evidence starts
+    merge_scale_deg: float = 0.5  # deg per unit of merge margin
     pass_ttp_s: float = 2.0  # s, time-to-pass below which an approaching out-of-lane agent is `pass`
-    pass_scale_s: float = 0.7  # s per unit of pass margin
+    pass_scale_s: float = 0.15  # s per unit of pass margin
     pass_phase_margin: float = 3.0  # margin of `pass` during/after an out-of-lane interaction
     yield_closing: float = -1.0  # m/s, receding faster than this in the ego lane → yield evidence
     yield_scale: float = 1.0  # m/s per unit of yield margin
     block_closing: float = 1.0  # m/s, |closing| below this in the ego lane ahead → block evidence
-    block_scale: float = 0.4  # m/s per unit of block margin
-    block_range: float = 40.0  # m, block evidence fades linearly to 0 at this range
+    block_scale: float = 0.25  # m/s per unit of block margin
+    block_range: float = 80.0  # m, block evidence fades linearly to 0 at this range
     occluded_factor: float = 0.6  # margins are multiplied by this for an occluded agent
 
 

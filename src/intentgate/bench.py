@@ -1,0 +1,101 @@
+"""Benchmarks: gate arithmetic (per-cycle vs vectorized) and per-cycle compute of the whole layer.
+
+Speed is measured here, never asserted in timed tests. Each benchmark prints medians and the ratio
+against a baseline measured in the same run.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from .config import GateConfig, get_config
+from .gate import GateInput, gate_batch, gate_step
+from .types import LABELS, MODES, GateState
+
+
+def synthetic_log(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A long synthetic log: (confidence, label index, mode index), each (n,)."""
+    rng = np.random.default_rng(seed)
+    conf = rng.uniform(0.2, 1.0, n)
+    labels = rng.integers(-1, len(LABELS), n)  # -1 = no model output this cycle
+    modes = rng.integers(0, len(MODES), n)
+    return conf, labels, modes
+
+
+def gate_loop(conf: np.ndarray, labels: np.ndarray, modes: np.ndarray, cfg: GateConfig):
+    """Per-cycle path: iterate `gate_step`; returns (s_bar, raised, risk codes)."""
+    st = GateState()
+    n = len(conf)
+    s_bar = np.empty(n)
+    raised = np.empty(n, dtype=bool)
+    risk = np.empty(n, dtype=np.int8)
+    codes = {"green": 0, "yellow": 1, "red": 2}
+    cl = conf.tolist()
+    ll = labels.tolist()
+    ml = modes.tolist()
+    for i in range(n):
+        li = ll[i]
+        st, d = gate_step(st, GateInput(cl[i], LABELS[li] if li >= 0 else None, MODES[ml[i]]), cfg)
+        s_bar[i] = d.s_bar
+        raised[i] = d.raised
+        risk[i] = codes[d.risk.value]
+    return s_bar, raised, risk
+
+
+@dataclass(frozen=True, slots=True)
+class GateBench:
+    cycles: int
+    repeats: int
+    config_hash: str
+    loop_median_s: float
+    batch_median_s: float
+    loop_cycles_per_s: float
+    batch_cycles_per_s: float
+    ratio: float  # batch speed / loop speed
+    identical: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def pretty(self) -> str:
+        return (f"gate bench [{self.config_hash}] {self.cycles} cycles x {self.repeats} repeats\n"
+                f"  per-cycle : median {self.loop_median_s * 1e3:9.2f} ms  {self.loop_cycles_per_s:12,.0f} cycles/s\n"
+                f"  vectorized: median {self.batch_median_s * 1e3:9.2f} ms  {self.batch_cycles_per_s:12,.0f} cycles/s\n"
+                f"  ratio vectorized/per-cycle: {self.ratio:.1f}x   identical results: {self.identical}")
+
+
+def bench_gate(cycles: int = 200_000, repeats: int = 5, cfg: GateConfig | None = None) -> GateBench:
+    cfg = cfg or get_config("v2b").gate
+    conf, labels, modes = synthetic_log(cycles)
+    lt, bt = [], []
+    ref = None
+    out = None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        ref = gate_loop(conf, labels, modes, cfg)
+        lt.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        out = gate_batch(conf, labels, modes, cfg)
+        bt.append(time.perf_counter() - t)
+    assert ref is not None and out is not None
+    same = bool(np.array_equal(ref[0], out.s_bar) and np.array_equal(ref[1], out.raised)
+                and np.array_equal(ref[2], out.risk))
+    lm, bm = statistics.median(lt), statistics.median(bt)
+    return GateBench(cycles, repeats, cfg.content_hash(), lm, bm, cycles / lm, cycles / bm, lm / bm, same)
+
+
+def cycle_compute_ms(model: Any, config: str = "v2b", cycles: int = 80, case: str = "main-case") -> np.ndarray:
+    """Wall-clock ms of intent + gate + repair per cycle, replaying a built-in case with ``model``.
+
+    Returns a (cycles,) float array (the first ``cycles`` cycles of the Full arm).
+    """
+    from .replay.harness import run_replay
+    from .scenarios import build_case
+
+    r = run_replay(build_case(case), get_config(config), "full", model)
+    return np.asarray(r.compute_ms[:cycles], dtype=np.float64)

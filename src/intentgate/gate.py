@@ -1,0 +1,159 @@
+"""Divergence score, EWMA, eligibility, hysteresis and risk states (SPEC §6).
+
+The gate is a pure function ``gate_step(state, inputs, cfg) -> (state, decision)``; its memory is the
+small frozen `GateState`. `gate_batch` computes the same decisions for a whole log with numpy and is
+bit-identical to iterating `gate_step` (tested).
+
+>>> from intentgate.config import GATE_V1
+>>> st = GateState()
+>>> st, dec = gate_step(st, GateInput(0.51, "pass", "crosses_lane"), GATE_V1)
+>>> round(dec.s, 2), round(dec.s_bar, 3), dec.risk.value
+(1.29, 0.387, 'yellow')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import GateConfig
+from .types import LABELS, MODES, GateDecision, GateState, RiskState
+
+
+@dataclass(frozen=True, slots=True)
+class GateInput:
+    """What the gate consumes for one cycle (the focal agent's intent and forecast)."""
+
+    confidence: float  # c_t in [0, 1]; ignored when label is None
+    label: str | None  # MAP label; None = no model output this cycle (geometry fallback)
+    pi_pred: str  # forecast mode
+    focal_agent: str | None = None
+
+
+def score(inp: GateInput, cfg: GateConfig) -> tuple[float, float]:
+    """Raw divergence ``(s_t, d_t)`` for the configured score variant.
+
+    A cycle without model output (``label is None``: no agents, deadline miss, invalid records) is
+    scored by the geometry-only rule whatever the variant.
+    """
+    geo = 1.0 if inp.pi_pred == "crosses_lane" else 0.0
+    if inp.label is None or cfg.score == "geometry_only":
+        return geo, 0.0
+    d = cfg.d(inp.pi_pred, inp.label)
+    conf_term = 1.0 - inp.confidence
+    if cfg.score == "full":
+        return conf_term + cfg.lam * d, d
+    if cfg.score == "d_only":
+        return cfg.lam * d, d
+    if cfg.score == "conf_only":
+        return conf_term, d
+    if cfg.score == "fused":  # ours: model score plus a weighted geometric cue
+        return conf_term + cfg.lam * d + cfg.fused_weight * geo, d
+    raise ValueError(f"unknown score variant {cfg.score!r}")
+
+
+def is_eligible(inp: GateInput, cfg: GateConfig) -> bool:
+    """May this cycle raise Red? Under abstention (v2, deployed) an `uncertain` MAP cycle may not."""
+    if cfg.eligibility == "pure" or not cfg.abstention:
+        return True
+    return inp.label != "uncertain"
+
+
+def gate_step(state: GateState, inp: GateInput, cfg: GateConfig) -> tuple[GateState, GateDecision]:
+    """Advance the gate by one cycle."""
+    if inp.pi_pred not in MODES:
+        raise ValueError(f"pi_pred must be one of {MODES}, got {inp.pi_pred!r}")
+    if inp.label is not None and inp.label not in LABELS:
+        raise ValueError(f"label must be one of {LABELS} or None, got {inp.label!r}")
+    s, d = score(inp, cfg)
+    s_bar = cfg.alpha * state.s_bar + (1.0 - cfg.alpha) * s
+    eligible = is_eligible(inp, cfg)
+    on = s_bar >= cfg.theta_on and eligible
+    if cfg.hysteresis:
+        raised = True if on else (state.raised and s_bar >= cfg.theta_off)
+    else:
+        raised = on
+    if raised:
+        risk = RiskState.RED
+    elif s_bar >= cfg.theta_off or (not eligible and s_bar >= cfg.theta_on):
+        risk = RiskState.YELLOW
+    else:
+        risk = RiskState.GREEN
+    new = dataclasses.replace(state, s_bar=s_bar, raised=raised, cycles=state.cycles + 1)
+    conf = inp.confidence if inp.label is not None else 0.0
+    return new, GateDecision(s, s_bar, conf, d, inp.label, inp.pi_pred, eligible, raised, risk,
+                             inp.focal_agent)
+
+
+@dataclass(frozen=True, slots=True)
+class GateBatch:
+    """Vectorized gate output for a log of n cycles; every array is (n,)."""
+
+    s: np.ndarray  # float64
+    s_bar: np.ndarray  # float64
+    eligible: np.ndarray  # bool
+    raised: np.ndarray  # bool
+    risk: np.ndarray  # int8: 0 green, 1 yellow, 2 red
+
+
+RISK_CODES: tuple[RiskState, ...] = (RiskState.GREEN, RiskState.YELLOW, RiskState.RED)
+
+
+def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarray, cfg: GateConfig,
+               s_bar0: float = 0.0, raised0: bool = False) -> GateBatch:
+    """The gate over a whole log at once; identical to iterating `gate_step`.
+
+    Args:
+        confidence: (n,) float c_t.
+        label_idx: (n,) int index into LABELS, or -1 for "no model output".
+        mode_idx: (n,) int index into MODES.
+        cfg: the gate configuration.
+        s_bar0, raised0: the state before the first cycle.
+    """
+    from scipy.signal import lfilter
+
+    c = np.asarray(confidence, dtype=np.float64)
+    li = np.asarray(label_idx, dtype=np.int64)
+    mi = np.asarray(mode_idx, dtype=np.int64)
+    n = c.shape[0]
+    geo = (mi == MODES.index("crosses_lane")).astype(np.float64)
+    table = np.asarray(cfg.d_table, dtype=np.float64)
+    has = li >= 0
+    d = np.where(has, table[mi, np.where(has, li, 0)], 0.0)
+    conf_term = 1.0 - c
+    if cfg.score == "full":
+        s = conf_term + cfg.lam * d
+    elif cfg.score == "d_only":
+        s = cfg.lam * d
+    elif cfg.score == "conf_only":
+        s = conf_term
+    elif cfg.score == "fused":
+        s = conf_term + cfg.lam * d + cfg.fused_weight * geo
+    else:
+        s = geo.copy()
+    s = np.where(has, s, geo)
+    a = cfg.alpha
+    if n:
+        s_bar, _ = lfilter([1.0 - a], [1.0, -a], s, zi=[a * s_bar0])
+    else:
+        s_bar = np.empty(0)
+    if cfg.eligibility == "pure" or not cfg.abstention:
+        eligible = np.ones(n, dtype=bool)
+    else:
+        eligible = li != LABELS.index("uncertain")
+    on = (s_bar >= cfg.theta_on) & eligible
+    if cfg.hysteresis:
+        off = s_bar < cfg.theta_off
+        idx = np.arange(n)
+        last_on = np.maximum.accumulate(np.where(on, idx, -1)) if n else idx
+        last_off = np.maximum.accumulate(np.where(off, idx, -1)) if n else idx
+        # raised if the latest "on" event is newer than the latest "off" event; before any event,
+        # the initial flag persists until the first "off"
+        raised = (last_on > last_off) | ((last_on < 0) & (last_off < 0) & raised0)
+    else:
+        raised = on
+    yellow = ~raised & ((s_bar >= cfg.theta_off) | (~eligible & (s_bar >= cfg.theta_on)))
+    risk = np.where(raised, 2, np.where(yellow, 1, 0)).astype(np.int8)
+    return GateBatch(s, np.asarray(s_bar), eligible, raised, risk)

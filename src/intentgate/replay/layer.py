@@ -1,0 +1,166 @@
+"""One cycle of the decision layer: agent memory → forecast → serializer → intent → gate.
+
+`layer_step(state, inp, ...) -> (state, LayerOutput)` is a pure function of its inputs and the
+previous `LayerState` (the only wall-clock quantity, the intent call's duration, changes a decision
+only under ``realtime=True``). Bad input never crashes the loop:
+
+- a cycle whose timestamp does not increase is skipped (state unchanged, output flagged);
+- a cycle later than ``late_factor * dt`` after the previous one is processed and flagged ``late``;
+- an agent that vanishes is carried, occluded and in its last phase, for ``agent_hold_s``;
+- no agents, a model error, non-finite logits, or (realtime) a missed deadline → the cycle falls
+  back to the geometry-only cue (model-free, so no abstention veto), flagged in ``fallback``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import ExperimentConfig
+from ..forecast import ego_forecast, forecast
+from ..gate import GateInput, gate_step, score
+from ..intent import IntentModel
+from ..serialize import serialize
+from ..types import AgentDescriptor, CycleInput, GateDecision, GateState, IntentDistribution
+
+
+@dataclass(frozen=True, slots=True)
+class IntentCall:
+    """Result of one (deadline-wrapped) intent call."""
+
+    logits: np.ndarray | None  # (n, 5) or None when the model was bypassed
+    ms: float  # wall-clock duration of the model call
+    deadline_miss: bool  # ms > budget
+    fallback: str | None  # "deadline", "model_error", "invalid" or None
+    error: str | None = None
+
+
+class DeadlineIntent:
+    """Wrap an `IntentModel` with a per-cycle budget (SPEC §10.4).
+
+    In live use (``realtime=True``) a call that misses its budget is discarded and the cycle uses the
+    geometry-only cue; otherwise the miss is only logged so that replays stay deterministic.
+    """
+
+    def __init__(self, model: IntentModel, budget_ms: float, realtime: bool = False,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.model = model
+        self.budget_ms = budget_ms
+        self.realtime = realtime
+        self.clock = clock
+
+    def __call__(self, records: list[str]) -> IntentCall:
+        t = self.clock()
+        try:
+            z = np.asarray(self.model.logits(records), dtype=np.float64)
+        except Exception as exc:  # noqa: BLE001 - the loop must never crash on a model failure
+            return IntentCall(None, (self.clock() - t) * 1e3, False, "model_error", repr(exc)[:200])
+        ms = (self.clock() - t) * 1e3
+        miss = ms > self.budget_ms
+        if z.shape != (len(records), 5) or not np.all(np.isfinite(z)):
+            return IntentCall(None, ms, miss, "invalid", f"logits shape {z.shape} or non-finite")
+        if miss and self.realtime:
+            return IntentCall(None, ms, True, "deadline")
+        return IntentCall(z, ms, miss, None)
+
+
+@dataclass(frozen=True, slots=True)
+class LayerState:
+    """Decision-layer memory between cycles."""
+
+    gate: GateState = GateState()
+    last_t: float | None = None  # s, timestamp of the last processed cycle
+    memory: tuple[tuple[AgentDescriptor, float], ...] = ()  # (last descriptor, last-seen time)
+    last_decision: GateDecision | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class LayerOutput:
+    """What one cycle of the layer decided, and why."""
+
+    decision: GateDecision
+    agents: tuple[AgentDescriptor, ...]  # agents actually scored (including carried ones)
+    records: tuple[str, ...]
+    pi_pred: tuple[str, ...]
+    dists: tuple[IntentDistribution, ...]
+    intent: IntentCall | None
+    fallback: str | None
+    notes: tuple[str, ...]
+    skipped: bool = False
+
+
+def _carry(state: LayerState, inp: CycleInput, hold_s: float) -> tuple[tuple[AgentDescriptor, ...],
+                                                                      tuple[tuple[AgentDescriptor, float], ...],
+                                                                      list[str]]:
+    seen = {a.agent_id for a in inp.agents}
+    agents = list(inp.agents)
+    memory = [(a, inp.t) for a in inp.agents]
+    notes = []
+    for a, last in state.memory:
+        if a.agent_id in seen:
+            continue
+        if inp.t - last <= hold_s:
+            carried = dataclasses.replace(a, occluded=True)
+            agents.append(carried)
+            memory.append((a, last))
+            notes.append(f"carried:{a.agent_id}")
+        else:
+            notes.append(f"dropped:{a.agent_id}")
+    agents.sort(key=lambda a: a.agent_id)
+    memory.sort(key=lambda m: m[0].agent_id)
+    return tuple(agents), tuple(memory), notes
+
+
+def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: ExperimentConfig
+               ) -> tuple[LayerState, LayerOutput]:
+    """Advance the decision layer by one cycle."""
+    notes: list[str] = []
+    if state.last_t is not None and not inp.t > state.last_t:
+        dec = state.last_decision
+        if dec is None:  # nothing decided yet: report the memory as is, never a silent Green
+            dec = gate_step(state.gate, GateInput(0.0, None, "ambiguous"), cfg.gate)[1]
+        return state, LayerOutput(dec, (), (), (), (), None, None,
+                                  (f"skipped:out_of_order t={inp.t} last={state.last_t}",), True)
+    if state.last_t is not None and inp.t - state.last_t > cfg.runtime.late_factor * cfg.planner.dt:
+        notes.append(f"late:{(inp.t - state.last_t) * 1e3:.0f}ms")
+    agents, memory, carry_notes = _carry(state, inp, cfg.runtime.agent_hold_s)
+    notes += carry_notes
+    modes = tuple(forecast(a, inp.ego, cfg.forecast) for a in agents)
+    records = tuple(serialize(a, inp.ego, m, cfg.serializer) for a, m in zip(agents, modes, strict=True))
+    call: IntentCall | None = None
+    fallback: str | None = None
+    dists: tuple[IntentDistribution, ...] = ()
+    if not agents:
+        fallback = "no_agents"
+    else:
+        call = intent(list(records))
+        fallback = call.fallback
+        if call.deadline_miss and not intent.realtime:
+            notes.append(f"would_miss_deadline:{call.ms:.1f}ms")
+        if call.error:
+            notes.append(f"model_error:{call.error}")
+    tau = getattr(intent.model, "tau", cfg.tau) or cfg.tau
+    if fallback is None and call is not None and call.logits is not None:
+        dists = tuple(IntentDistribution.from_logits(a.agent_id, tuple(map(float, z)), tau)
+                      for a, z in zip(agents, call.logits, strict=True))
+        best: tuple[float, int] | None = None
+        for i, (dist, mode) in enumerate(zip(dists, modes, strict=True)):
+            s, _ = score(GateInput(dist.confidence, dist.label, mode), cfg.gate)
+            if best is None or s > best[0] + 1e-12:
+                best = (s, i)
+        assert best is not None
+        k = best[1]
+        ginp = GateInput(dists[k].confidence, dists[k].label, modes[k], agents[k].agent_id)
+    else:
+        mode = max(modes, key=lambda m: m == "crosses_lane") if modes else ego_forecast(inp.ego, cfg.forecast)
+        ginp = GateInput(0.0, None, mode, None)
+    gstate, decision = gate_step(state.gate, ginp, cfg.gate)
+    if not math.isfinite(decision.s_bar):  # defensive: never propagate NaN into the memory
+        raise RuntimeError("non-finite divergence")
+    new = LayerState(gstate, inp.t, memory, decision)
+    return new, LayerOutput(decision, agents, records, modes, dists, call, fallback, tuple(notes))
