@@ -1,0 +1,121 @@
+import itertools
+
+import numpy as np
+import pytest
+
+from intentgate.bench import gate_loop, synthetic_log
+from intentgate.config import SCORE_VARIANTS, get_config
+from intentgate.gate import GateInput, gate_batch, gate_step, score
+from intentgate.types import LABELS, GateState, RiskState
+
+V1, V2A, V2B = (get_config(n).gate for n in ("v1", "v2a", "v2b"))
+
+
+def run(cfg, inputs):
+    st, out = GateState(), []
+    for inp in inputs:
+        st, d = gate_step(st, inp, cfg)
+        out.append(d)
+    return out
+
+
+def test_reference_values_v1():
+    # paper anatomy: low-confidence pass against crosses_lane scores d = 0.8
+    d = run(V1, [GateInput(0.51, "pass", "crosses_lane")])[0]
+    assert d.d == 0.8 and d.s == pytest.approx(1.29) and d.s_bar == pytest.approx(0.387)
+    # two such cycles cross θ = 0.55
+    ds = run(V1, [GateInput(0.51, "pass", "crosses_lane")] * 2)
+    assert ds[1].s_bar == pytest.approx(0.7 * 0.387 + 0.387)
+    assert ds[1].risk is RiskState.RED and ds[0].risk is RiskState.GREEN
+
+
+def test_v1_scores_uncertain_as_half_conflict_v2_does_not():
+    inp = [GateInput(0.9, "uncertain", "passes_clear")] * 30
+    assert run(V1, inp)[-1].s_bar == pytest.approx(0.6, abs=1e-3)
+    assert run(V1, inp)[-1].risk is RiskState.RED
+    assert run(V2A, inp)[-1].s_bar == pytest.approx(0.1, abs=1e-3)
+
+
+def test_abstention_never_raises_red_under_v2():
+    rng = np.random.default_rng(1)
+    for cfg in (V2A, V2B):
+        inputs = [GateInput(float(rng.uniform(0, 1)), "uncertain", "crosses_lane") for _ in range(300)]
+        assert all(d.risk is not RiskState.RED for d in run(cfg, inputs))
+        # and an uncertain stretch that would exceed θ_on is Yellow (never silent Green)
+        hi = run(cfg, [GateInput(0.2, "uncertain", "passes_clear")] * 20)
+        assert hi[-1].s_bar >= cfg.theta_on and hi[-1].risk is RiskState.YELLOW and not hi[-1].eligible
+
+
+def test_memory_of_uncertain_stretch_carries_into_semantic_cycle():
+    inputs = [GateInput(0.3, "uncertain", "passes_clear")] * 10 + [GateInput(0.6, "pass", "passes_clear")]
+    ds = run(V2B, inputs)
+    assert ds[-2].risk is RiskState.YELLOW and ds[-1].risk is RiskState.RED
+
+
+def test_hysteresis_never_clears_above_theta_off():
+    rng = np.random.default_rng(2)
+    labels = list(LABELS)
+    inputs = [GateInput(float(rng.uniform(0.2, 1.0)), labels[rng.integers(5)],
+                        ("opens_gap", "closes_gap", "crosses_lane", "passes_clear")[rng.integers(4)])
+              for _ in range(3000)]
+    ds = run(V2B, inputs)
+    for prev, cur in itertools.pairwise(ds):
+        if prev.raised and not cur.raised:
+            assert cur.s_bar < V2B.theta_off
+        if cur.raised and not prev.raised:
+            assert cur.s_bar >= V2B.theta_on and cur.eligible
+    assert any(d.raised for d in ds) and any(not d.raised for d in ds)
+
+
+def test_v2a_clears_below_theta_on_v2b_holds_until_theta_off():
+    inputs = [GateInput(0.1, "pass", "crosses_lane")] * 5 + [GateInput(1.0, "pass", "passes_clear")] * 12
+    a, b = run(V2A, inputs), run(V2B, inputs)
+    for da, db in zip(a, b, strict=True):
+        assert da.s_bar == db.s_bar
+        assert da.raised == (da.s_bar >= V2A.theta_on)
+        if V2B.theta_off <= db.s_bar < V2B.theta_on:
+            assert db.raised and not da.raised  # the hysteresis band
+    assert not b[-1].raised and b[-1].s_bar < V2B.theta_off
+
+
+def test_score_variants():
+    inp = GateInput(0.7, "pass", "crosses_lane")
+    assert score(inp, V2B)[0] == pytest.approx(0.3 + 0.8)
+    assert score(inp, V2B.__class__(**{**_fields(V2B), "score": "d_only"}))[0] == pytest.approx(0.8)
+    assert score(inp, V2B.__class__(**{**_fields(V2B), "score": "conf_only"}))[0] == pytest.approx(0.3)
+    geo = V2B.__class__(**{**_fields(V2B), "score": "geometry_only"})
+    assert score(inp, geo)[0] == 1.0 and score(GateInput(0.7, "pass", "passes_clear"), geo)[0] == 0.0
+    # no model output → geometry cue whatever the variant
+    assert score(GateInput(0.0, None, "crosses_lane"), V2B)[0] == 1.0
+
+
+def test_pure_eligibility_lifts_the_veto():
+    pure = V2B.__class__(**{**_fields(V2B), "eligibility": "pure", "score": "geometry_only"})
+    ds = run(pure, [GateInput(0.9, "uncertain", "crosses_lane")] * 3)
+    assert ds[-1].risk is RiskState.RED
+    deployed = V2B.__class__(**{**_fields(V2B), "score": "geometry_only"})
+    assert run(deployed, [GateInput(0.9, "uncertain", "crosses_lane")] * 3)[-1].risk is RiskState.YELLOW
+
+
+def _fields(cfg):
+    return {f: getattr(cfg, f) for f in cfg.__slots__}
+
+
+@pytest.mark.parametrize("name", ["v1", "v2a", "v2b"])
+@pytest.mark.parametrize("variant", SCORE_VARIANTS)
+@pytest.mark.parametrize("elig", ["deployed", "pure"])
+def test_batch_identical_to_loop(name, variant, elig):
+    cfg = get_config(name).with_gate(score=variant, eligibility=elig).gate
+    conf, labels, modes = synthetic_log(4000, seed=hash((name, variant, elig)) % 1000)
+    s_bar, raised, risk = gate_loop(conf, labels, modes, cfg)
+    b = gate_batch(conf, labels, modes, cfg)
+    assert np.array_equal(s_bar, b.s_bar)
+    assert np.array_equal(raised, b.raised)
+    assert np.array_equal(risk, b.risk)
+
+
+def test_batch_empty_and_bad_mode():
+    b = gate_batch(np.zeros(0), np.zeros(0, int), np.zeros(0, int), V2B)
+    assert b.s_bar.shape == (0,)
+    with pytest.raises(ValueError):
+        gate_step(GateState(), GateInput(0.5, "pass", "sideways"), V2B)
