@@ -1,4 +1,4 @@
-"""The fixed-schema text record: the only thing the intent model sees (SPEC §2).
+r"""The fixed-schema text record: the only thing the intent model sees (SPEC §2).
 
 Same field order, units and number formatting every time. Version 1 prints every value (the paper's
 frozen serializer: a 299.7 m/s closing speed reaches the model); version 2 writes ``noise`` for values
@@ -7,8 +7,10 @@ outside the plausibility bounds of `SerializerConfig`.
 >>> from intentgate.types import AgentDescriptor, EgoState
 >>> a = AgentDescriptor("7", 12.0, 3.5, 39.8, 180.0, "oncoming", False, "pre")
 >>> e = EgoState(20.0, -0.1, 0.0)
->>> print(serialize(a, e, "passes_clear", SerializerConfig(version=1)))
-ego speed=+20.0m/s offset=-0.10m lat_rate=+0.00m/s | agent lon=+12.0m lat=+3.5m closing=+39.8m/s heading=+180deg lane=oncoming occluded=0 phase=pre | pi_pred=passes_clear
+>>> print(serialize(a, e, "passes_clear", SerializerConfig(version=1)).replace(" | ", "\n"))
+ego speed=+20.0m/s offset=-0.10m lat_rate=+0.00m/s
+agent lon=+12.0m lat=+3.5m closing=+39.8m/s heading=+180deg lane=oncoming occluded=0 phase=pre
+pi_pred=passes_clear
 """
 
 from __future__ import annotations

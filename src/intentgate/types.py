@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 #: Intent labels, in the fixed order of every logit / probability vector.
 LABELS: tuple[str, ...] = ("yield", "block", "merge", "pass", "uncertain")
@@ -30,7 +30,7 @@ class DescriptorError(ValueError):
     """An agent or ego descriptor is non-finite, implausible beyond repair, or malformed."""
 
 
-class RiskState(str, Enum):
+class RiskState(StrEnum):
     """Per-cycle risk state of the gate."""
 
     GREEN = "green"

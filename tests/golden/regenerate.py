@@ -9,7 +9,7 @@ from pathlib import Path
 from intentgate.config import get_config
 from intentgate.intent import create_model
 from intentgate.replay import run_experiment
-from intentgate.scenarios import case_names, build_case
+from intentgate.scenarios import build_case, case_names
 
 
 def golden(case_name: str) -> dict:

@@ -254,7 +254,9 @@ def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: Experiment
         if anchors.corridor_exit_s is not None:
             before = (anchors.corridor_exit_s - anchors.t0_s) * 1e3 - mean
     repaired = arm in _GATED_ARMS and exits == 0 and r0.gate_cycle is not None
-    rnd = (lambda v: None if v is None else round(v, 3))
+    def rnd(v: float | None) -> float | None:
+        return None if v is None else round(v, 3)
+
     return ArmRow(cfg.name, arm, len(results), exits, repaired, same, cycle, rnd(mean), rnd(std),
                   rnd(after), rnd(before), cfg.content_hash())
 
@@ -317,9 +319,10 @@ def format_table(exp: Experiment) -> str:
     def ms(v: float | None) -> str:
         return "n/a" if v is None else f"{v * 1e3:.1f} ms"
 
+    onset = None if a.drift_onset_s is None or a.t0_s is None else a.drift_onset_s - a.t0_s
+    exit_ = None if a.corridor_exit_s is None or a.t0_s is None else a.corridor_exit_s - a.t0_s
     lines = [f"scenario {exp.scenario}  model {exp.model_id}",
-             f"anchors: t0 {a.t0_s} s | drift onset t0+{ms(None if a.drift_onset_s is None or a.t0_s is None else a.drift_onset_s - a.t0_s)}"
-             f" | corridor exit t0+{ms(None if a.corridor_exit_s is None or a.t0_s is None else a.corridor_exit_s - a.t0_s)}",
+             f"anchors: t0 {a.t0_s} s | drift onset t0+{ms(onset)} | corridor exit t0+{ms(exit_)}",
              f"{'cfg':<5} {'arm':<14} {'exit':>6} {'repaired':>9} {'latency after t0':>20} "
              f"{'vs onset':>10} {'before exit':>12} {'same':>5}  hash"]
     for r in exp.rows:
