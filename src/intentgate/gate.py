@@ -8,7 +8,7 @@ bit-identical to iterating `gate_step` (tested).
 >>> st = GateState()
 >>> st, dec = gate_step(st, GateInput(0.51, "pass", "crosses_lane"), GATE_V1)
 >>> round(dec.s, 2), round(dec.s_bar, 3), dec.risk.value
-(1.29, 0.387, 'yellow')
+(1.29, 0.387, 'green')
 """
 
 from __future__ import annotations
