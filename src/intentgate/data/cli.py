@@ -1,0 +1,97 @@
+"""``intentgate corpus build|stats`` and ``intentgate bench corpus``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from .corpus import ENGINES, CorpusError, build_corpus, corpus_stats, format_table, windows_per_second
+
+
+def _build(args: argparse.Namespace) -> int:
+    readers = tuple(args.readers.split(",")) if args.readers else None
+    try:
+        rep = build_corpus(Path(args.data), Path(args.out), engine=args.engine, workers=args.workers,
+                           strict=args.strict, readers=readers, quiet=args.quiet)
+    except CorpusError as exc:
+        print(f"intentgate corpus build: {exc}", file=sys.stderr)
+        return 1
+    for f, reason in rep.skipped:
+        print(f"skipped {f}: {reason}", file=sys.stderr)
+    print(f"wrote {rep.out}: {rep.windows} windows, {rep.scenes} scenes, {rep.interactions} interactions "
+          f"in {rep.seconds:.1f} s ({windows_per_second(rep):.0f} windows/s, engine {args.engine})")
+    print(format_table(rep.out))
+    return 0
+
+
+def _stats(args: argparse.Namespace) -> int:
+    stats = corpus_stats(Path(args.corpus))
+    print(format_table(Path(args.corpus)))
+    print(f"scenes {stats['scenes']} (train {len(stats['split']['train_scenes'])}, "
+          f"val {len(stats['split']['val_scenes'])}), tracks {stats['tracks']}, "
+          f"interactions {stats['interactions']}, nominal scenes {stats['nominal_scenes']}, "
+          f"schema {stats['schema_version']}, config {stats['config_hash']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(stats, indent=2) + "\n")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from .readers import discover_all
+
+    items = discover_all(Path(args.data))
+    if args.limit:
+        items = items[: args.limit]
+    out: dict[str, Any] = {}
+    for engine in args.engines.split(","):
+        with tempfile.TemporaryDirectory() as tmp:
+            rep = build_corpus(Path(args.data), Path(tmp), engine=engine, workers=args.workers, items=items,
+                               quiet=True)
+        out[engine] = {"windows": rep.windows, "seconds": round(rep.seconds, 3),
+                       "windows_per_s": round(windows_per_second(rep), 1)}
+        print(f"{engine:>6}: {rep.windows} windows in {rep.seconds:.2f} s = "
+              f"{windows_per_second(rep):.0f} windows/s ({args.workers} workers, {len(items)} files)")
+    if "local" in out and "ray" in out:
+        print(f"ray / local throughput: {out['ray']['windows_per_s'] / out['local']['windows_per_s']:.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+def register(sub: Any) -> None:
+    """Add ``corpus build`` and ``corpus stats`` to the top-level subparsers."""
+    p = sub.add_parser("corpus", help="build / inspect the rule-labelled interaction corpus (SPEC §3)")
+    csub = p.add_subparsers(dest="corpus_command", metavar="ACTION", required=True)
+    b = csub.add_parser("build", help="read every dataset under DATA and write the corpus",
+                        description="Read scenarionet / av2 / commonroad / kitti data under DATA, label "
+                                    "windows (SPEC §3), mine interactions and write Parquet + manifest.")
+    b.add_argument("data", help="data folder (e.g. ../shared/data)")
+    b.add_argument("--out", required=True, help="corpus folder to write")
+    b.add_argument("--engine", choices=ENGINES, default="local", help="local process pool or Ray tasks")
+    b.add_argument("--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores)")
+    b.add_argument("--strict", action="store_true", help="fail (write nothing) on any bad file or track")
+    b.add_argument("--readers", default=None, help="comma-separated reader names (default: all)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=_build)
+    s = csub.add_parser("stats", help="print the label distribution of a corpus",
+                        description="Print the label table of a corpus and optionally write its stats JSON.")
+    s.add_argument("corpus", help="corpus folder")
+    s.add_argument("--json", default=None, help="write the stats JSON here")
+    s.set_defaults(func=_stats)
+
+
+def register_bench(sub: Any) -> None:
+    """Add ``bench corpus``: corpus-build throughput, local vs Ray."""
+    p = sub.add_parser("corpus", help="corpus-build throughput (windows/s), local vs Ray",
+                       description="Build the corpus with each engine into a temp dir and report windows/s.")
+    p.add_argument("data", help="data folder (e.g. ../shared/data)")
+    p.add_argument("--workers", type=int, default=2, help="processes / Ray CPUs")
+    p.add_argument("--engines", default="local,ray", help="comma-separated engines to time")
+    p.add_argument("--limit", type=int, default=0, help="only the first N files (0: all)")
+    p.add_argument("--json", default=None, help="write results JSON here")
+    p.set_defaults(func=_bench)

@@ -1,0 +1,103 @@
+"""Frozen configuration of the data layer: resampling, descriptors, labelling rule, corpus.
+
+Every threshold the readers, the descriptor extraction and the labelling rule use is a named field
+here; the corpus carries `CorpusConfig.content_hash()` in its file metadata and manifest.
+
+>>> CorpusConfig().content_hash() == CorpusConfig().content_hash()
+True
+>>> CorpusConfig().label.horizon_s
+2.0
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from intentgate.config import ForecastConfig, content_hash
+
+#: Version of the windows.parquet schema; bump when a column changes meaning.
+SCHEMA_VERSION = "1.0"
+
+
+class _Hashable:
+    def content_hash(self) -> str:
+        return content_hash(self)
+
+
+@dataclass(frozen=True, slots=True)
+class SceneConfig(_Hashable):
+    """Resampling of every source onto the planning-cycle grid."""
+
+    dt: float = 0.1  # s, cycle grid step (10 Hz, SPEC §1)
+    max_interp_gap_s: float = 0.55  # s, a source gap longer than this stays invalid after resampling
+    velocity_half_window: int = 2  # steps, half-window of the central difference for derived velocity
+    min_track_steps: int = 5  # steps, shorter tracks (after resampling) are dropped
+    default_lane_width: float = 3.6  # m, lane width where the map gives none
+    lane_point_spacing: float = 1.0  # m, lane centre lines are resampled to this spacing
+
+    def __post_init__(self) -> None:
+        if self.dt <= 0 or self.max_interp_gap_s < self.dt:
+            raise ValueError("dt must be positive and max_interp_gap_s >= dt")
+
+
+@dataclass(frozen=True, slots=True)
+class DescriptorConfig(_Hashable):
+    """Descriptor extraction (SPEC §2)."""
+
+    lane_heading_tol_deg: float = 60.0  # deg, a lane point matches a vehicle only within this heading
+    offroad_margin: float = 1.0  # m, beyond half a lane width + margin from any lane centre → offroad
+    oncoming_heading_deg: float = 120.0  # deg, |heading offset| above this → oncoming
+    lane_search_k: int = 16  # nearest lane points examined per query
+    band_offroad_lanes: float = 3.0  # no map: |y| beyond this many lane widths → offroad
+    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (SPEC §2)
+    ego_length: float = 4.7  # m, ego length where the source gives none
+    ego_width: float = 1.9  # m
+    max_range: float = 80.0  # m, agents farther than this from the ego are not described
+    agent_kinds: tuple[str, ...] = ("vehicle",)  # kinds that get windows (SPEC: nearby vehicles)
+    hold_s: float = 3.0  # s, an agent unseen for up to this long is described as occluded (held state)
+    forecast: ForecastConfig = field(default_factory=ForecastConfig)
+
+
+@dataclass(frozen=True, slots=True)
+class LabelConfig(_Hashable):
+    """The deterministic labelling rule (SPEC §3) and windowing."""
+
+    horizon_s: float = 2.0  # s, future looked at
+    window_step_s: float = 0.5  # s, windows are taken every this often
+    yield_decel: float = 1.5  # m/s, speed drop over the horizon that counts as yielding
+    block_dv: float = 1.0  # m/s, |Δv| below this = constant speed (block)
+    gap_tolerance: float = 0.5  # m, "gap does not shrink / not growing" tolerance on the range
+    merge_lateral_rate: float = 0.2  # m/s, mean lateral closing rate required for a merge
+    merge_dwell_s: float = 0.3  # s, time in the ego lane that counts as having entered it
+    min_future_valid: float = 0.8  # fraction of future steps the agent must be observed
+    majority_cap: float = 2.0  # majority class capped at this multiple of the second class (paper: 2×)
+    val_fraction: float = 0.2  # scenes per source in the validation split
+    seed: int = 20240611  # split and cap seed
+
+    def __post_init__(self) -> None:
+        if self.horizon_s <= 0 or self.window_step_s <= 0:
+            raise ValueError("horizon_s and window_step_s must be positive")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError("val_fraction must lie in (0, 1)")
+        if self.majority_cap < 1.0:
+            raise ValueError("majority_cap must be >= 1 (use a large value to disable)")
+
+
+@dataclass(frozen=True, slots=True)
+class MiningConfig(_Hashable):
+    """Interaction mining (SPEC §10.2)."""
+
+    max_lateral: float = 10.0  # m, |y| at the longitudinal crossing must be below this
+    min_speed: float = 1.0  # m/s, the ego or the agent must move at least this fast at t0
+    nominal_labels: tuple[str, ...] = ("block", "merge", "yield")  # a nominal scene has none of these
+
+
+@dataclass(frozen=True, slots=True)
+class CorpusConfig(_Hashable):
+    """Everything that determines the corpus bytes."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
+    label: LabelConfig = field(default_factory=LabelConfig)
+    mining: MiningConfig = field(default_factory=MiningConfig)
+    commonroad_egos: int = 1  # pseudo-egos per CommonRoad scenario (NGSIM has no ego vehicle)

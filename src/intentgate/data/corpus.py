@@ -1,0 +1,421 @@
+"""Build the rule-labelled interaction corpus and read its statistics.
+
+Layout of a corpus folder (other stages depend on it):
+
+- ``windows.parquet``: one row per window (`WINDOW_COLUMNS`), file metadata ``schema_version`` and
+  ``config_hash``;
+- ``interactions.parquet``: source, scene_id, agent_id, kind, t0;
+- ``nominal_scenes.json``: sorted scene ids without a block / merge / yield window;
+- ``manifest.json``: schema version, config hash, sources, counts, split, skipped files with reasons.
+
+The build reads every item first (``--engine local``: a process pool; ``--engine ray``: Ray tasks),
+then splits, caps and writes; each file goes to a temporary name and is moved in place with
+`os.replace`, the manifest last, so an interrupted or failed build never leaves a partial corpus.
+Nothing engine- or time-dependent is written, so both engines give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from collections import Counter, defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from intentgate.config import SerializerConfig
+from intentgate.serialize import serialize
+from intentgate.types import LABELS, LANES, PHASES
+
+from .config import SCHEMA_VERSION, CorpusConfig
+from .descriptors import SceneFeatures, describe, scene_features
+from .labels import FutureKinematics, cap_majority, label_future, split_scenes
+from .mining import Interaction, mine_interactions, nominal_scenes
+from .readers import discover_all, get_reader
+from .scene import Scene, SceneError
+
+#: windows.parquet columns, in order, with their Arrow types.
+WINDOW_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("source", "string"), ("scene_id", "string"), ("agent_id", "string"), ("t", "float64"),
+    ("split", "string"), ("label", "string"), ("record_v1", "string"), ("record_v2", "string"),
+    ("x", "float64"), ("y", "float64"), ("closing_speed", "float64"), ("heading_offset", "float64"),
+    ("lateral_rate", "float64"), ("history_s", "float64"), ("lane", "string"), ("phase", "string"),
+    ("pi_pred", "string"), ("occluded", "bool"), ("ego_speed", "float64"), ("ego_lane_offset", "float64"),
+    ("ego_lat_rate", "float64"),
+)
+INTERACTION_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("source", "string"), ("scene_id", "string"), ("agent_id", "string"), ("kind", "string"),
+    ("t0", "float64"),
+)
+ENGINES: tuple[str, ...] = ("local", "ray")
+_SER_V1, _SER_V2 = SerializerConfig(version=1), SerializerConfig(version=2)
+
+
+class CorpusError(RuntimeError):
+    """The build failed (``--strict`` problem, nothing usable); no file was written."""
+
+
+@dataclass(frozen=True, slots=True)
+class SceneResult:
+    """Windows (without split; rows in WINDOW_COLUMNS order, split = "") and interactions of one scene."""
+
+    source: str
+    scene_id: str
+    path: str
+    rows: list[tuple[Any, ...]]
+    interactions: list[Interaction]
+    issues: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class ItemResult:
+    """What one work item (file or log folder) gave."""
+
+    reader: str
+    item: str
+    scenes: list[SceneResult] = field(default_factory=list)
+    error: str | None = None  # reason the item was skipped
+    damaged: bool = True  # the error is a damaged / unusable input (fails --strict)
+    seconds: float = 0.0  # s, wall-clock of this item (reported, never written)
+
+
+def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tuple[Any, ...]]:
+    """Labelled windows of one scene (SPEC §3): every ``window_step_s`` for every described agent."""
+    lc, dc, dt = cfg.label, cfg.descriptors, cfg.scene.dt
+    H = int(round(lc.horizon_s / dt))
+    step = int(round(lc.window_step_s / dt))
+    T = len(scene.t)
+    rows: list[tuple[Any, ...]] = []
+    for i, aid in enumerate(f.agent_ids):
+        for k in range(0, T - H, step):
+            if not (f.present[i, k] and f.observed[i, k + H] and f.ego_valid[k:k + H + 1].all()):
+                continue
+            if f.rng[i, k] > dc.max_range:
+                continue
+            obs = f.observed[i, k:k + H + 1].copy()
+            if obs.mean() < lc.min_future_valid:
+                continue
+            obs[0] = True  # the held (occluded) estimate is the current state
+            sl = slice(k, k + H + 1)
+            fk = FutureKinematics(f.x[i, sl], f.road_lat[i, sl], f.lane[i, sl], f.rng[i, sl], f.speed[i, sl],
+                                  obs, dt)
+            label = label_future(fk, lc)
+            agent, ego, pi = describe(f, i, k, cfg)
+            rows.append((scene.source, scene.scene_id, aid, float(scene.t[k]), "", label,
+                         serialize(agent, ego, pi, _SER_V1), serialize(agent, ego, pi, _SER_V2),
+                         agent.x, agent.y, agent.closing_speed, agent.heading_offset, agent.lateral_rate,
+                         agent.history_s, agent.lane, agent.phase, pi, agent.occluded, ego.speed,
+                         ego.lane_offset, ego.committed_lateral_rate))
+    return rows
+
+
+def process_item(reader: str, item: str, cfg: CorpusConfig) -> ItemResult:
+    """Read one item and extract its windows and interactions; never raises on bad input."""
+    t0 = time.perf_counter()
+    try:
+        scenes = get_reader(reader).read(item, cfg)
+    except SceneError as exc:
+        return ItemResult(reader, item, error=exc.reason, damaged=getattr(exc, "damaged", True),
+                          seconds=time.perf_counter() - t0)
+    out = []
+    for sc in scenes:
+        f = scene_features(sc, cfg)
+        out.append(SceneResult(sc.source, sc.scene_id, sc.path, scene_windows(sc, f, cfg),
+                               mine_interactions(sc, f, cfg), sc.issues))
+    return ItemResult(reader, item, out, seconds=time.perf_counter() - t0)
+
+
+def _process_star(args: tuple[str, str, CorpusConfig]) -> ItemResult:
+    return process_item(*args)
+
+
+def _progress(total: int, quiet: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="file", desc="corpus", disable=quiet, file=sys.stderr)
+
+
+def run_local(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int, quiet: bool) -> list[ItemResult]:
+    """Process items with a multiprocessing pool (in-process when ``workers`` ≤ 1), in item order."""
+    args = [(r, it, cfg) for r, it in items]
+    bar = _progress(len(args), quiet)
+    results: list[ItemResult] = []
+    try:
+        if workers <= 1 or len(args) <= 1:
+            for a in args:
+                results.append(_process_star(a))
+                bar.update(1)
+        else:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for res in pool.imap(_process_star, args, chunksize=1):
+                    results.append(res)
+                    bar.update(1)
+    finally:
+        bar.close()
+    return results
+
+
+def run_ray(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int, quiet: bool) -> list[ItemResult]:
+    """Process items as Ray tasks (a local Ray instance with ``workers`` CPUs unless one is running)."""
+    try:
+        import ray
+    except ImportError:
+        raise CorpusError("--engine ray needs the optional dependency 'ray' (install the `data` extra)") \
+            from None
+    started = False
+    if not ray.is_initialized():
+        ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False,
+                 configure_logging=False, logging_level="ERROR")
+        started = True
+    try:
+        task = ray.remote(num_cpus=1)(process_item)
+        cfg_ref = ray.put(cfg)
+        futures = [task.remote(r, it, cfg_ref) for r, it in items]
+        bar = _progress(len(futures), quiet)
+        pending = list(futures)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            bar.update(len(done))
+        bar.close()
+        return list(ray.get(futures))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+RUNNERS: dict[str, Callable[..., list[ItemResult]]] = {"local": run_local, "ray": run_ray}
+
+
+@dataclass(frozen=True, slots=True)
+class BuildReport:
+    """What a build did (printed by the CLI, never written into the corpus)."""
+
+    out: Path
+    windows: int
+    scenes: int
+    interactions: int
+    skipped: list[tuple[str, str]]  # (file, reason)
+    seconds: float  # s, wall-clock of the whole build
+    read_seconds: float  # s, wall-clock of reading + extraction (the engine's part)
+
+
+def _schema(cols: Sequence[tuple[str, str]], meta: dict[str, str] | None = None) -> Any:
+    import pyarrow as pa
+
+    types = {"string": pa.string(), "float64": pa.float64(), "bool": pa.bool_()}
+    return pa.schema([pa.field(n, types[t], nullable=False) for n, t in cols], metadata=meta)
+
+
+def _atomic_write_bytes(path: Path, write: Callable[[str], None]) -> str:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    return tmp
+
+
+def _rel(path: str, root: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(root.resolve()))
+    except ValueError:
+        return str(path)
+
+
+def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine: str = "local",
+                 workers: int | None = None, strict: bool = False, readers: tuple[str, ...] | None = None,
+                 items: Sequence[tuple[str, str]] | None = None, quiet: bool = False) -> BuildReport:
+    """Read every dataset under ``root``, label, split, cap and write the corpus into ``out``.
+
+    Args:
+        root: data folder (the layout of ``../shared/data``).
+        engine: "local" or "ray"; workers: processes / Ray CPUs (default: all cores).
+        strict: any skipped file or track problem fails the build (`CorpusError`), nothing is written.
+        readers: restrict to these reader names; items: explicit (reader, path) work items.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cfg = cfg or CorpusConfig()
+    if engine not in RUNNERS:
+        raise ValueError(f"unknown engine {engine!r}; known: {list(ENGINES)}")
+    root = Path(root)
+    if items is None:
+        if not root.is_dir():
+            raise FileNotFoundError(f"data folder {root} does not exist")
+        items = discover_all(root, readers)
+    if not items:
+        raise CorpusError(f"no readable dataset files under {root}")
+    workers = workers or os.cpu_count() or 1
+    t_start = time.perf_counter()
+    results = RUNNERS[engine](items, cfg, workers, quiet)
+    read_seconds = time.perf_counter() - t_start
+    skipped: list[tuple[str, str]] = []
+    problems: list[str] = []
+    issues: list[dict[str, str]] = []
+    scenes: list[SceneResult] = []
+    seen: set[str] = set()
+    for res in results:
+        if res.error is not None:
+            skipped.append((_rel(res.item, root), res.error))
+            if res.damaged:
+                problems.append(f"{res.item}: {res.error}")
+            continue
+        for sc in res.scenes:
+            if sc.scene_id in seen:
+                skipped.append((_rel(sc.path, root), f"duplicate scene id {sc.scene_id}"))
+                problems.append(f"{sc.path}: duplicate scene id {sc.scene_id}")
+                continue
+            seen.add(sc.scene_id)
+            scenes.append(sc)
+            for msg in sc.issues:
+                issues.append({"file": _rel(sc.path, root), "issue": msg})
+                problems.append(f"{sc.path}: {msg}")
+    if strict and problems:
+        raise CorpusError("strict build failed, nothing written:\n  " + "\n  ".join(problems))
+    rows = [r for sc in scenes for r in sc.rows]
+    if not rows:
+        raise CorpusError("no windows could be extracted; nothing written")
+    rows.sort(key=lambda r: (r[1], r[2], r[3]))
+    by_source: dict[str, list[str]] = defaultdict(list)
+    for sc in scenes:
+        if sc.rows:
+            by_source[sc.source].append(sc.scene_id)
+    split = split_scenes(by_source, cfg.label)
+    keys = [f"{r[1]}\x1f{r[2]}\x1f{r[3]!r}" for r in rows]
+    keep = cap_majority([r[5] for r in rows], keys, cfg.label)
+    labels_by_scene: dict[str, list[str]] = defaultdict(list)
+    for r in rows:  # nominal scenes use every window, before the cap
+        labels_by_scene[r[1]].append(r[5])
+    rows = [r[:4] + (split[r[1]],) + r[5:] for r, k in zip(rows, keep, strict=True) if k]
+    inter = sorted((i for sc in scenes for i in sc.interactions), key=lambda i: (i.scene_id, i.agent_id, i.t0))
+    nominal = nominal_scenes(labels_by_scene, cfg)
+    chash = cfg.content_hash()
+    meta = {"schema_version": SCHEMA_VERSION, "config_hash": chash}
+    cols = list(zip(*rows, strict=True))
+    wschema = _schema(WINDOW_COLUMNS, meta)
+    wtab = pa.Table.from_arrays([pa.array(list(c), type=f.type) for c, f in zip(cols, wschema, strict=True)],
+                                schema=wschema)
+    icols = [[getattr(i, n) for i in inter] for n, _ in INTERACTION_COLUMNS]
+    ischema = _schema(INTERACTION_COLUMNS, meta)
+    itab = pa.Table.from_arrays([pa.array(c, type=f.type) for c, f in zip(icols, ischema, strict=True)],
+                                schema=ischema)
+    label_counts = Counter(r[5] for r in rows)
+    source_counts = Counter(r[0] for r in rows)
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "config_hash": chash,
+        "sources": sorted(source_counts),
+        "counts": {
+            "windows": len(rows),
+            "tracks": len({(r[1], r[2]) for r in rows}),
+            "scenes": len(split),
+            "by_label": {lab: label_counts.get(lab, 0) for lab in LABELS},
+            "by_source": dict(sorted(source_counts.items())),
+            "windows_before_cap": len(keep),
+            "interactions": len(inter),
+            "interactions_by_kind": dict(sorted(Counter(i.kind for i in inter).items())),
+            "nominal_scenes": len(nominal),
+        },
+        "split": {"train_scenes": sorted(s for s, v in split.items() if v == "train"),
+                  "val_scenes": sorted(s for s, v in split.items() if v == "val")},
+        "files": sorted(_rel(it, root) for _, it in items),
+        "skipped": [{"file": f, "reason": r} for f, r in sorted(skipped)],
+        "issues": sorted(issues, key=lambda d: (d["file"], d["issue"])),
+        "vocab": {"labels": list(LABELS), "lanes": list(LANES), "phases": list(PHASES)},
+    }
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pq_opts = {"compression": "zstd", "write_statistics": True}
+    tmps: list[tuple[str, Path]] = []
+    try:
+        for name, table in (("windows.parquet", wtab), ("interactions.parquet", itab)):
+            dest = out / name
+            tmps.append((_atomic_write_bytes(dest, lambda p, t=table: pq.write_table(t, p, **pq_opts)), dest))
+        for name, obj in (("nominal_scenes.json", nominal), ("manifest.json", manifest)):
+            dest = out / name
+            text = json.dumps(obj, indent=2, sort_keys=False) + "\n"
+            tmps.append((_atomic_write_bytes(dest, lambda p, s=text: Path(p).write_text(s)), dest))
+    except BaseException:
+        for tmp, _ in tmps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise
+    for tmp, dest in tmps:  # manifest is last: a corpus is complete once its manifest is in place
+        os.replace(tmp, dest)
+    return BuildReport(out, len(rows), len(split), len(inter), skipped, time.perf_counter() - t_start,
+                       read_seconds)
+
+
+def corpus_stats(folder: Path) -> dict[str, Any]:
+    """The statistics of a built corpus (the `corpus stats --json` contract)."""
+    import pyarrow.parquet as pq
+
+    folder = Path(folder)
+    wpath = folder / "windows.parquet"
+    if not wpath.is_file():
+        raise FileNotFoundError(f"{wpath} does not exist (build the corpus first)")
+    try:
+        pf = pq.ParquetFile(wpath)
+        meta = {k.decode(): v.decode() for k, v in (pf.schema_arrow.metadata or {}).items()}
+        t = pf.read(columns=["source", "scene_id", "agent_id", "split", "label"]).to_pydict()
+        inter = pq.read_metadata(folder / "interactions.parquet").num_rows
+        nominal = json.loads((folder / "nominal_scenes.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{folder}: unreadable corpus ({exc})") from None
+    labels = Counter(t["label"])
+    scenes_split: dict[str, set[str]] = {"train": set(), "val": set()}
+    for s, sp in zip(t["scene_id"], t["split"], strict=True):
+        scenes_split[sp].add(s)
+    return {
+        "windows": len(t["label"]),
+        "tracks": len(set(zip(t["scene_id"], t["agent_id"], strict=True))),
+        "scenes": len(set(t["scene_id"])),
+        "by_label": {lab: labels.get(lab, 0) for lab in LABELS},
+        "by_source": dict(sorted(Counter(t["source"]).items())),
+        "split": {"train_scenes": sorted(scenes_split["train"]), "val_scenes": sorted(scenes_split["val"])},
+        "interactions": int(inter),
+        "nominal_scenes": len(nominal),
+        "schema_version": meta.get("schema_version", ""),
+        "config_hash": meta.get("config_hash", ""),
+    }
+
+
+def format_table(folder: Path) -> str:
+    """Label distribution per source, like the paper's table (windows and share)."""
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(Path(folder) / "windows.parquet", columns=["source", "label", "split"]).to_pydict()
+    sources = sorted(set(t["source"]))
+    cnt = Counter(zip(t["label"], t["source"], strict=True))
+    tot = Counter(t["label"])
+    n = len(t["label"])
+    head = f"{'label':<10}" + "".join(f"{s[:22]:>24}" for s in sources) + f"{'total':>9}{'share':>8}"
+    lines = [head, "-" * len(head)]
+    for lab in sorted(LABELS, key=lambda lab: -tot.get(lab, 0)):
+        lines.append(f"{lab:<10}" + "".join(f"{cnt.get((lab, s), 0):>24}" for s in sources)
+                     + f"{tot.get(lab, 0):>9}{tot.get(lab, 0) / max(n, 1):>8.1%}")
+    per_src = Counter(t["source"])
+    lines.append("-" * len(head))
+    lines.append(f"{'all':<10}" + "".join(f"{per_src[s]:>24}" for s in sources) + f"{n:>9}{1:>8.0%}")
+    split = Counter(t["split"])
+    lines.append(f"windows: train {split.get('train', 0)}, val {split.get('val', 0)}")
+    return "\n".join(lines)
+
+
+def windows_per_second(report: BuildReport) -> float:
+    return report.windows / max(report.seconds, 1e-9)
+
+
+__all__ = ["WINDOW_COLUMNS", "BuildReport", "CorpusError", "build_corpus", "corpus_stats", "format_table",
+           "np"]

@@ -1,0 +1,50 @@
+"""Helpers shared by the readers."""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+import numpy as np
+
+from ..config import SceneConfig
+from ..scene import SceneError, Track, resample_track
+
+
+def require(module: str, package: str, path: str) -> ModuleType:
+    """Import an optional dependency or raise `SceneError` naming the file and the missing package."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise SceneError(path, f"optional dependency {package!r} is not installed "
+                               f"(install the `data` extra): {exc}") from None
+
+
+def build_track(issues: list[str], track_id: str, kind: str, t_src: np.ndarray, xy: np.ndarray,
+                heading: np.ndarray, velocity: np.ndarray | None, valid: np.ndarray, length: float,
+                width: float, t_grid: np.ndarray, cfg: SceneConfig) -> Track | None:
+    """Resample one track; records NaN samples and too-short tracks in ``issues``; None = dropped."""
+    xy = np.asarray(xy, float)
+    valid = np.asarray(valid, bool)
+    bad = valid & ~(np.isfinite(xy[:, :2]).all(1) & np.isfinite(np.asarray(heading, float)))
+    if velocity is not None:
+        bad |= valid & ~np.isfinite(np.asarray(velocity, float)[:, :2]).all(1)
+    if bad.any():
+        issues.append(f"track {track_id}: {int(bad.sum())} non-finite sample(s) marked invalid")
+    if not np.isfinite(length) or length <= 0 or not np.isfinite(width) or width <= 0:
+        issues.append(f"track {track_id}: invalid size ({length!r} x {width!r}), default used")
+        length, width = 4.5, 1.8
+    tr = resample_track(track_id, kind, t_src, xy, heading, velocity, valid & ~bad, length, width,
+                        t_grid, cfg)
+    if tr.valid.sum() < cfg.min_track_steps:
+        return None
+    return tr
+
+
+def check_ego(path: str, ego: Track | None, cfg: SceneConfig) -> Track:
+    """The ego must exist and be valid at most steps; raises `SceneError` otherwise."""
+    if ego is None:
+        raise SceneError(path, "no ego track")
+    if ego.valid.mean() < 0.9:
+        raise SceneError(path, f"ego track valid at only {ego.valid.mean():.0%} of cycles")
+    return ego
