@@ -27,16 +27,17 @@ def interaction_t0(case: Case) -> float | None:
     aid = case.interaction_agent
     if aid is None:
         return None
-    prev = None
+    prev: float | None = None
+    prev_inside: bool | None = None
     for fr in case.frames:
         a = next((a for a in fr.agents if a.agent_id == aid), None)
         if a is None:
             continue
         if case.interaction_kind == "merge":
             inside = abs(a.y) + a.width / 2 <= case.lane_half_width
-            if prev is not None and inside and not prev:
+            if prev_inside is not None and inside and not prev_inside:
                 return fr.t
-            prev = inside
+            prev_inside = inside
             continue
         if prev is not None:
             moving_back = a.x < prev
