@@ -230,6 +230,10 @@ class ArmRow:
     gate_after_onset_ms: float | None
     gate_before_exit_ms: float | None
     config_hash: str
+    triggers: int  # Red rising edges over the whole replay (false triggers on a nominal case)
+    triggers_per_min: float
+    yellow_frac: float  # fraction of cycles Yellow
+    red_frac: float  # fraction of cycles Red
 
 
 def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: ExperimentConfig) -> ArmRow:
@@ -257,8 +261,20 @@ def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: Experiment
     def rnd(v: float | None) -> float | None:
         return None if v is None else round(v, 3)
 
+    trig = rising_edges(r0.risk)
+    minutes = r0.cycles * dt / 60.0
     return ArmRow(cfg.name, arm, len(results), exits, repaired, same, cycle, rnd(mean), rnd(std),
-                  rnd(after), rnd(before), cfg.content_hash())
+                  rnd(after), rnd(before), cfg.content_hash(), trig, round(trig / minutes, 3) if minutes else 0.0,
+                  round(r0.risk.count("yellow") / r0.cycles, 4), round(r0.risk.count("red") / r0.cycles, 4))
+
+
+def rising_edges(risk: Sequence[str]) -> int:
+    """Number of Red rising edges in a per-cycle risk sequence.
+
+    >>> rising_edges(["green", "red", "red", "yellow", "red"])
+    2
+    """
+    return sum(1 for i, r in enumerate(risk) if r == "red" and (i == 0 or risk[i - 1] != "red"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -324,12 +340,13 @@ def format_table(exp: Experiment) -> str:
     lines = [f"scenario {exp.scenario}  model {exp.model_id}",
              f"anchors: t0 {a.t0_s} s | drift onset t0+{ms(onset)} | corridor exit t0+{ms(exit_)}",
              f"{'cfg':<5} {'arm':<14} {'exit':>6} {'repaired':>9} {'latency after t0':>20} "
-             f"{'vs onset':>10} {'before exit':>12} {'same':>5}  hash"]
+             f"{'vs onset':>10} {'before exit':>12} {'same':>5} {'trig/min':>8} {'Y%':>5} {'R%':>5}  hash"]
     for r in exp.rows:
         lat = "n/a" if r.latency_ms_mean is None else f"{r.latency_ms_mean:.1f} ± {r.latency_ms_std:.1f} ms"
         aft = "" if r.gate_after_onset_ms is None else f"{r.gate_after_onset_ms:+.1f}"
         bef = "" if r.gate_before_exit_ms is None else f"{r.gate_before_exit_ms:.1f}"
         lines.append(f"{r.config:<5} {r.arm:<14} {f'{r.exits}/{r.replays}':>6} "
                      f"{'yes' if r.repaired else 'no':>9} {lat:>20} {aft:>10} {bef:>12} "
-                     f"{'yes' if r.identical_decisions else 'NO':>5}  {r.config_hash}")
+                     f"{'yes' if r.identical_decisions else 'NO':>5} {r.triggers_per_min:>8.2f} "
+                     f"{100 * r.yellow_frac:>5.1f} {100 * r.red_frac:>5.1f}  {r.config_hash}")
     return "\n".join(lines)
