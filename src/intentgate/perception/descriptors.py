@@ -1,0 +1,264 @@
+"""Per-frame, per-vehicle descriptors (SPEC §2) from tracks, lane fits and the ground plane.
+
+For each confirmed track the box's bottom centre is put on the ground plane (contact range and
+lateral offset); the agent's centre is half a class length beyond the contact point. Closing speed
+and lateral rate are least-squares slopes over a short window of the track's history; the lane comes
+from the fitted boundaries at the box's row (the clip lane width when the frame has no fit). A track
+whose last box touched the left, right or bottom border and then disappears has *left the field of
+view*: from the next frame (its t0) it is reported ``occluded`` in phase ``post`` for
+``post_window_s``, extrapolated at constant rates. A box on the border, or closer than
+``during_range_m``, is in phase ``during``; otherwise ``pre``.
+
+State is explicit: ``step(state, inputs, cfg) -> (state, FrameRecord)``.
+
+>>> slope([0.0, 0.1, 0.2, 0.3], [10.0, 9.0, 8.0, 7.0])
+-10.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from intentgate.types import AgentDescriptor, DescriptorError
+
+from .config import DescriptorConfig
+from .ground import GroundPlane
+from .lanes import LaneFrame
+from .track import Tracks
+
+#: Decimal places written to the descriptor file.
+DECIMALS = 4
+
+
+def slope(t: Sequence[float], v: Sequence[float]) -> float:
+    """Least-squares slope dv/dt of samples ``v`` at times ``t`` (units of v per s); 0 if degenerate."""
+    ta, va = np.asarray(t, dtype=float), np.asarray(v, dtype=float)
+    if ta.size < 2:
+        return 0.0
+    tc = ta - ta.mean()
+    den = float(np.dot(tc, tc))
+    if den <= 0:
+        return 0.0
+    return float(np.dot(tc, va - va.mean()) / den)
+
+
+@dataclass(frozen=True, slots=True)
+class TrackMemory:
+    """What the descriptor stage remembers about one track between frames."""
+
+    track_id: int
+    cls: str  # COCO class name
+    first_t: float  # s, first observation
+    last_t: float  # s, last observation
+    history: tuple[tuple[float, float, float], ...]  # (t s, contact range m, lateral m) in the window
+    x: float  # m, last centre range (+ ahead)
+    y: float  # m, last lateral position (+ left)
+    closing: float  # m/s, last closing speed
+    lateral_rate: float  # m/s, last lateral rate (+ left)
+    heading: float  # deg, last heading offset
+    lane: str  # last lane
+    at_edge: bool  # last box touched the left/right/bottom border
+    t0: float | None = None  # s, first frame after the track left the field of view
+
+
+@dataclass(frozen=True, slots=True)
+class DescriptorState:
+    """Track memories keyed by track id (a fresh dict each step; never mutated in place)."""
+
+    tracks: dict[int, TrackMemory] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class AgentObservation:
+    """One agent of a frame: its descriptor plus what the pictures need."""
+
+    descriptor: AgentDescriptor
+    box: tuple[float, float, float, float] | None  # px xyxy; None when occluded
+    cls: str
+    range_noise: bool  # contact range beyond the ground plane's noise bound
+
+
+@dataclass(frozen=True, slots=True)
+class FrameInputs:
+    """Everything the descriptor stage consumes for one frame."""
+
+    frame: int  # frame index
+    t: float  # s since the clip start
+    shape: tuple[int, int]  # (H, W) px
+    tracks: Tracks
+    lane: LaneFrame
+    ground: GroundPlane
+    trusted_center_m: float | None  # m, clip-held lane-centre lateral position (+ left); None unknown
+    lane_width_m: float | None  # m, clip median lane width; None unknown
+
+
+@dataclass(frozen=True, slots=True)
+class FrameRecord:
+    """Descriptors of one frame (one line of ``descriptors.jsonl``)."""
+
+    frame: int
+    t: float  # s
+    lane_valid: bool
+    lane_center_offset: float | None  # m, perceived lane centre relative to the trusted centre, + left
+    ego_lane_offset: float | None  # m, ego offset from the perceived lane centre, + left
+    ego_speed: float  # m/s, nominal (monocular: no odometry)
+    agents: tuple[AgentObservation, ...]
+    dropped: int  # agents dropped this frame for non-finite values
+    lane_width_m: float | None  # m, this frame's lane width at the reference row (None: no fit)
+
+    def to_json(self) -> dict[str, Any]:
+        """The descriptor-file object of this frame (fixed keys, no NaN / inf)."""
+        return {
+            "frame": self.frame,
+            "t": round(self.t, 6),
+            "lane_valid": self.lane_valid,
+            "lane_center_offset": _opt(self.lane_center_offset),
+            "ego_lane_offset": _opt(self.ego_lane_offset),
+            "ego_speed": round(self.ego_speed, DECIMALS),
+            "agents": [agent_json(a.descriptor) for a in self.agents],
+        }
+
+
+def _opt(v: float | None) -> float | None:
+    return round(v, DECIMALS) if v is not None and math.isfinite(v) else None
+
+
+def agent_json(a: AgentDescriptor) -> dict[str, Any]:
+    """An `AgentDescriptor` as the descriptor file writes it (field order of the record)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(a):
+        v = getattr(a, f.name)
+        out[f.name] = round(float(v), DECIMALS) if isinstance(v, float) else v
+    return out
+
+
+def ego_lane_geometry(lane: LaneFrame, gp: GroundPlane, shape: tuple[int, int], cfg: DescriptorConfig) -> \
+        tuple[float | None, float | None]:
+    """(lane-centre lateral position m + left, lane width m) at the reference row; Nones when no fit."""
+    v = cfg.ref_row * shape[0]
+    cx, w = lane.center_x(v), lane.width_px(v)
+    if cx is None or w is None:
+        return None, None
+    yc = gp.lateral_m(float(cx), v)
+    wm = gp.width_m(float(w), v)
+    return (yc if math.isfinite(yc) else None), (wm if math.isfinite(wm) else None)
+
+
+def assign_lane(u: float, v: float, y_lat: float, heading: float, lane: LaneFrame,
+                lane_width_m: float | None, ego_center_m: float, cfg: DescriptorConfig) -> str:
+    """Lane label of a contact point at pixel (u, v), lateral ``y_lat`` m.
+
+    With a lane fit the position is measured in lane widths from the fitted centre at that row; without
+    one, in clip lane widths from the ego-lane centre at ``ego_center_m`` (m, + left).
+    """
+    s: float | None = None
+    c, w = lane.center_x(v), lane.width_px(v)
+    if c is not None and w is not None and float(w) > 1.0:
+        s = (u - float(c)) / float(w)  # lane widths, + right
+    elif lane_width_m and math.isfinite(y_lat):
+        s = -(y_lat - ego_center_m) / lane_width_m
+    if s is None or not math.isfinite(s):
+        return "unknown"
+    if abs(s) <= cfg.ego_lane_half:
+        return "ego"
+    if abs(s) > cfg.offroad_lanes:
+        return "offroad"
+    if s < 0:
+        return "oncoming" if heading == 180.0 else "left"
+    return "right"
+
+
+def _descriptor(agent_id: str, **kw: Any) -> AgentDescriptor | None:
+    try:
+        return AgentDescriptor(agent_id=agent_id, **kw)
+    except DescriptorError:
+        return None
+
+
+def step(state: DescriptorState, inp: FrameInputs, cfg: DescriptorConfig) -> tuple[DescriptorState, FrameRecord]:
+    """Descriptors of one frame and the advanced memory."""
+    h, w = inp.shape
+    gp, t = inp.ground, inp.t
+    yc, wm = ego_lane_geometry(inp.lane, gp, inp.shape, cfg)
+    ego_offset = -yc if yc is not None else None
+    center_off = (yc - inp.trusted_center_m) if (yc is not None and inp.trusted_center_m is not None) else None
+    ego_center = yc if yc is not None else (inp.trusted_center_m or 0.0)
+    lane_valid = inp.lane.valid and yc is not None
+
+    memo: dict[int, TrackMemory] = {}
+    agents: list[AgentObservation] = []
+    dropped = 0
+    m = cfg.edge_margin_px
+    seen: set[int] = set()
+    names = inp.tracks.names()
+    for k in range(len(inp.tracks)):
+        x1, y1, x2, y2 = (float(v) for v in inp.tracks.xyxy[k])
+        tid, cls = int(inp.tracks.track_id[k]), names[k]
+        seen.add(tid)
+        u, v = 0.5 * (x1 + x2), y2
+        rng, lat, noise = gp.to_ground(u, v)
+        if not (math.isfinite(rng) and math.isfinite(lat)):
+            dropped += 1
+            continue
+        length, width = cfg.size_of(cls)
+        prev = state.tracks.get(tid)
+        hist = ((prev.history if prev else ()) + ((t, rng, lat),))
+        hist = tuple(s for s in hist if t - s[0] <= cfg.rate_window_s + 1e-9)
+        if len(hist) >= cfg.min_rate_samples:
+            closing = -slope([s[0] for s in hist], [s[1] for s in hist])
+            lat_rate = slope([s[0] for s in hist], [s[2] for s in hist])
+        else:
+            closing = lat_rate = 0.0
+        first_t = prev.first_t if prev else t
+        history_s = t - first_t
+        ground_speed = inp_ego_speed(cfg) - closing
+        heading = 180.0 if (history_s >= cfg.min_oncoming_history_s and not noise
+                            and ground_speed < -cfg.oncoming_speed_mps) else 0.0
+        at_edge = x1 <= m or x2 >= w - 1 - m or y2 >= h - 1 - m
+        phase = "during" if (at_edge or rng < cfg.during_range_m) else "pre"
+        lane = assign_lane(u, v, lat, heading, inp.lane, wm or inp.lane_width_m, ego_center, cfg)
+        xc = rng + 0.5 * length
+        d = _descriptor(str(tid), x=xc, y=lat, closing_speed=closing, heading_offset=heading, lane=lane,
+                        occluded=False, phase=phase, length=length, width=width, history_s=history_s,
+                        lateral_rate=lat_rate)
+        if d is None:
+            dropped += 1
+            continue
+        agents.append(AgentObservation(d, (x1, y1, x2, y2), cls, noise))
+        memo[tid] = TrackMemory(tid, cls, first_t, t, hist, xc, lat, closing, lat_rate, heading, lane, at_edge)
+
+    for tid, mem in state.tracks.items():
+        if tid in seen:
+            continue
+        if mem.at_edge:  # left the field of view: occluded, phase post, for the post window
+            t0 = mem.t0 if mem.t0 is not None else t
+            if t - t0 > cfg.post_window_s:
+                continue
+            dt = t - mem.last_t
+            length, width = cfg.size_of(mem.cls)
+            d = _descriptor(str(tid), x=mem.x - mem.closing * dt, y=mem.y + mem.lateral_rate * dt,
+                            closing_speed=mem.closing, heading_offset=mem.heading, lane=mem.lane,
+                            occluded=True, phase="post", length=length, width=width,
+                            history_s=mem.last_t - mem.first_t, lateral_rate=mem.lateral_rate)
+            if d is None:
+                dropped += 1
+                continue
+            agents.append(AgentObservation(d, None, mem.cls, False))
+            memo[tid] = dataclasses.replace(mem, t0=t0)
+        elif t - mem.last_t <= cfg.forget_s:  # lost mid-view: remembered for re-identification, not reported
+            memo[tid] = mem
+    agents.sort(key=lambda a: int(a.descriptor.agent_id))
+    rec = FrameRecord(inp.frame, t, lane_valid, center_off, ego_offset, cfg.ego_speed_mps, tuple(agents),
+                      dropped, wm)
+    return DescriptorState(memo), rec
+
+
+def inp_ego_speed(cfg: DescriptorConfig) -> float:
+    """Ego speed m/s used for the oncoming test (the configured nominal speed)."""
+    return cfg.ego_speed_mps
