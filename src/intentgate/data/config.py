@@ -49,6 +49,7 @@ class DescriptorConfig(_Hashable):
     oncoming_heading_deg: float = 120.0  # deg, |heading offset| above this → oncoming
     lane_search_k: int = 16  # nearest lane points examined per query
     band_offroad_lanes: float = 3.0  # no map: |y| beyond this many lane widths → offroad
+    band_max_yaw_rate: float = 0.1  # rad/s, no map: while the ego turns faster, lanes are `unknown`
     post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (SPEC §2)
     ego_length: float = 4.7  # m, ego length where the source gives none
     ego_width: float = 1.9  # m

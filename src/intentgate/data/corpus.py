@@ -141,7 +141,8 @@ def _progress(total: int, quiet: bool) -> Any:
     return tqdm(total=total, unit="file", desc="corpus", disable=quiet, file=sys.stderr)
 
 
-def run_local(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int, quiet: bool) -> list[ItemResult]:
+def run_local(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
+              quiet: bool) -> list[ItemResult]:
     """Process items with a multiprocessing pool (in-process when ``workers`` ≤ 1), in item order."""
     args = [(r, it, cfg) for r, it in items]
     bar = _progress(len(args), quiet)
@@ -163,7 +164,8 @@ def run_local(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
     return results
 
 
-def run_ray(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int, quiet: bool) -> list[ItemResult]:
+def run_ray(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
+            quiet: bool) -> list[ItemResult]:
     """Process items as Ray tasks (a local Ray instance with ``workers`` CPUs unless one is running)."""
     try:
         import ray
@@ -298,7 +300,8 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
     for r in rows:  # nominal scenes use every window, before the cap
         labels_by_scene[r[1]].append(r[5])
     rows = [r[:4] + (split[r[1]],) + r[5:] for r, k in zip(rows, keep, strict=True) if k]
-    inter = sorted((i for sc in scenes for i in sc.interactions), key=lambda i: (i.scene_id, i.agent_id, i.t0))
+    inter = sorted((i for sc in scenes for i in sc.interactions),
+                   key=lambda i: (i.scene_id, i.agent_id, i.t0))
     nominal = nominal_scenes(labels_by_scene, cfg)
     chash = cfg.content_hash()
     meta = {"schema_version": SCHEMA_VERSION, "config_hash": chash}

@@ -141,7 +141,8 @@ def scene_features(scene: Scene, cfg: CorpusConfig) -> SceneFeatures:
         ego_off = np.where(e_on, ego_off, 0.0)
         ego_lat = np.where(e_on, ego_lat, -se * ev[:, 0] + ce * ev[:, 1])
     else:
-        e_on = np.ones(T, bool)
+        yaw_rate = np.abs(np.gradient(np.unwrap(eh), dt)) if T > 1 else np.zeros(T)
+        e_on = yaw_rate <= dc.band_max_yaw_rate
         ego_off = np.zeros(T)
         ego_lat = -se * ev[:, 0] + ce * ev[:, 1]
     tracks = [a for a in scene.agents if a.kind in dc.agent_kinds]
@@ -156,7 +157,8 @@ def scene_features(scene: Scene, cfg: CorpusConfig) -> SceneFeatures:
         xy, h, v, pres = _held(tr, dt, dc.hold_s)
         pres &= ego_ok
         present[i], observed[i] = pres, tr.valid & ego_ok
-        xy0, h0, v0 = np.where(pres[:, None], xy, 0.0), np.where(pres, h, 0.0), np.where(pres[:, None], v, 0.0)
+        xy0, h0 = np.where(pres[:, None], xy, 0.0), np.where(pres, h, 0.0)
+        v0 = np.where(pres[:, None], v, 0.0)
         d = xy0 - exy
         x = ce * d[:, 0] + se * d[:, 1]
         y = -se * d[:, 0] + ce * d[:, 1]
@@ -182,7 +184,7 @@ def scene_features(scene: Scene, cfg: CorpusConfig) -> SceneFeatures:
             rl = m[:, 0] * rel[:, 1] - m[:, 1] * rel[:, 0]
             offroad = a_dist > a_w / 2 + dc.offroad_margin
             half = e_w / 2
-        else:
+        else:  # lateral bands around the ego; undefined while the ego turns
             rl = y
             half = np.full(T, cfg.scene.default_lane_width / 2)
             offroad = np.abs(y) > dc.band_offroad_lanes * cfg.scene.default_lane_width

@@ -4,7 +4,7 @@ For an agent at time t, over its future annotated kinematics on [t, t + 2.0 s] r
 
 - ``merge``: it enters the ego lane (stays in it ``merge_dwell_s``) while closing laterally at
   ``merge_lateral_rate`` or faster;
-- ``pass``: its longitudinal position changes sign while it stays out of the ego lane;
+- ``pass``: its longitudinal position changes sign while it stays out of the ego lane (in known lanes);
 - ``yield``: its speed drops by ``yield_decel`` or more while the gap does not shrink;
 - ``block``: it holds the ego corridor ahead at constant speed (|Δv| < ``block_dv`` throughout) with the
   gap not growing;
@@ -30,6 +30,7 @@ from intentgate.types import LABELS, LANES
 from .config import LabelConfig
 
 _EGO = LANES.index("ego")
+_UNKNOWN = LANES.index("unknown")
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,7 +58,7 @@ class FutureKinematics:
 
 def _is_merge(fk: FutureKinematics, cfg: LabelConfig) -> bool:
     lane, ok = fk.lane, fk.valid
-    if lane[0] == _EGO:
+    if lane[0] in (_EGO, _UNKNOWN):  # it must come from a known lane other than the ego's
         return False
     dwell = max(1, int(round(cfg.merge_dwell_s / fk.dt)))
     in_ego = (lane == _EGO) & ok
@@ -70,7 +71,7 @@ def _is_merge(fk: FutureKinematics, cfg: LabelConfig) -> bool:
 
 def _is_pass(fk: FutureKinematics) -> bool:
     ok = fk.valid
-    if (fk.lane[ok] == _EGO).any() or fk.x[0] == 0.0:
+    if (fk.lane[ok] == _EGO).any() or (fk.lane[ok] == _UNKNOWN).any() or fk.x[0] == 0.0:
         return False
     s0 = np.sign(fk.x[0])
     return bool((np.sign(fk.x[ok]) == -s0).any())

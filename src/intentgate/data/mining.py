@@ -67,7 +67,8 @@ def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list
             out.append(Interaction(scene.source, scene.scene_id, aid, kind, float(scene.t[end])))
         lane = f.lane[i]
         for k in range(1, T - dwell + 1):
-            if (lane[k - 1] in (LANE_LEFT, LANE_RIGHT) and pres[k - 1] and (lane[k:k + dwell] == LANE_EGO).all()
+            if (lane[k - 1] in (LANE_LEFT, LANE_RIGHT) and pres[k - 1]
+                    and (lane[k:k + dwell] == LANE_EGO).all()
                     and abs(f.road_lat[i, k - 1]) > abs(f.road_lat[i, k])
                     and f.rng[i, k] <= dc.max_range
                     and max(f.ego_speed[k], f.speed[i, k]) >= mc.min_speed):

@@ -201,7 +201,8 @@ def line_kind(style: str, colour: str) -> str:
 class SceneError(ValueError):
     """A file cannot give a usable scene (corrupt, truncated, no ego track, …)."""
 
-    def __init__(self, path: str, reason: str) -> None:
+    def __init__(self, path: str, reason: str, damaged: bool = True) -> None:
         super().__init__(f"{path}: {reason}")
         self.path = path
         self.reason = reason
+        self.damaged = damaged  # False: a valid file with nothing usable (not a --strict failure)

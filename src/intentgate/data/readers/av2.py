@@ -88,8 +88,8 @@ def _read_map(path: Path, cfg: CorpusConfig) -> tuple[tuple[Lane, ...], tuple[Ro
         right = np.array([[p["x"], p["y"]] for p in s["right_lane_boundary"]], float)
         if len(left) < 2 or len(right) < 2:
             continue
-        n = max(2, int(np.ceil(max(np.hypot(*np.diff(left, axis=0).T).sum(),
-                                   np.hypot(*np.diff(right, axis=0).T).sum()) / cfg.scene.lane_point_spacing)))
+        span = max(np.hypot(*np.diff(left, axis=0).T).sum(), np.hypot(*np.diff(right, axis=0).T).sum())
+        n = max(2, int(np.ceil(span / cfg.scene.lane_point_spacing)))
 
         def along(p: np.ndarray, n: int = n) -> np.ndarray:
             s_ = np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))]
@@ -100,7 +100,8 @@ def _read_map(path: Path, cfg: CorpusConfig) -> tuple[tuple[Lane, ...], tuple[Ro
         centre = resample_polyline((lp + rp) / 2, cfg.scene.lane_point_spacing)
         w = np.hypot(*(lp - rp).T)
         width = np.interp(np.linspace(0, 1, len(centre)), np.linspace(0, 1, len(w)), w)
-        lk, rk = mark_kind(str(s.get("left_lane_mark_type", ""))), mark_kind(str(s.get("right_lane_mark_type", "")))
+        lk = mark_kind(str(s.get("left_lane_mark_type", "")))
+        rk = mark_kind(str(s.get("right_lane_mark_type", "")))
         lanes.append(Lane(str(sid), centre, width, lk, rk))
         lines.append(RoadLine(f"{sid}/left", left, lk))
         lines.append(RoadLine(f"{sid}/right", right, rk))

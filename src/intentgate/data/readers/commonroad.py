@@ -71,7 +71,11 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
         shape = ob.obstacle_shape
         length, width = float(getattr(shape, "length", 4.5)), float(getattr(shape, "width", 1.8))
         raw.append((str(ob.obstacle_id), TYPE_MAP[tname], steps, xy, yaw, vel, length, width))
-    cars = sorted((r for r in raw if r[1] == "vehicle"), key=lambda r: (-len(r[2]), int(r[0])))
+    cars = sorted((r for r in raw if r[1] == "vehicle" and len(r[2]) >= cfg.scene.min_track_steps),
+                  key=lambda r: (-len(r[2]), int(r[0])))
+    if not cars and scenario.dynamic_obstacles and not any(
+            hasattr(getattr(o, "prediction", None), "trajectory") for o in scenario.dynamic_obstacles):
+        raise SceneError(path, "no trajectories (set-based predictions only): nothing to read", damaged=False)
     if not cars:
         raise SceneError(path, "no ego track (no vehicle to act as pseudo-ego)")
     lanes, lines = [], []
