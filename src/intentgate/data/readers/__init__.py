@@ -42,6 +42,9 @@ def register_reader(reader: Reader) -> None:
     """Register a reader; a duplicate name is refused."""
     if reader.name in _READERS:
         raise ValueError(f"reader {reader.name!r} already registered")
+    home = _MODULES.get(reader.name)
+    if home is not None and getattr(reader.read, "__module__", None) != home:
+        raise ValueError(f"reader name {reader.name!r} is reserved for {home}")
     _READERS[reader.name] = reader
 
 
