@@ -1,0 +1,201 @@
+"""Classical comparison model: the record's numeric descriptor vector → intent logits.
+
+Reads exactly what the language model reads (the serialized record, via `parse_record`), turns it into a
+fixed numeric vector (`features`), and fits multinomial logistic regression (``kind="logreg"``, default;
+stored as JSON, inference in numpy) or gradient boosting (``kind="hgb"``, stored as a pickle next to the
+JSON; needs scikit-learn at inference). Logits are log-probabilities, so `tau` applies as for the LM.
+
+>>> rec = ("ego speed=+20.0m/s offset=+0.00m lat_rate=+0.00m/s | agent lon=+25.0m lat=+0.1m "
+...        "closing=+0.2m/s heading=+0deg lane=ego occluded=0 phase=pre | pi_pred=closes_gap")
+>>> features([rec]).shape == (1, len(FEATURE_NAMES))
+True
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import content_hash
+from ..serialize import parse_record
+from ..types import LABELS, LANES, MODES, PHASES
+from . import register_model
+
+_NUM = ("ego_speed", "ego_offset", "ego_lat_rate", "lon", "lat", "closing", "heading_sin", "heading_cos",
+        "abs_lat", "ttc_inv", "lon_noise", "lat_noise", "closing_noise", "occluded")
+FEATURE_NAMES: tuple[str, ...] = _NUM + tuple(f"lane={v}" for v in LANES) + \
+    tuple(f"phase={v}" for v in PHASES) + tuple(f"pi_pred={v}" for v in MODES)
+#: File names inside a classical model directory.
+MODEL_JSON = "classical.json"
+MODEL_PICKLE = "classical_hgb.pkl"
+
+
+def features(records: Sequence[str]) -> np.ndarray:
+    """(n, len(FEATURE_NAMES)) float64 descriptor vectors; ``noise`` fields → 0 plus an indicator."""
+    out = np.zeros((len(records), len(FEATURE_NAMES)), dtype=np.float64)
+    col = {n: i for i, n in enumerate(FEATURE_NAMES)}
+    for i, rec in enumerate(records):
+        r = parse_record(rec)
+        row = out[i]
+        row[col["ego_speed"]] = r.ego_speed
+        row[col["ego_offset"]] = r.ego_offset
+        row[col["ego_lat_rate"]] = r.ego_lat_rate
+        for name, v in (("lon", r.lon), ("lat", r.lat), ("closing", r.closing)):
+            if v is None:
+                row[col[f"{name}_noise"]] = 1.0
+            else:
+                row[col[name]] = v
+        h = np.deg2rad(r.heading)
+        row[col["heading_sin"]], row[col["heading_cos"]] = np.sin(h), np.cos(h)
+        row[col["abs_lat"]] = abs(r.lat) if r.lat is not None else 0.0
+        if r.lon is not None and r.closing is not None:
+            row[col["ttc_inv"]] = float(np.clip(r.closing / max(abs(r.lon), 1.0), -5.0, 5.0))
+        row[col["occluded"]] = float(r.occluded)
+        row[col[f"lane={r.lane}"]] = 1.0
+        row[col[f"phase={r.phase}"]] = 1.0
+        row[col[f"pi_pred={r.pi_pred}"]] = 1.0
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class ClassicalConfig:
+    """Which classical model, and its fit settings."""
+
+    kind: str = "logreg"  # "logreg" (multinomial logistic regression) or "hgb" (gradient boosting)
+    c: float = 1.0  # logreg inverse L2 strength
+    class_weight: str = "none"  # "none" or "balanced"
+    max_iter: int = 2000  # logreg / hgb iterations
+    hgb_learning_rate: float = 0.1  # hgb shrinkage
+    hgb_max_leaf_nodes: int = 31  # hgb tree size
+    record_column: str = "record_v1"  # corpus column
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("logreg", "hgb"):
+            raise ValueError(f"kind must be 'logreg' or 'hgb', got {self.kind!r}")
+        if self.class_weight not in ("none", "balanced"):
+            raise ValueError(f"class_weight must be 'none' or 'balanced', got {self.class_weight!r}")
+
+
+class ClassicalIntentModel:
+    """`IntentModel` over `features`; logits are log class probabilities (LABELS order)."""
+
+    def __init__(self, config: ClassicalConfig, mean: np.ndarray, scale: np.ndarray,
+                 coef: np.ndarray | None = None, intercept: np.ndarray | None = None, estimator: Any = None,
+                 tau: float = 1.0, name: str = "fit") -> None:
+        self.config = config
+        self.mean, self.scale = mean, scale  # (d,) standardisation
+        self.coef, self.intercept = coef, intercept  # (5, d), (5,) for logreg
+        self.estimator = estimator  # fitted sklearn estimator for hgb
+        self.tau = float(tau)
+        self.name = name
+        self.model_id = f"classical-{config.kind}+{name}@{content_hash(config)}"
+
+    @staticmethod
+    def fit(records: Sequence[str], labels: np.ndarray, config: ClassicalConfig | None = None) -> ClassicalIntentModel:
+        """Fit on records (n,) and int labels (n,) in LABELS order."""
+        config = config or ClassicalConfig()
+        x = features(records)
+        y = np.asarray(labels, dtype=np.int64)
+        mean = x.mean(axis=0)
+        scale = x.std(axis=0)
+        scale[scale < 1e-9] = 1.0
+        xs = (x - mean) / scale
+        cw = None if config.class_weight == "none" else "balanced"
+        if config.kind == "logreg":
+            from sklearn.linear_model import LogisticRegression
+
+            est = LogisticRegression(C=config.c, max_iter=config.max_iter, class_weight=cw,
+                                     random_state=config.seed)
+            est.fit(xs, y)
+            coef = np.zeros((len(LABELS), x.shape[1]))
+            icpt = np.full(len(LABELS), -30.0)  # classes absent from the fit set: ~zero probability
+            if len(est.classes_) == 2:  # sklearn stores one row for binary problems
+                coef[est.classes_[1]], icpt[est.classes_[1]] = est.coef_[0], est.intercept_[0]
+                coef[est.classes_[0]], icpt[est.classes_[0]] = 0.0, 0.0
+            else:
+                coef[est.classes_] = est.coef_
+                icpt[est.classes_] = est.intercept_
+            return ClassicalIntentModel(config, mean, scale, coef, icpt)
+        from sklearn.ensemble import HistGradientBoostingClassifier
+
+        est = HistGradientBoostingClassifier(learning_rate=config.hgb_learning_rate, max_iter=config.max_iter // 10,
+                                             max_leaf_nodes=config.hgb_max_leaf_nodes, class_weight=cw,
+                                             random_state=config.seed)
+        est.fit(xs, y)
+        return ClassicalIntentModel(config, mean, scale, estimator=est)
+
+    def logits(self, records: Sequence[str]) -> np.ndarray:
+        """(n, 5) float64 logits (log-probabilities up to a per-row constant)."""
+        if len(records) == 0:
+            return np.zeros((0, len(LABELS)))
+        xs = (features(records) - self.mean) / self.scale
+        if self.coef is not None:
+            return xs @ self.coef.T + self.intercept
+        p = np.full((len(records), len(LABELS)), 1e-12)
+        p[:, self.estimator.classes_] = np.maximum(self.estimator.predict_proba(xs), 1e-12)
+        return np.log(p)
+
+    def save(self, path: str | os.PathLike[str], metrics: dict[str, Any] | None = None) -> Path:
+        """Write ``classical.json`` (+ ``classical_hgb.pkl`` for hgb) into directory ``path``."""
+        d = Path(path)
+        d.mkdir(parents=True, exist_ok=True)
+        blob = {"config": asdict(self.config), "config_hash": content_hash(self.config),
+                "features": list(FEATURE_NAMES), "labels": list(LABELS), "tau": self.tau,
+                "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+                "coef": None if self.coef is None else self.coef.tolist(),
+                "intercept": None if self.intercept is None else self.intercept.tolist(),
+                "metrics": metrics or {}}
+        if self.estimator is not None:
+            with (d / MODEL_PICKLE).open("wb") as fh:
+                pickle.dump(self.estimator, fh)
+        (d / MODEL_JSON).write_text(json.dumps(blob, indent=1))
+        return d
+
+    @staticmethod
+    def load(path: str | os.PathLike[str]) -> ClassicalIntentModel:
+        """Read a directory written by `save`; a feature-set or label mismatch raises `ValueError`."""
+        d = Path(path)
+        f = d / MODEL_JSON
+        if not f.is_file():
+            raise FileNotFoundError(f"classical model {str(path)!r}: no {MODEL_JSON}")
+        try:
+            blob = json.loads(f.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"classical model {f} is corrupt: {exc}") from exc
+        if tuple(blob["features"]) != FEATURE_NAMES or tuple(blob["labels"]) != LABELS:
+            raise ValueError(f"classical model {f} was fitted on another feature set or label order")
+        cfg = ClassicalConfig(**blob["config"])
+        if content_hash(cfg) != blob["config_hash"]:
+            raise ValueError(f"classical model {f}: config hash mismatch (edited or corrupt)")
+        est = None
+        if cfg.kind == "hgb":
+            with (d / MODEL_PICKLE).open("rb") as fh:  # our own artefact; never load untrusted pickles
+                est = pickle.load(fh)
+        coef = None if blob["coef"] is None else np.asarray(blob["coef"])
+        icpt = None if blob["intercept"] is None else np.asarray(blob["intercept"])
+        return ClassicalIntentModel(cfg, np.asarray(blob["mean"]), np.asarray(blob["scale"]), coef, icpt, est,
+                                    tau=blob.get("tau", 1.0), name=d.resolve().name)
+
+
+def default_classical_path() -> Path | None:
+    """The shipped classical model (``intentgate/adapters/classical``), or None if absent."""
+    p = Path(__file__).resolve().parent.parent / "adapters" / "classical"
+    return p if (p / MODEL_JSON).is_file() else None
+
+
+def _factory(path: str | os.PathLike[str] | None = None) -> ClassicalIntentModel:
+    path = path if path is not None else default_classical_path()
+    if path is None:
+        raise FileNotFoundError("no classical model shipped; fit one with `intentgate intent classical`")
+    return ClassicalIntentModel.load(path)
+
+
+register_model("classical", _factory)

@@ -1,0 +1,112 @@
+"""Calibration maths: reference values and invariances (SPEC §4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from intentgate.intent.calibration import (
+    CalibrationConfig,
+    bin_index,
+    ece,
+    evaluate_logits,
+    fit_temperature,
+    nll,
+    reliability_diagram,
+    softmax,
+)
+
+
+def _sample(n: int, tau_true: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    z = rng.normal(0, 3, size=(n, 5))
+    p = softmax(z, tau_true)
+    y = np.array([rng.choice(5, p=row) for row in p])
+    return z, y
+
+
+def test_nll_reference_values() -> None:
+    assert nll(np.zeros((3, 5)), np.array([0, 1, 4])) == pytest.approx(np.log(5))
+    z = np.array([[np.log(3.0), 0, 0, 0, 0]])  # p = 3/7 for class 0
+    assert nll(z, np.array([0])) == pytest.approx(-np.log(3 / 7))
+    assert nll(2 * z, np.array([0]), tau=2.0) == pytest.approx(-np.log(3 / 7))
+    with pytest.raises(ValueError):
+        nll(z, np.array([0]), tau=0.0)
+
+
+def test_fitted_tau_recovers_the_generating_temperature() -> None:
+    z, y = _sample(4000, 2.0)
+    fit = fit_temperature(z, y)
+    assert fit.tau == pytest.approx(2.0, rel=0.1)
+    assert fit.nll < fit.nll_at_1
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_temperature_never_raises_nll_on_its_fit_set(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 60))
+    z = rng.normal(0, rng.uniform(0.1, 10), size=(n, 5))
+    y = rng.integers(0, 5, size=n)
+    fit = fit_temperature(z, y)
+    assert fit.tau > 0
+    lo, hi = CalibrationConfig().tau_bounds
+    assert lo <= fit.tau <= hi or fit.tau == 1.0
+    assert fit.nll <= nll(z, y, 1.0) + 1e-12
+    assert fit.nll == pytest.approx(nll(z, y, fit.tau))
+
+
+def test_tau_scales_with_the_logits() -> None:
+    z, y = _sample(2000, 1.5, seed=3)
+    t1 = fit_temperature(z, y).tau
+    t3 = fit_temperature(3 * z, y).tau
+    assert t3 == pytest.approx(3 * t1, rel=1e-3)
+
+
+def test_tau_invariant_to_label_relabelling_and_shift() -> None:
+    z, y = _sample(1000, 0.7, seed=5)
+    perm = np.array([3, 0, 4, 1, 2])
+    inv = np.argsort(perm)
+    t = fit_temperature(z, y).tau
+    assert fit_temperature(z[:, perm], inv[y]).tau == pytest.approx(t, rel=1e-4)
+    assert fit_temperature(z + 7.0, y).tau == pytest.approx(t, rel=1e-4)
+
+
+def test_separable_overconfident_and_degenerate_cases() -> None:
+    z = np.array([[10.0, 0, 0, 0, 0]] * 10)
+    y = np.zeros(10, dtype=int)  # always right: sharpen to the bound, never below zero
+    fit = fit_temperature(z, y)
+    assert 0 < fit.tau <= 1.0 and fit.nll <= fit.nll_at_1
+    e = fit_temperature(np.zeros((0, 5)), np.zeros(0, dtype=int))
+    assert e.tau == 1.0 and e.n == 0
+    with pytest.raises(ValueError):
+        fit_temperature(np.full((2, 5), np.nan), np.array([0, 1]))
+
+
+def test_ece_edges_zero_and_one() -> None:
+    assert bin_index(np.array([0.0, 1e-9, 1 / 15, 0.5, 1.0]), 15).tolist() == [0, 0, 0, 7, 14]
+    assert ece(np.array([1.0, 1.0, 1.0]), np.array([1, 1, 1])) == 0.0
+    assert ece(np.array([1.0]), np.array([0])) == 1.0
+    assert ece(np.array([0.0]), np.array([1])) == 1.0
+    assert ece(np.array([0.0, 0.0]), np.array([0, 0])) == 0.0
+    with pytest.raises(ValueError):
+        ece(np.array([1.2]), np.array([1]))
+    assert np.isnan(ece(np.array([]), np.array([])))
+
+
+def test_ece_reference_value() -> None:
+    # two bins used: (0.6: 1 of 2 right) and (0.9: 2 of 2 right) → (2·0.1 + 2·0.1) / 4
+    c = np.array([0.6, 0.6, 0.9, 0.9])
+    ok = np.array([1, 0, 1, 1])
+    assert ece(c, ok) == pytest.approx(0.1)
+
+
+def test_evaluate_logits_confusion_and_per_label(tmp_path) -> None:
+    z = np.eye(5)[[0, 1, 1, 3, 4, 4]] * 5
+    y = np.array([0, 1, 2, 3, 4, 0])
+    m = evaluate_logits(z, y, 1.0)
+    assert m.n == 6 and m.accuracy == pytest.approx(4 / 6)
+    assert m.confusion[2][1] == 1 and m.confusion[0][4] == 1 and sum(map(sum, m.confusion)) == 6
+    assert m.per_label["merge"] == {"n": 1, "accuracy": 0.0}
+    assert m.per_label["yield"]["accuracy"] == 0.5
+    png = reliability_diagram(z, y, 1.0, tmp_path / "rel.png")
+    assert png.read_bytes()[:4] == b"\x89PNG"

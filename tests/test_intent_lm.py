@@ -1,0 +1,248 @@
+"""Language-model intent module on a tiny random Llama with the real SmolLM2 tokenizer."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+transformers = pytest.importorskip("transformers")
+pytest.importorskip("peft")
+
+from intentgate.intent import create_model  # noqa: E402
+from intentgate.intent.lm import (  # noqa: E402
+    AdapterError,
+    ContextLengthError,
+    LMIntentModel,
+    LMOptions,
+    PromptConfig,
+    cache_dir,
+    label_token_ids,
+)
+from intentgate.intent.train import (  # noqa: E402
+    CheckpointError,
+    TrainConfig,
+    build_lora_model,
+    latest_checkpoint,
+    load_split,
+    train,
+)
+from intentgate.types import LABELS  # noqa: E402
+from test_intent_synth import make_corpus  # noqa: E402
+
+FP32 = LMOptions(dtype="float32", threads=2)
+REC = ("ego speed=+20.0m/s offset=+0.00m lat_rate=+0.00m/s | agent lon=+25.0m lat=+0.1m "
+       "closing=+0.2m/s heading=+0deg lane=ego occluded=0 phase=pre | pi_pred=closes_gap")
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    """The real SmolLM2 tokenizer: from the dequantized cache, else from the GGUF (a few seconds)."""
+    from intentgate.intent.lm import DEFAULT_BASE, smollm2_gguf_path
+
+    cached = cache_dir() / f"{DEFAULT_BASE}-q4_1-dequant"
+    if (cached / "tokenizer.json").is_file():
+        return transformers.AutoTokenizer.from_pretrained(cached)
+    try:
+        g = smollm2_gguf_path()
+    except FileNotFoundError as exc:
+        pytest.skip(str(exc))
+    return transformers.AutoTokenizer.from_pretrained(g.parent, gguf_file=g.name)
+
+
+def _tiny(tokenizer, hidden: int = 32, seed: int = 0):
+    torch.manual_seed(seed)
+    cfg = transformers.LlamaConfig(vocab_size=len(tokenizer), hidden_size=hidden, intermediate_size=2 * hidden,
+                                   num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2,
+                                   max_position_embeddings=512, tie_word_embeddings=True,
+                                   bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
+                                   pad_token_id=tokenizer.pad_token_id)
+    return transformers.LlamaForCausalLM(cfg)
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tmp_path_factory, tokenizer) -> Path:
+    d = tmp_path_factory.mktemp("base") / "tiny-llama"
+    _tiny(tokenizer).save_pretrained(d)
+    tokenizer.save_pretrained(d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> Path:
+    return make_corpus(tmp_path_factory.mktemp("corpus"))
+
+
+TINY_CFG = TrainConfig(base="tiny-llama", max_steps=6, batch_size=8, checkpoint_every=3, warmup_steps=2,
+                       learning_rate=3e-3, autocast_bf16=False)
+
+
+@pytest.fixture(scope="module")
+def adapter(tmp_path_factory, tiny_dir, corpus) -> Path:
+    out = tmp_path_factory.mktemp("adapters") / "tiny"
+    train(TINY_CFG, corpus, out, base=tiny_dir, progress=False)
+    return out
+
+
+# -- tokenization --------------------------------------------------------------------------------
+def test_labels_are_single_tokens_with_leading_space(tokenizer) -> None:
+    lt = label_token_ids(tokenizer, PromptConfig())
+    assert all(lt.single) and len(set(lt.ids)) == 5
+    for lab, i in zip(LABELS, lt.ids, strict=True):
+        assert tokenizer.decode([i]) == " " + lab
+
+
+def test_multi_token_label_scored_by_first_token(tokenizer) -> None:
+    lt = label_token_ids(tokenizer, PromptConfig(label_lead=""))  # "uncertain" splits without the space
+    k = LABELS.index("uncertain")
+    assert not lt.single[k]
+    assert lt.ids[k] == tokenizer.encode("uncertain", add_special_tokens=False)[0]
+
+
+def test_colliding_first_tokens_rejected(tokenizer) -> None:
+    with pytest.raises(ValueError, match="share a first token"):
+        label_token_ids(tokenizer, PromptConfig(label_words=("a b", "a c", "merge", "pass", "uncertain")))
+
+
+# -- scoring ---------------------------------------------------------------------------------------
+def _cycle(n: int) -> list[str]:
+    return [REC.replace("+25.0m", f"+{10 + 7 * i:.1f}m").replace("lane=ego", "lane=left" if i % 2 else "lane=ego")
+            for i in range(n)]
+
+
+def test_batched_cached_scoring_equals_naive(tiny_dir) -> None:
+    m = LMIntentModel(base=tiny_dir, options=FP32)
+    recs = _cycle(5)
+    z = m.logits(recs)
+    assert z.shape == (5, 5) and z.dtype == np.float64
+    np.testing.assert_allclose(z, m.logits_naive(recs), atol=1e-4)
+    # batch invariance, and the common-prefix path gives the same numbers as the unshared one
+    np.testing.assert_allclose(z[2:3], m.logits(recs[2:3]), atol=1e-4)
+    h_shared = m.hidden_at_answer(recs, share_prefix=True)
+    h_plain = m.hidden_at_answer(recs, share_prefix=False)
+    np.testing.assert_allclose(h_shared.detach().numpy(), h_plain.detach().numpy(), atol=1e-4)
+    assert m.logits([]).shape == (0, 5)
+
+
+def test_record_exceeding_context_is_rejected(tiny_dir) -> None:
+    m = LMIntentModel(base=tiny_dir, options=FP32, prompt=PromptConfig(max_record_tokens=16))
+    with pytest.raises(ContextLengthError, match="max_record_tokens"):
+        m.logits([REC])
+
+
+# -- LoRA ----------------------------------------------------------------------------------------
+def test_lora_wiring_targets_qkvo_only(tokenizer) -> None:
+    pm, _, _, _ = build_lora_model(TINY_CFG, model=_tiny(tokenizer), tokenizer=tokenizer)
+    trainable = {n: p for n, p in pm.named_parameters() if p.requires_grad}
+    assert trainable and all("lora_" in n for n in trainable)
+    mods = {n.split(".lora_")[0].rsplit(".", 1)[-1] for n in trainable}
+    assert mods == {"q_proj", "k_proj", "v_proj", "o_proj"}
+    a = next(p for n, p in trainable.items() if "q_proj.lora_A" in n)
+    assert a.shape[0] == 16
+    assert pm.peft_config["default"].lora_alpha == 32
+
+
+def test_training_lowers_loss_and_adapter_loads(adapter, tiny_dir, corpus) -> None:
+    meta = json.loads((adapter / "intentgate_adapter.json").read_text())
+    assert meta["config_hash"] and meta["base_id"] == "tiny-llama" and meta["corpus_hash"]
+    assert (adapter / "adapter_model.safetensors").is_file() and (adapter / "README.md").is_file()
+    card = json.loads((adapter / "model_card.json").read_text())
+    assert "nuscenes" in card["data_sources"] and "non-commercial" in card["data_sources"]["nuscenes"]["licence"]
+    base = LMIntentModel(base=tiny_dir, options=FP32)
+    tuned = LMIntentModel(adapter=adapter, base=tiny_dir, options=FP32)
+    assert "tiny-llama" in tuned.model_id and meta["config_hash"] in tuned.model_id
+    split = load_split(corpus, "train")
+    from intentgate.intent.calibration import nll
+
+    recs, y = list(split.records[:48]), split.labels[:48]
+    assert nll(tuned.logits(recs), y) < nll(base.logits(recs), y)
+    # the registry factory builds the same model
+    z = create_model("lm", adapter=adapter, base=tiny_dir, dtype="float32").logits(recs[:3])
+    np.testing.assert_allclose(z, tuned.logits(recs[:3]), atol=1e-4)
+
+
+def test_resume_continues_from_last_checkpoint(tmp_path, tiny_dir, corpus, adapter) -> None:
+    out = tmp_path / "resumed"
+    r1 = train(TINY_CFG, corpus, out, base=tiny_dir, progress=False, stop_after=4)  # "interrupted" at step 4
+    assert r1.steps == 4 and not (out / "adapter_model.safetensors").exists()
+    assert latest_checkpoint(out).name == "step-000003"
+    r2 = train(TINY_CFG, corpus, out, base=tiny_dir, progress=False)
+    assert r2.resumed_from == 3 and r2.steps == TINY_CFG.max_steps
+    from safetensors.torch import load_file
+
+    a, b = load_file(str(out / "adapter_model.safetensors")), load_file(str(adapter / "adapter_model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path, tiny_dir, corpus) -> None:
+    out = tmp_path / "corrupt"
+    train(TINY_CFG, corpus, out, base=tiny_dir, progress=False, stop_after=3)
+    ck = latest_checkpoint(out)
+    (ck / "adapter.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        train(TINY_CFG, corpus, out, base=tiny_dir, progress=False)
+    other = TrainConfig(**{**TINY_CFG.to_dict(), "seed": 1, "prompt": TINY_CFG.prompt,
+                           "target_modules": TINY_CFG.target_modules})
+    (ck / "adapter.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="config"):
+        train(other, corpus, out, base=tiny_dir, progress=False)
+
+
+def test_missing_or_mismatched_adapter(tmp_path, adapter, tokenizer) -> None:
+    with pytest.raises(AdapterError, match="does not exist"):
+        LMIntentModel(adapter=tmp_path / "nope", base=adapter, options=FP32)
+    other = tmp_path / "other-base"
+    _tiny(tokenizer, hidden=48).save_pretrained(other)
+    tokenizer.save_pretrained(other)
+    with pytest.raises(AdapterError, match="trained on base"):
+        LMIntentModel(adapter=adapter, base=other, options=FP32)
+    import shutil
+
+    edited = tmp_path / "edited"
+    shutil.copytree(adapter, edited)
+    meta = json.loads((edited / "intentgate_adapter.json").read_text())
+    meta["config"]["lora_r"] = 8
+    (edited / "intentgate_adapter.json").write_text(json.dumps(meta))
+    with pytest.raises(AdapterError, match="config hash"):
+        LMIntentModel(adapter=edited, options=FP32)
+
+
+def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus) -> None:
+    import shutil
+
+    from intentgate.cli import main
+
+    ad = tmp_path / "cal"
+    shutil.copytree(adapter, ad)
+    assert main(["intent", "calibrate", "--adapter", str(ad), "--corpus", str(corpus), "--base", str(tiny_dir)]) == 0
+    meta = json.loads((ad / "intentgate_adapter.json").read_text())
+    assert meta["tau"] > 0 and meta["metrics"]["nll"] <= meta["metrics"]["nll_at_tau1"] + 1e-12
+    assert (ad / "reliability.png").stat().st_size > 1000
+    out = tmp_path / "eval.json"
+    assert main(["intent", "eval", "--adapter", str(ad), "--corpus", str(corpus), "--base", str(tiny_dir),
+                 "--json", str(out)]) == 0
+    ev = json.loads(out.read_text())
+    assert {"model", "adapter", "n", "accuracy", "ece", "tau", "nll", "per_label", "confusion"} <= set(ev)
+    assert ev["tau"] == pytest.approx(meta["tau"]) and ev["n"] == sum(v["n"] for v in ev["per_label"].values())
+    assert len(ev["confusion"]) == 5 and sum(map(sum, ev["confusion"])) == ev["n"]
+
+
+@pytest.mark.slow
+def test_real_default_model_scores_a_record() -> None:
+    """Loads SmolLM2-135M (dequantizing once into the cache) and scores one record, bounded in time."""
+    pytest.importorskip("gguf")
+    t0 = time.perf_counter()
+    from intentgate.intent.lm import default_adapter_path
+
+    m = LMIntentModel(adapter=default_adapter_path(), options=LMOptions(threads=int(os.environ.get("N", "2"))))
+    z = m.logits([REC, REC.replace("lane=ego", "lane=left")])
+    assert z.shape == (2, 5) and np.all(np.isfinite(z))
+    assert all(m.tokens.single)
+    assert time.perf_counter() - t0 < 180
