@@ -77,7 +77,11 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     weights = Path(args.weights)
     if not weights.is_file():
         raise FileNotFoundError(f"detector weights not found: {weights} (pass --weights PATH)")
-    detector = make_detector(weights, cfg.detector)
+    try:
+        detector = make_detector(weights, cfg.detector)
+    except ImportError as exc:  # an optional backend that is not installed: a clear message, no traceback
+        print(f"intentgate: error: {exc}", file=sys.stderr)
+        return 2
     progress = not args.quiet and sys.stderr.isatty()
     result = perceive(source, detector, cfg, args.out, figures=not args.no_figures, video=not args.no_video,
                       figure_frames=_parse_frames(args.figure_frames), progress=progress,
@@ -94,6 +98,8 @@ def cmd_perceive(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
+    if not Path(args.weights).is_file():
+        raise FileNotFoundError(f"detector weights not found: {args.weights} (pass --weights PATH)")
     res = run_bench(args.video, args.weights, config_from_args(args), frames=args.max_frames or 100,
                     repeats=args.repeats)
     print(json.dumps(res, indent=2))

@@ -87,7 +87,7 @@ class LaneConfig(_Hashable):
     yellow_min_value: int = 120  # HSV V (0-255)
     canny_low: int = 50  # Canny hysteresis thresholds (grey levels)
     canny_high: int = 150
-    edge_dilate_px: int = 5  # px, edges are dilated by this kernel before masking colour
+    edge_dilate_px: int = 9  # px, edges are dilated by this kernel before masking colour
     max_points: int = 3000  # mask pixels sampled per side for the fit
     ransac_iters: int = 80  # RANSAC line hypotheses per side
     ransac_tol_px: float = 6.0  # px at 960 px width (scaled with width), inlier distance along x

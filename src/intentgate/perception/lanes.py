@@ -38,12 +38,14 @@ class LineFit:
     inliers: int  # inlier pixel count of the latest raw fit
 
     def x_at(self, y: float | np.ndarray) -> float | np.ndarray:
-        """Column of the fitted curve at row(s) ``y`` px (clamped to the straight fit above the ROI)."""
-        return np.polyval(self.coeffs, y)
+        """Column of the fitted curve at row(s) ``y`` px ."""
+        v = np.polyval(self.coeffs, y)
+        return float(v) if np.ndim(v) == 0 else v
 
     def line_x(self, y: float | np.ndarray) -> float | np.ndarray:
         """Column of the straight fit at row(s) ``y`` px."""
-        return self.line[0] * np.asarray(y, dtype=float) + self.line[1]
+        v = self.line[0] * np.asarray(y, dtype=float) + self.line[1]
+        return float(v) if np.ndim(v) == 0 else v
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,18 +166,29 @@ def fit_side(ys: np.ndarray, xs: np.ndarray, side: int, cfg: LaneConfig, width: 
     n_in = int(inl.sum())
     if n_in < cfg.min_inliers or np.sign(la) != side or not lo <= abs(la) <= hi:
         return None
-    yi, xi = ys[inl], xs[inl]
+    yi = ys[inl]
     top, bot = float(yi.min()), float(yi.max())
     span_ref = (roi_rows[1] - roi_rows[0]) if roi_rows else (bot - top)
     if span_ref <= 0 or (bot - top) < cfg.min_extent * span_ref:
         return None
     coeffs = (0.0, float(la), float(lb))
-    if cfg.order == 2 and (bot - top) >= 0.5 * span_ref and n_in >= 3:
-        c2, c1, c0 = np.polyfit(yi, xi, 2)
-        yy = np.linspace(top, bot, 8)
-        dev = np.abs(np.polyval((c2, c1, c0), yy) - (la * yy + lb)).max()
-        if dev < 4 * tol:  # a curve that departs far from the straight fit is a fitting artefact
-            coeffs = (float(c2), float(c1), float(c0))
+    if cfg.order == 2 and (bot - top) >= 0.5 * span_ref:
+        # grow a curved consensus set from a wider band around the straight fit
+        q_in = np.abs(xs - (la * ys + lb)) < 4 * tol
+        q = None
+        for _ in range(3):
+            if q_in.sum() < 3:
+                break
+            q = np.polyfit(ys[q_in], xs[q_in], 2)
+            q_in = np.abs(xs - np.polyval(q, ys)) < tol
+        if q is not None and q_in.sum() >= n_in:
+            c2, c1, c0 = (float(v) for v in np.polyfit(ys[q_in], xs[q_in], 2))
+            yy = np.linspace(top, bot, 8)
+            slopes = 2 * c2 * yy + c1
+            if np.all(np.sign(slopes) == side):  # a curve that turns back within the ROI is an artefact
+                coeffs = (c2, c1, c0)
+                yq = ys[q_in]
+                top, bot, n_in = float(yq.min()), float(yq.max()), int(q_in.sum())
     return LineFit(coeffs, (float(la), float(lb)), (top, bot), n_in)
 
 

@@ -1,0 +1,157 @@
+"""Descriptor stage on hand-built tracks: closing speed, lanes, phases, occlusion, the JSON record."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from intentgate.perception import descriptors as desc
+from intentgate.perception.config import DescriptorConfig
+from intentgate.perception.detect import COCO_CLASSES
+from intentgate.perception.ground import GroundPlane
+from intentgate.perception.lanes import LaneFrame, LineFit
+from intentgate.perception.track import Tracks
+from intentgate.types import LANES, PHASES, AgentDescriptor
+
+H, W = 540, 960
+GP = GroundPlane(fx=800.0, fy=800.0, cx=480.0, horizon_v=300.0, height_m=1.2, max_range_m=50.0)
+CFG = DescriptorConfig()
+FPS = 25.0
+
+
+def lane_frame(shift_px: float = 0.0) -> LaneFrame:
+    """Straight boundaries through the vanishing point (480, 300), ±1.8 m at every range (3.6 m lane)."""
+    # at row v the ground half-width 1.8 m spans 1.8·800/x = 1.8·800·(v−300)/(800·1.2) = 1.5·(v−300) px
+    left = LineFit((0.0, -1.5, 480 + 450.0 + shift_px), (-1.5, 480 + 450.0 + shift_px), (330, 524), 500)
+    right = LineFit((0.0, 1.5, 480 - 450.0 + shift_px), (1.5, 480 - 450.0 + shift_px), (330, 524), 500)
+    return LaneFrame(True, left, right, True, True, (480.0 + shift_px, 300.0), ())
+
+
+def box_at(x_contact: float, y_lat: float, width_m: float = 1.8, height_px: float = 40.0) -> list[float]:
+    u, v = GP.to_image(x_contact, y_lat)
+    half = 0.5 * width_m * GP.fx / x_contact
+    return [u - half, v - height_px, u + half, v]
+
+
+def tracks(*items: tuple[int, list[float], str]) -> Tracks:
+    if not items:
+        return Tracks(np.zeros((0, 4)), np.zeros(0), np.zeros(0, int), np.zeros(0, int), COCO_CLASSES)
+    return Tracks(np.array([b for _, b, _ in items], float), np.full(len(items), 0.9),
+                  np.array([COCO_CLASSES.index(c) for _, _, c in items]), np.array([i for i, _, _ in items]),
+                  COCO_CLASSES)
+
+
+def run(frames: list[Tracks], lane: LaneFrame | None = None, cfg: DescriptorConfig = CFG) -> list[desc.FrameRecord]:
+    state, out = desc.DescriptorState(), []
+    for i, tr in enumerate(frames):
+        inp = desc.FrameInputs(i, i / FPS, (H, W), tr, lane or lane_frame(), GP, 0.0, 3.6)
+        state, rec = desc.step(state, inp, cfg)
+        out.append(rec)
+    return out
+
+
+def test_closing_speed_from_range_differences() -> None:
+    # a car ahead in the ego lane, contact range 30 m → shrinking at 5 m/s
+    frames = [tracks((7, box_at(30.0 - 5.0 * i / FPS, 0.0), "car")) for i in range(20)]
+    recs = run(frames)
+    a = recs[-1].agents[0].descriptor
+    assert a.agent_id == "7" and a.lane == "ego" and a.phase == "pre" and not a.occluded
+    assert a.closing_speed == pytest.approx(5.0, abs=0.2)
+    assert a.x == pytest.approx(30.0 - 5.0 * 19 / FPS + 4.5 / 2, abs=0.1)  # centre = contact + length/2
+    assert a.y == pytest.approx(0.0, abs=0.05)
+    assert a.history_s == pytest.approx(19 / FPS)
+    assert recs[0].agents[0].descriptor.closing_speed == 0.0  # too few samples yet
+
+
+def test_lane_assignment_from_fitted_lines() -> None:
+    frames = [tracks((1, box_at(20.0, 3.6), "car"), (2, box_at(20.0, -3.6), "truck"),
+                     (3, box_at(20.0, 0.5), "car"), (4, box_at(20.0, 14.0), "car"))]
+    got = {a.descriptor.agent_id: a.descriptor.lane for a in run(frames)[0].agents}
+    assert got == {"1": "left", "2": "right", "3": "ego", "4": "offroad"}
+
+
+def test_lane_assignment_without_a_fit_uses_the_clip_width() -> None:
+    no_lane = LaneFrame(False, None, None, False, False, None, ())
+    rec = run([tracks((1, box_at(20.0, 3.6), "car"), (2, box_at(20.0, 0.2), "car"))], no_lane)[0]
+    assert not rec.lane_valid and rec.ego_lane_offset is None and rec.lane_center_offset is None
+    assert {a.descriptor.agent_id: a.descriptor.lane for a in rec.agents} == {"1": "left", "2": "ego"}
+
+
+def test_oncoming_vehicle_gets_heading_180() -> None:
+    # closing at 45 m/s with the ego at 25 m/s: the other vehicle drives toward us at 20 m/s
+    frames = [tracks((5, box_at(45.0 - 45.0 * i / FPS, 3.6), "car")) for i in range(20)]
+    a = run(frames)[-1].agents[0].descriptor
+    assert a.heading_offset == 180.0 and a.lane == "oncoming"
+    assert a.closing_speed == pytest.approx(45.0, abs=1.0)
+
+
+def test_leaving_the_view_sets_occluded_post_for_the_window() -> None:
+    cfg = DescriptorConfig(post_window_s=0.4)
+    frames = [tracks((9, box_at(12.0 - 0.4 * i, 3.6), "car")) for i in range(6)]
+    # last observation touches the left border
+    b = box_at(9.6, 3.6)
+    b[0] = 0.0
+    frames.append(tracks((9, b, "car")))
+    frames += [tracks() for _ in range(15)]
+    recs = run(frames, cfg=cfg)
+    assert recs[6].agents[0].descriptor.phase == "during"
+    post = [r.agents[0].descriptor for r in recs[7:] if r.agents]
+    assert all(a.occluded and a.phase == "post" for a in post)
+    # t0 = first frame after the track left; post lasts 0.4 s = 10 frames at 25 fps (inclusive)
+    assert len(post) == 11
+    xs = [a.x for a in post]
+    assert all(x2 < x1 for x1, x2 in zip(xs, xs[1:], strict=False))  # extrapolated at the closing speed
+    assert recs[-1].agents == ()
+
+
+def test_track_lost_mid_view_is_not_reported_occluded() -> None:
+    frames = [tracks((3, box_at(25.0, 0.0), "car")) for _ in range(5)] + [tracks() for _ in range(3)]
+    recs = run(frames)
+    assert all(r.agents == () for r in recs[5:])
+
+
+def test_ego_offset_and_lane_centre_sign() -> None:
+    # lane drawn 40 px to the right in the image: the lane centre is right of the ego → ego is left (+)
+    rec = run([tracks()], lane_frame(shift_px=40.0))[0]
+    v = CFG.ref_row * H
+    expected = 40.0 * GP.height_m / (v - GP.horizon_v)  # f cancels
+    assert rec.ego_lane_offset == pytest.approx(expected, abs=1e-6) and rec.ego_lane_offset > 0
+    assert rec.lane_center_offset == pytest.approx(-expected, abs=1e-6)  # trusted centre is 0 here
+    assert rec.lane_width_m == pytest.approx(3.6, abs=1e-6)
+
+
+def test_above_horizon_box_is_dropped_not_nan() -> None:
+    bad = [400.0, 250.0, 440.0, 299.0]  # bottom above the horizon: no finite range
+    rec = run([tracks((1, bad, "car"), (2, box_at(20.0, 0.0), "car"))])[0]
+    assert [a.descriptor.agent_id for a in rec.agents] == ["2"] and rec.dropped == 1
+    text = json.dumps(rec.to_json(), allow_nan=False)
+    assert "NaN" not in text and "Infinity" not in text
+
+
+def test_far_range_is_flagged_noise_but_kept() -> None:
+    rec = run([tracks((1, box_at(70.0, 0.0), "car"))])[0]
+    assert rec.agents[0].range_noise and rec.agents[0].descriptor.x > 50
+
+
+def test_json_record_schema_and_agent_descriptors() -> None:
+    frames = [tracks((1, box_at(30.0 - 0.2 * i, 3.6), "car"), (2, box_at(40.0, -3.6), "bus")) for i in range(8)]
+    for rec in run(frames):
+        obj = json.loads(json.dumps(rec.to_json(), allow_nan=False))
+        assert list(obj) == ["frame", "t", "lane_valid", "lane_center_offset", "ego_lane_offset", "ego_speed",
+                             "agents"]
+        for a in obj["agents"]:
+            assert list(a) == ["agent_id", "x", "y", "closing_speed", "heading_offset", "lane", "occluded",
+                               "phase", "length", "width", "history_s", "lateral_rate"]
+            d = AgentDescriptor(**a)
+            assert d.lane in LANES and d.phase in PHASES and all(
+                math.isfinite(v) for v in (d.x, d.y, d.closing_speed))
+    assert run(frames)[0].agents[1].descriptor.length == 12.0  # bus size from the class table
+
+
+def test_slope_reference() -> None:
+    assert desc.slope([0, 1, 2], [1, 3, 5]) == pytest.approx(2.0)
+    assert desc.slope([1.0], [3.0]) == 0.0
+    assert desc.slope([1.0, 1.0], [3.0, 4.0]) == 0.0
