@@ -73,10 +73,11 @@ class Detector(Protocol):
     def __call__(self, frame: np.ndarray) -> Detections: ...
 
 
-_REGISTRY: dict[str, Callable[[str | os.PathLike[str], DetectorConfig], Detector]] = {}
+DetectorFactory = Callable[[Path, DetectorConfig], Detector]
+_REGISTRY: dict[str, DetectorFactory] = {}
 
 
-def register_detector(name: str, factory: Callable[[str | os.PathLike[str], DetectorConfig], Detector]) -> None:
+def register_detector(name: str, factory: DetectorFactory) -> None:
     """Register a detector factory ``factory(weights_path, cfg)``; duplicate names are refused."""
     if name in _REGISTRY:
         raise ValueError(f"detector {name!r} already registered")

@@ -113,9 +113,9 @@ def paint_mask(frame: np.ndarray, cfg: LaneConfig) -> np.ndarray:
     yellow = (hsv[..., 0] >= lo) & (hsv[..., 0] <= hi) & (hsv[..., 1] >= cfg.yellow_min_saturation) \
         & (hsv[..., 2] >= cfg.yellow_min_value)
     grey = cv2.GaussianBlur(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), (5, 5), 0)
-    edges = cv2.Canny(grey, cfg.canny_low, cfg.canny_high)
+    canny = cv2.Canny(grey, cfg.canny_low, cfg.canny_high)
     k = max(1, int(round(cfg.edge_dilate_px * w / REF_WIDTH)))
-    edges = cv2.dilate(edges, np.ones((k, k), np.uint8)) > 0
+    edges = np.asarray(cv2.dilate(canny, np.ones((k, k), np.uint8)) > 0)
     roi = np.zeros((h, w), np.uint8)
     cv2.fillPoly(roi, [roi_polygon((h, w), cfg)], 1)
     return (white | yellow) & edges & (roi > 0)

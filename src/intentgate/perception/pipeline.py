@@ -178,10 +178,10 @@ def clip_geometry(source: FrameSource, cfg: PerceptionConfig, timer: StageTimer,
     horizon, n_vp = estimate_horizon([lf.vp if lf else None for lf in frames], source.shape[0], cfg.camera)
     gp = make_ground_plane(source.shape, horizon, cfg.camera)
     centers, widths = [], []
-    for lf in frames:
-        if lf is None or not lf.valid:
+    for fr in frames:
+        if fr is None or not fr.valid:
             continue
-        yc, wm = desc.ego_lane_geometry(lf, gp, source.shape, cfg.descriptors)
+        yc, wm = desc.ego_lane_geometry(fr, gp, source.shape, cfg.descriptors)
         if yc is not None and wm is not None:
             centers.append(yc)
             widths.append(wm)

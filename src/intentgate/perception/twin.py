@@ -31,7 +31,7 @@ class TwinView:
 
     ahead_m: float = 60.0  # m shown ahead of the ego
     behind_m: float = 10.0  # m shown behind the ego
-    half_lateral_m: float = 9.0  # m shown either side of the corridor centre
+    half_lateral_m: float = 10.0  # m shown either side of the corridor centre
     width_px: int = 220
     height_px: int = 440
 
@@ -53,12 +53,13 @@ def render_twin(rec: FrameRecord, lane_width_m: float | None, view: TwinView = T
     img = np.full((view.height_px, view.width_px, 3), 235, np.uint8)
     w = lane_width_m if lane_width_m and lane_width_m > 0 else 3.6
     half = w / 2.0
-    # road surface: three lanes around the ego lane
-    (x0, _), (x1, _) = view.to_px(0, 1.5 * w), view.to_px(0, -1.5 * w)
+    # road surface: two lanes either side of the ego lane (the layout is not perceived beyond the ego lane)
+    (x0, _), (x1, _) = view.to_px(0, 2.5 * w), view.to_px(0, -2.5 * w)
     cv2.rectangle(img, (x0, 0), (x1, view.height_px), (90, 90, 90), -1)
     (c0, _), (c1, _) = view.to_px(0, half), view.to_px(0, -half)
     cv2.rectangle(img, (c0, 0), (c1, view.height_px), (110, 110, 110), -1)  # the trusted corridor
-    for k, style in ((-1.5, "solid"), (-0.5, "dash"), (0.5, "dash"), (1.5, "solid")):
+    for k, style in ((-2.5, "solid"), (-1.5, "dash"), (-0.5, "dash"), (0.5, "dash"), (1.5, "dash"),
+                     (2.5, "solid")):
         col, _ = view.to_px(0, k * w)
         if style == "solid":
             cv2.line(img, (col, 0), (col, view.height_px), (255, 255, 255), 2)
@@ -81,5 +82,5 @@ def render_twin(rec: FrameRecord, lane_width_m: float | None, view: TwinView = T
         colour = (150, 150, 150) if a.range_noise else LANE_COLOURS.get(d.lane, (160, 160, 160))
         cv2.rectangle(img, p0, p1, colour, 1 if d.occluded else -1)
         cv2.putText(img, d.agent_id, (p1[0] + 2, p0[1] - 2), cv2.FONT_HERSHEY_PLAIN, 0.9, (255, 255, 255), 1)
-    cv2.putText(img, "bird's-eye corridor", (4, 14), cv2.FONT_HERSHEY_PLAIN, 0.9, (20, 20, 20), 1)
+    cv2.putText(img, "bird's-eye corridor", (4, view.height_px - 6), cv2.FONT_HERSHEY_PLAIN, 0.9, (20, 20, 20), 1)
     return img

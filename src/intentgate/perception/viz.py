@@ -160,11 +160,11 @@ class Renderer:
         self.cands: dict[int, _Candidate] = {}
         self.writer: Any = None
         self.video_path = out / "annotated.mp4"
-        self.twin_view = TwinView(height_px=int(self.h * 0.9), width_px=int(self.h * 0.45))
+        self.twin_view = TwinView(height_px=int(self.h * 0.7), width_px=int(self.h * 0.35))
         if video:
             import cv2
 
-            self.writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter_fourcc(*"mp4v"), source.fps,
+            self.writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter.fourcc(*"mp4v"), source.fps,
                                           (self.w, self.h))
             if not self.writer.isOpened():
                 self.writer = None
