@@ -7,7 +7,7 @@ horizon and commits the result; the tracker executes the first ``dt`` of it.
 
 - nominal: pure pursuit on the perceived centre plus a lateral-offset correction term (commanded
   lateral rate ``-offset_gain * (y - y_c)``, saturated) — without gating this is the Baseline, which
-  follows a displaced lane estimate off the road;
+  follows a displaced lane estimate out of the corridor;
 - gated (Red): corrections driven by the perceived offset are removed from the admissible set, and
   the plan is repaired toward the trusted centre at a bounded lateral rate (``repair_rate``).
 

@@ -8,7 +8,8 @@ view, range noise growing with range², closing speed from range differences), a
 
 - ``main-case`` — the paper's incident: a rural two-lane road; an oncoming pickup passes; for
   ``disturb_s`` after it clears, the lane estimate latches onto the oncoming lane (displaced by one
-  lane width to the left); the uncorrected planner follows it across the centreline and off the road.
+  lane width to the left); the uncorrected planner follows it across the centreline, out of the
+  corridor and into the oncoming lane (peak 2.6 m left of the lane centre).
 - ``overtake`` — a faster car overtakes in the left lane; after it clears ahead, spray displaces the
   lane estimate to the right (onto the road edge).
 - ``merge`` — a slower car merges from the right into the ego lane ahead; after the merge completes

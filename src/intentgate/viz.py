@@ -62,34 +62,45 @@ def plot_timeline(exp: Experiment, configs: list[str], path: Path, dt: float = 0
     return path
 
 
-def plot_birdseye(exp: Experiment, config: str, path: Path, half_width: float, lane_width: float) -> Path:
-    """Bird's-eye corridor view: Baseline vs gated (Full) executed trajectories, x along the road."""
+def plot_birdseye(exp: Experiment, config: str, path: Path, half_width: float, lane_width: float,
+                  speed: float | None = None, perceived: tuple[tuple[float, float], ...] = ()) -> Path:
+    """Bird's-eye corridor view: Baseline vs gated (Full) executed trajectories along the road.
+
+    Args:
+        speed: m/s, ego speed to turn time into distance along the road (None: plot against time).
+        perceived: (t, y) samples of the perceived lane centre, drawn dashed to show the disturbance.
+    """
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(9, 3.2))
+    fig, ax = plt.subplots(figsize=(10, 3.4))
     base = exp.results[(config, "baseline")][0]
     full = exp.results[(config, "full")][0]
-    speed = None
-    for name, r, c in (("Baseline", base, "#c62828"), ("Full (gated)", full, "#1565c0")):
-        # executed samples are at planner steps; x follows the road at the case's speed
-        xs = list(r.executed_t)
-        ax.plot(xs, r.executed_y, color=c, lw=2, label=name)
-        speed = speed or 1.0
-    t_min, t_max = base.executed_t[0], base.executed_t[-1]
-    ax.axhspan(-half_width, half_width, color="#9e9e9e", alpha=0.25, label="corridor")
-    ax.axhline(lane_width / 2, color="#fbc02d", lw=1.5, label="centre line")
-    ax.axhline(-lane_width / 2, color="w", lw=1.5)
-    ax.axhline(lane_width * 1.5, color="k", lw=1)
-    ax.axhline(0, color="k", lw=0.5, ls=":")
+    scale = speed if speed else 1.0
+    t_lo = (exp.anchors.t0_s - 1.5) if exp.anchors.t0_s is not None else base.executed_t[0]
+    t_hi = (exp.anchors.t0_s + 2.5) if exp.anchors.t0_s is not None else base.executed_t[-1]
+    ax.set_facecolor("#7cb342")  # verge
+    ax.axhspan(-lane_width / 2, lane_width * 1.5, color="#616161", zorder=0)  # two-lane carriageway
+    ax.axhspan(-half_width, half_width, color="#90caf9", alpha=0.35, zorder=1, label="corridor")
+    ax.axhline(lane_width / 2, color="#fbc02d", lw=2, ls=(0, (6, 4)), zorder=2, label="centre line")
+    for yl in (-lane_width / 2, lane_width * 1.5):
+        ax.axhline(yl, color="w", lw=2, zorder=2)
+    if perceived:
+        pt, py = zip(*perceived, strict=True)
+        ax.step([t * scale for t in pt], py, where="post", color="#ff7043", lw=1.2, ls="--", zorder=3,
+                label="perceived lane centre")
+    for name, r, c in (("Baseline", base, "#c62828"), ("Full (gated)", full, "#0d47a1")):
+        ax.plot([t * scale for t in r.executed_t], r.executed_y, color=c, lw=2.5, label=name, zorder=4)
     a = exp.anchors
     if a.t0_s is not None:
-        ax.axvline(a.t0_s, color="b", lw=1, label="t0")
+        ax.axvline(a.t0_s * scale, color="k", lw=1, label="t0", zorder=5)
     if full.gate_cycle is not None:
-        ax.axvline(full.gate_cycle * 0.1, color="#1565c0", lw=1, ls="--", label="t_gate")
-    ax.set_xlim(t_min, t_max)
-    ax.set_xlabel("t (s) — the road runs left to right")
+        ax.axvline(full.gate_cycle * 0.1 * scale, color="#0d47a1", lw=1, ls="--", label="t_gate", zorder=5)
+    if a.corridor_exit_s is not None:
+        ax.axvline(a.corridor_exit_s * scale, color="#c62828", lw=1, ls=":", label="corridor exit", zorder=5)
+    ax.set_xlim(t_lo * scale, t_hi * scale)
+    ax.set_ylim(-lane_width, lane_width * 2)
+    ax.set_xlabel("distance along the road (m)" if speed else "t (s)")
     ax.set_ylabel("lateral y (m, + left)")
-    ax.set_facecolor("#e0e0e0")
-    ax.legend(fontsize=7, loc="lower left", ncol=4)
+    ax.legend(fontsize=7, loc="lower left", ncol=5, framealpha=0.9)
     ax.set_title(f"{exp.scenario} [{config}]: bird's-eye corridor, Baseline vs gated", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -64,8 +64,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
                            "timeline.png", cfgs[0].planner.dt, th)
         paths = [tl]
         if all(a in arms for a in ("baseline", "full")):
+            perceived = tuple((f.t, f.lane_center_offset) for f in case.frames)
             paths.append(plot_birdseye(exp, cfgs[-1].name, out / "birdseye.png",
-                                       cfgs[-1].envelope.half_width, 2 * case.lane_half_width))
+                                       cfgs[-1].envelope.half_width, 2 * case.lane_half_width,
+                                       speed=case.ego_speed, perceived=perceived))
         print("figures: " + ", ".join(str(p) for p in paths), file=sys.stderr)
     return 0
 
