@@ -35,7 +35,7 @@ def test_features_mark_noise_fields() -> None:
 @pytest.mark.parametrize("kind", ["logreg", "hgb"])
 def test_fit_beats_majority_and_roundtrips(tmp_path, corpus, kind) -> None:
     tr, val = load_split(corpus, "train"), load_split(corpus, "val")
-    m = ClassicalIntentModel.fit(tr.records, tr.labels, ClassicalConfig(kind=kind))
+    m = ClassicalIntentModel.fit(tr.records, tr.labels, ClassicalConfig(kind=kind, max_iter=500))
     z = m.logits(val.records)
     acc = evaluate_logits(z, val.labels, 1.0).accuracy
     majority = np.bincount(val.labels, minlength=5).max() / len(val.labels)

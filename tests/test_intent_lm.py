@@ -246,3 +246,21 @@ def test_real_default_model_scores_a_record() -> None:
     assert z.shape == (2, 5) and np.all(np.isfinite(z))
     assert all(m.tokens.single)
     assert time.perf_counter() - t0 < 180
+
+
+def test_cli_train_and_bench_contract(tmp_path, tiny_dir, corpus) -> None:
+    from intentgate.cli import main
+
+    out = tmp_path / "ad"
+    assert main(["intent", "train", "--corpus", str(corpus), "--out", str(out), "--base", str(tiny_dir),
+                 "--max-steps", "2", "--batch-size", "4"]) == 0
+    meta = json.loads((out / "intentgate_adapter.json").read_text())
+    assert meta["config"]["max_steps"] == 2 and meta["base_id"] == "tiny-llama" and "nll" in meta["metrics"]
+    bench = tmp_path / "bench.json"
+    assert main(["bench", "intent", "--adapter", str(out), "--base", str(tiny_dir), "--calls", "6", "--agents", "3",
+                 "--naive-calls", "2", "--dtype", "float32", "--json", str(bench)]) == 0
+    b = json.loads(bench.read_text())
+    keys = {"model", "calls", "agents_per_call", "median_ms", "p90_ms", "naive_median_ms", "speedup_vs_naive",
+            "cycle_median_ms"}
+    assert keys <= set(b) and b["calls"] == 6 and b["agents_per_call"] == 3 and b["median_ms"] > 0
+    assert b["p90_ms"] >= b["median_ms"] and meta["config_hash"] in b["model"]

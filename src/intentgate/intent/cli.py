@@ -105,7 +105,7 @@ def _dump(obj: dict[str, Any], path: str | None) -> None:
 def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows: int) -> dict[str, Any]:
     from .calibration import evaluate_logits, fit_temperature, reliability_diagram
     from .lm import LMIntentModel, read_adapter_meta
-    from .train import load_split, update_adapter_meta
+    from .train import corpus_hash, load_split, update_adapter_meta
 
     meta = read_adapter_meta(adapter)
     col = meta["config"]["record_column"]
@@ -117,7 +117,8 @@ def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows
     fit = fit_temperature(z, val.labels)
     m = evaluate_logits(z, val.labels, fit.tau)
     m1 = evaluate_logits(z, val.labels, 1.0)
-    metrics = m.to_dict() | {"split": "val", "nll_at_tau1": fit.nll_at_1, "ece_at_tau1": m1.ece}
+    metrics = m.to_dict() | {"split": "val", "nll_at_tau1": fit.nll_at_1, "ece_at_tau1": m1.ece,
+                             "accuracy_at_tau1": m1.accuracy, "corpus_hash": corpus_hash(corpus)}
     update_adapter_meta(adapter, tau=fit.tau, metrics=metrics)
     reliability_diagram(z, val.labels, fit.tau, adapter / "reliability.png",
                         title=f"{adapter.name}: τ={fit.tau:.3f} ECE={m.ece:.3f} acc={m.accuracy:.3f}")
@@ -157,7 +158,7 @@ def _make_model(name: str, adapter: str | None, base: str | None) -> tuple[Any, 
     if name == "lm":
         from .lm import default_adapter_path, read_adapter_meta
 
-        path = Path(adapter) if adapter else default_adapter_path()
+        path = Path(adapter) if adapter else (default_adapter_path() if base is None else None)
         if path is None and base is None:
             raise FileNotFoundError("no adapter given and no default adapter shipped; pass --adapter")
         col = read_adapter_meta(path)["config"]["record_column"] if path else "record_v1"
@@ -247,7 +248,7 @@ def _bench_records(corpus: str | None, agents: int, calls: int) -> list[list[str
 def cmd_bench(args: argparse.Namespace) -> int:
     from .lm import LMIntentModel, LMOptions, default_adapter_path
 
-    adapter = Path(args.adapter) if args.adapter else default_adapter_path()
+    adapter = Path(args.adapter) if args.adapter else (default_adapter_path() if args.base is None else None)
     t0 = time.perf_counter()
     model = LMIntentModel(adapter=adapter, base=args.base, options=LMOptions(dtype=args.dtype, int8=args.int8))
     load_s = time.perf_counter() - t0

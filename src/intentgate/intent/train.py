@@ -231,7 +231,7 @@ def class_weights(labels: np.ndarray, mode: str) -> np.ndarray:
     """(5,) loss weights: ones, or ∝ 1/sqrt(frequency) normalised to mean 1 over the windows.
 
     >>> class_weights(np.array([0, 0, 0, 0, 1]), "sqrt_inv").round(3).tolist()[:2]
-    [0.8, 1.6]
+    [0.833, 1.667]
     """
     w = np.ones(len(LABELS))
     if mode == "sqrt_inv":
@@ -357,7 +357,10 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     set_threads()
     out = Path(out)
     cfg_hash = content_hash(cfg)
+    c_hash = corpus_hash(corpus) if corpus is not None else None
     split = train_split if train_split is not None else load_split(corpus, "train", cfg.record_column)  # type: ignore[arg-type]
+    if corpus is not None and corpus_hash(corpus) != c_hash:
+        raise RuntimeError(f"corpus {corpus} changed while it was read; rerun when it is complete")
     if len(split.records) == 0:
         raise ValueError("the train split is empty")
     if cfg.max_train_windows and len(split.records) > cfg.max_train_windows:
@@ -388,7 +391,6 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.max_steps), initial=start, total=cfg.max_steps, disable=not progress,
                desc="lora", unit="step")
-    step = start
     target_ids = torch.tensor(tokens.ids, device=device)
     for step in bar:
         if stop_after is not None and step - start >= stop_after:
@@ -410,14 +412,12 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
         bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.max_steps:
             save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses)
-    else:
-        step = cfg.max_steps
     bar.close()
     done = len(losses)
     seconds = time.perf_counter() - t0
     n_this = max(1, done - start)
     if done >= cfg.max_steps:
-        write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, corpus, split, losses)
+        write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses)
     tail = losses[-max(1, len(losses) // 10):] if losses else [float("nan")]
     return TrainResult(out, done, start, float(np.mean(tail)), seconds, seconds / n_this)
 
@@ -429,8 +429,7 @@ def _bf16_ok(device: str) -> bool:
 
 
 def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_id: str, base_dir: Path | None,
-                  tokens: Any, corpus: str | os.PathLike[str] | None, split: Split,
-                  losses: list[float]) -> None:
+                  tokens: Any, c_hash: str | None, split: Split, losses: list[float]) -> None:
     """Save the adapter (peft safetensors), its metadata and the model card into ``out``."""
     peft_model.save_pretrained(str(out), safe_serialization=True)
     base_model = peft_model.get_base_model()
@@ -445,7 +444,7 @@ def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_i
         "label_token_ids": list(tokens.ids),
         "label_single_token": list(tokens.single),
         "tau": 1.0,
-        "corpus_hash": corpus_hash(corpus) if corpus is not None else None,
+        "corpus_hash": c_hash,  # of the corpus file the train split was read from
         "train_windows": len(split.records),
         "train_label_counts": {lab: int((split.labels == i).sum()) for i, lab in enumerate(LABELS)},
         "train_sources": {s: int(c) for s, c in zip(*np.unique(np.array(split.sources, dtype=object),
