@@ -432,6 +432,10 @@ def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_i
                   tokens: Any, c_hash: str | None, split: Split, losses: list[float]) -> None:
     """Save the adapter (peft safetensors), its metadata and the model card into ``out``."""
     peft_model.save_pretrained(str(out), safe_serialization=True)
+    acfg_p = out / "adapter_config.json"  # peft writes the base's local path; keep the artefact portable
+    acfg = json.loads(acfg_p.read_text())
+    acfg["base_model_name_or_path"] = base_id
+    acfg_p.write_text(json.dumps(acfg, indent=2))
     base_model = peft_model.get_base_model()
     meta = {
         "format": 1,
