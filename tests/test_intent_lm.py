@@ -264,3 +264,21 @@ def test_cli_train_and_bench_contract(tmp_path, tiny_dir, corpus) -> None:
             "cycle_median_ms"}
     assert keys <= set(b) and b["calls"] == 6 and b["agents_per_call"] == 3 and b["median_ms"] > 0
     assert b["p90_ms"] >= b["median_ms"] and meta["config_hash"] in b["model"]
+
+
+def test_cache_dir_override_and_base_resolution(tmp_path, monkeypatch) -> None:
+    from intentgate.intent.lm import default_adapter_path, read_adapter_meta, resolve_base
+
+    monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "c"))
+    assert cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("INTENTGATE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert cache_dir() == tmp_path / "x" / "intentgate"
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        resolve_base(tmp_path / "no-model-here")
+    shipped = default_adapter_path()
+    if shipped is not None:  # the shipped adapter is self-consistent and names its provenance
+        meta = read_adapter_meta(shipped)
+        assert meta["base_id"] == "smollm2-135m-instruct" and meta["tau"] > 0 and meta["corpus_hash"]
+        card = json.loads((shipped / "model_card.json").read_text())
+        assert card["data_sources"] and all(v["licence"] for v in card["data_sources"].values())

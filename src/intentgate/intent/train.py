@@ -379,7 +379,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     params = [p for p in peft_model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, cfg))
-    start, losses = 0, []
+    start, losses = 0, list[float]()
     out.mkdir(parents=True, exist_ok=True)
     ck = latest_checkpoint(out) if resume else None
     if ck is not None:
