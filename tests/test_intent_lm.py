@@ -282,3 +282,14 @@ def test_cache_dir_override_and_base_resolution(tmp_path, monkeypatch) -> None:
         assert meta["base_id"] == "smollm2-135m-instruct" and meta["tau"] > 0 and meta["corpus_hash"]
         card = json.loads((shipped / "model_card.json").read_text())
         assert card["data_sources"] and all(v["licence"] for v in card["data_sources"].values())
+
+
+def test_export_intermediate_checkpoint(tmp_path, tiny_dir, corpus) -> None:
+    from intentgate.intent.train import export_checkpoint
+
+    run = tmp_path / "run"
+    train(TINY_CFG, corpus, run, base=tiny_dir, progress=False, stop_after=3)
+    out = export_checkpoint(latest_checkpoint(run), tmp_path / "exported", corpus, base=tiny_dir)
+    meta = json.loads((out / "intentgate_adapter.json").read_text())
+    assert meta["steps_done"] == 3 and meta["config"]["max_steps"] == TINY_CFG.max_steps
+    assert LMIntentModel(adapter=out, base=tiny_dir, options=FP32).logits([REC]).shape == (1, 5)

@@ -272,7 +272,7 @@ def latest_checkpoint(out: Path) -> Path | None:
 
 
 def save_checkpoint(out: Path, step: int, peft_model: Any, opt: Any, sched: Any, cfg_hash: str,
-                    losses: list[float], keep: int = 2) -> Path:
+                    losses: list[float], keep: int = 2, cfg_dict: dict[str, Any] | None = None) -> Path:
     """Write a checkpoint atomically (temp dir, then rename, then DONE marker)."""
     import torch
     from peft import get_peft_model_state_dict
@@ -288,7 +288,8 @@ def save_checkpoint(out: Path, step: int, peft_model: Any, opt: Any, sched: Any,
     save_file(state, str(tmp / "adapter.safetensors"))
     torch.save({"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "torch_rng": torch.get_rng_state()}, tmp / "trainer.pt")
-    (tmp / "state.json").write_text(json.dumps({"step": step, "config_hash": cfg_hash, "losses": losses}))
+    (tmp / "state.json").write_text(json.dumps({"step": step, "config_hash": cfg_hash, "losses": losses,
+                                                "config": cfg_dict}))
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)
     (final / "DONE").write_text("ok\n")
@@ -411,15 +412,55 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
         losses.append(float(loss.detach()))
         bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.max_steps:
-            save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses)
+            save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict())
     bar.close()
     done = len(losses)
     seconds = time.perf_counter() - t0
     n_this = max(1, done - start)
     if done >= cfg.max_steps:
         write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses)
+    if done < cfg.max_steps and progress:
+        print(f"intentgate: stopped at step {done}/{cfg.max_steps}; rerun to resume, or export the checkpoint")
     tail = losses[-max(1, len(losses) // 10):] if losses else [float("nan")]
     return TrainResult(out, done, start, float(np.mean(tail)), seconds, seconds / n_this)
+
+
+def export_checkpoint(ckpt: str | os.PathLike[str], out: str | os.PathLike[str],
+                      corpus: str | os.PathLike[str] | None, cfg: TrainConfig | None = None,
+                      base: str | os.PathLike[str] | None = None) -> Path:
+    """Write an adapter from a (possibly intermediate) checkpoint; the metadata records the step.
+
+    ``cfg`` defaults to the configuration stored in the checkpoint. The adapter keeps the run's
+    config hash (the run it came from) and adds ``steps_done`` < ``max_steps`` when it is partial.
+    """
+    from peft import set_peft_model_state_dict
+    from safetensors.torch import load_file
+
+    ck = Path(ckpt)
+    try:
+        state = json.loads((ck / "state.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"checkpoint {ck} is unreadable: {exc}") from exc
+    if cfg is None:
+        if "config" not in state:
+            raise CheckpointError(f"checkpoint {ck} stores no configuration; pass cfg")
+        cfg = TrainConfig.from_dict(state["config"])
+    if content_hash(cfg) != state["config_hash"]:
+        raise CheckpointError(f"checkpoint {ck} was written under config {state['config_hash']}, "
+                              f"not {content_hash(cfg)}")
+    c_hash = corpus_hash(corpus) if corpus is not None else None
+    split = load_split(corpus, "train", cfg.record_column) if corpus is not None else Split((), np.zeros(0, int), ())
+    peft_model, tok, base_id, base_dir = build_lora_model(cfg, base)
+    try:
+        set_peft_model_state_dict(peft_model, load_file(str(ck / "adapter.safetensors")))
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {ck} is corrupt ({type(exc).__name__}: {exc})") from exc
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_adapter(out, peft_model, tok, cfg, base_id, base_dir, label_token_ids(tok, cfg.prompt), c_hash, split,
+                  list(state.get("losses", [])))
+    update_adapter_meta(out, steps_done=int(state["step"]))
+    return out
 
 
 def _bf16_ok(device: str) -> bool:
@@ -487,6 +528,8 @@ def write_model_card(out: Path) -> None:
         "data_sources": {s: {"train_windows": n, "licence": source_licence(s)}
                          for s, n in sources.items()},
         "train_windows": meta.get("train_windows"),
+        "steps": f"{meta.get('steps_done', meta['config']['max_steps'])}/{meta['config']['max_steps']} of batch "
+                 f"{meta['config']['batch_size']}",
         "train_label_counts": meta.get("train_label_counts"),
         "tau": meta.get("tau"),
         "metrics": meta.get("metrics", {}),
@@ -498,7 +541,7 @@ def write_model_card(out: Path) -> None:
              f"- Base model: {card['base_model']} ({card['base_licence']})",
              f"- Adapter: {card['adapter']}; loss on the label tokens only ({meta['config']['loss']})",
              f"- Configuration hash: `{card['config_hash']}`; corpus hash: `{card['corpus_hash']}`",
-             f"- Input: `{card['record_column']}`; train windows: {card['train_windows']}",
+             f"- Input: `{card['record_column']}`; train windows: {card['train_windows']}; steps {card['steps']}",
              f"- Temperature τ = {card['tau']}", "", "## Data sources and licences", ""]
     lines += [f"- {s}: {v['train_windows']} train windows — {v['licence']}" for s, v in card["data_sources"].items()]
     lines += ["", f"Use: {card['usage']}.", "", "## Metrics (validation split)", ""]
