@@ -213,3 +213,17 @@ def test_lane_invalid_frames_hold_last_estimate():
                 base.interaction_kind, base.lane_half_width)
     r = run_replay(case, CFG, "baseline", HEUR)
     assert not r.exited and max(abs(y) for y in r.executed_y) < 0.05
+
+
+def test_baseline_and_envelope_arms_are_gate_independent():
+    class Never:
+        model_id, tau = "never", 1.0
+
+        def logits(self, records):
+            raise AssertionError("Baseline / Envelope Only must not call the intent model")
+
+    case = build_case("main-case")
+    for arm in ("baseline", "envelope_only"):
+        runs = [run_replay(case, get_config(n), arm, Never()) for n in ("v1", "v2a", "v2b")]
+        assert runs[0].decisions == runs[1].decisions == runs[2].decisions
+        assert set(runs[0].risk) == {"off"}

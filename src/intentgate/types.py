@@ -185,12 +185,12 @@ class CycleLogRow:
     config_hash: str
     model_id: str
     arm: str
-    s: float
-    s_bar: float
-    confidence: float
+    s: float | None  # None in arms that run no gate (Baseline, Envelope Only)
+    s_bar: float | None
+    confidence: float | None
     label: str | None
-    pi_pred: str
-    risk: str
+    pi_pred: str | None
+    risk: str  # "green" | "yellow" | "red" | "off" (no gate in this arm)
     gate: bool  # Red this cycle (correction issued)
     envelope_reject: bool
     ego_y: float  # m, executed lateral position in the trusted frame

@@ -31,6 +31,8 @@ from .layer import DeadlineIntent, LayerState, layer_step
 ARMS: tuple[str, ...] = ("baseline", "envelope_only", "intent_only", "full")
 _GATED_ARMS = ("intent_only", "full")
 _ENVELOPE_ARMS = ("envelope_only", "full")
+#: Risk value logged by arms that run no gate (Baseline, Envelope Only).
+NO_GATE = "off"
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,48 +129,54 @@ def run_replay(case: Case, cfg: ExperimentConfig, arm: str, model: IntentModel, 
             ego_fields = EgoState(ego.speed, ego.y - y_lane, prev_rate)
             inp = CycleInput(k, t, ego_fields, shifted, y_lane, fr.lane_valid)
             t_start = clock()
-            state, out = layer_step(state, inp, intent, cfg)
-            dec = out.decision
-            gated = arm in _GATED_ARMS and dec.raised
+            out = None
+            if arm in _GATED_ARMS:  # Baseline and Envelope Only run no intent module and no gate
+                state, out = layer_step(state, inp, intent, cfg)
+            dec = out.decision if out is not None else None
+            raised = dec is not None and dec.raised
+            gated = arm in _GATED_ARMS and raised
             traj = plan(ego, y_lane, gated, pc)
             c_ms = (clock() - t_start) * 1e3
             t_env = clock()
-            env_risk = dec.risk if arm == "full" else RiskState.GREEN
+            env_risk = dec.risk if (arm == "full" and dec is not None) else RiskState.GREEN
             reject = arm in _ENVELOPE_ARMS and envelope_check(traj, env_risk, cfg.envelope)
             e_ms = (clock() - t_env) * 1e3
             if k0 is not None and k >= k0:
-                if gate_cycle is None and dec.raised:
+                if gate_cycle is None and raised:
                     gate_cycle = k
                 if env_cycle is None and reject:
                     env_cycle = k
-            misses += int(bool(out.intent and out.intent.deadline_miss))
+            misses += int(bool(out and out.intent and out.intent.deadline_miss))
             prev_rate = traj.lateral_rate
             ego, ys = execute(traj, ego, pc)
             steps = len(ys)
             ex_t.extend(t + (i + 1) * pc.step_s for i in range(steps))
             ex_y.extend(ys)
             cy = tuple(round(v, 6) for v in traj.y)
-            decisions.append((dec.risk.value, gated, reject, cy))
+            risk_v = dec.risk.value if dec is not None else NO_GATE
+            decisions.append((risk_v, gated, reject, cy))
             compute.append(c_ms)
             env_ms.append(e_ms)
-            s_bar.append(dec.s_bar)
-            risk.append(dec.risk.value)
+            s_bar.append(dec.s_bar if dec is not None else 0.0)
+            risk.append(risk_v)
             committed.append(traj.y)
             if log is not None:
                 row = CycleLogRow(
                     cycle=k, t=round(t, 6), config_hash=cfg_hash, model_id=model.model_id, arm=arm,
-                    s=dec.s, s_bar=dec.s_bar, confidence=dec.confidence, label=dec.label,
-                    pi_pred=dec.pi_pred, risk=dec.risk.value, gate=gated, envelope_reject=reject,
+                    s=dec.s if dec else None, s_bar=dec.s_bar if dec else None,
+                    confidence=dec.confidence if dec else None, label=dec.label if dec else None,
+                    pi_pred=dec.pi_pred if dec else None, risk=risk_v, gate=gated, envelope_reject=reject,
                     ego_y=ego.y, committed_y=cy, committed_mode="repair" if gated else traj.mode,
-                    compute_ms=c_ms, intent_ms=out.intent.ms if out.intent else 0.0,
-                    deadline_miss=bool(out.intent and out.intent.deadline_miss), fallback=out.fallback,
-                    n_agents=len(out.agents), notes=out.notes)
+                    compute_ms=c_ms, intent_ms=out.intent.ms if out and out.intent else 0.0,
+                    deadline_miss=bool(out and out.intent and out.intent.deadline_miss),
+                    fallback=out.fallback if out else None, n_agents=len(out.agents) if out else len(shifted),
+                    notes=out.notes if out else ())
                 d = asdict(row)
-                d["focal_agent"] = dec.focal_agent
-                d["eligible"] = dec.eligible
-                d["raised"] = dec.raised
-                d["records"] = list(out.records)
-                d["probs"] = [list(x.probs) for x in out.dists]
+                d["focal_agent"] = dec.focal_agent if dec else None
+                d["eligible"] = dec.eligible if dec else None
+                d["raised"] = raised
+                d["records"] = list(out.records) if out else []
+                d["probs"] = [list(x.probs) for x in out.dists] if out else []
                 log.write(d)
     finally:
         if log is not None:
@@ -230,10 +238,10 @@ class ArmRow:
     gate_after_onset_ms: float | None
     gate_before_exit_ms: float | None
     config_hash: str
-    triggers: int  # Red rising edges over the whole replay (false triggers on a nominal case)
-    triggers_per_min: float
-    yellow_frac: float  # fraction of cycles Yellow
-    red_frac: float  # fraction of cycles Red
+    triggers: int | None  # Red rising edges over the replay (None: the arm runs no gate)
+    triggers_per_min: float | None
+    yellow_frac: float | None  # fraction of cycles Yellow
+    red_frac: float | None  # fraction of cycles Red
 
 
 def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: ExperimentConfig) -> ArmRow:
@@ -261,11 +269,14 @@ def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: Experiment
     def rnd(v: float | None) -> float | None:
         return None if v is None else round(v, 3)
 
-    trig = rising_edges(r0.risk)
+    has_gate = arm in _GATED_ARMS
+    trig = rising_edges(r0.risk) if has_gate else None
     minutes = r0.cycles * dt / 60.0
     return ArmRow(cfg.name, arm, len(results), exits, repaired, same, cycle, rnd(mean), rnd(std),
-                  rnd(after), rnd(before), cfg.content_hash(), trig, round(trig / minutes, 3) if minutes else 0.0,
-                  round(r0.risk.count("yellow") / r0.cycles, 4), round(r0.risk.count("red") / r0.cycles, 4))
+                  rnd(after), rnd(before), cfg.content_hash(), trig,
+                  round(trig / minutes, 3) if trig is not None and minutes else None,
+                  round(r0.risk.count("yellow") / r0.cycles, 4) if has_gate else None,
+                  round(r0.risk.count("red") / r0.cycles, 4) if has_gate else None)
 
 
 def rising_edges(risk: Sequence[str]) -> int:
@@ -328,6 +339,10 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def _opt(v: float | None, scale: float, width: int, digits: int) -> str:
+    return f"{'-':>{width}}" if v is None else f"{v * scale:>{width}.{digits}f}"
+
+
 def format_table(exp: Experiment) -> str:
     """The outcome table, like the paper's Table I."""
     a = exp.anchors
@@ -347,6 +362,6 @@ def format_table(exp: Experiment) -> str:
         bef = "" if r.gate_before_exit_ms is None else f"{r.gate_before_exit_ms:.1f}"
         lines.append(f"{r.config:<5} {r.arm:<14} {f'{r.exits}/{r.replays}':>6} "
                      f"{'yes' if r.repaired else 'no':>9} {lat:>20} {aft:>10} {bef:>12} "
-                     f"{'yes' if r.identical_decisions else 'NO':>5} {r.triggers_per_min:>8.2f} "
-                     f"{100 * r.yellow_frac:>5.1f} {100 * r.red_frac:>5.1f}  {r.config_hash}")
+                     f"{'yes' if r.identical_decisions else 'NO':>5} {_opt(r.triggers_per_min, 1.0, 8, 2)} "
+                     f"{_opt(r.yellow_frac, 100.0, 5, 1)} {_opt(r.red_frac, 100.0, 5, 1)}  {r.config_hash}")
     return "\n".join(lines)
