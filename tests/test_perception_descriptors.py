@@ -155,3 +155,89 @@ def test_slope_reference() -> None:
     assert desc.slope([0, 1, 2], [1, 3, 5]) == pytest.approx(2.0)
     assert desc.slope([1.0], [3.0]) == 0.0
     assert desc.slope([1.0, 1.0], [3.0, 4.0]) == 0.0
+
+
+def car_box(x_rear: float, y_center: float, length: float = 4.5, width: float = 1.8,
+            height: float = 1.5) -> list[float]:
+    """Pixel box of a car cuboid (rear at range ``x_rear``, centre at lateral ``y_center``) over flat ground.
+
+    Beside the lane centre the box holds the rear face plus the flank facing the camera, which recedes
+    toward the vanishing point on the box's inner side.
+    """
+    us, vs = [], []
+    for x in (x_rear, x_rear + length):
+        for y in (y_center - width / 2, y_center + width / 2):
+            u, v = GP.to_image(x, y)
+            us.append(u)
+            vs += [v, v - height * GP.fy / x]
+    return [min(us), min(vs), max(us), max(vs)]
+
+
+@pytest.mark.parametrize(("x_rear", "y_true"), [(10.0, 3.5), (10.0, -3.5), (20.0, 3.5), (20.0, -3.5), (35.0, 3.5),
+                                               (35.0, -3.5), (20.0, 7.0), (35.0, -7.0)])
+def test_adjacent_lane_cuboid_lateral_is_near_the_lane_offset(x_rear: float, y_true: float) -> None:
+    box = car_box(x_rear, y_true)
+    assert 0 < box[0] and box[2] < W - 1  # fully in view
+    a = run([tracks((1, box, "car"))])[0].agents[0].descriptor
+    assert a.y == pytest.approx(y_true, abs=0.25)
+    assert a.x == pytest.approx(x_rear + 2.25, abs=0.05)  # range from the bottom edge, as before
+    assert a.lane == ("left" if y_true > 0 else "right")
+    # the v1 bottom centre and the inner corner both read the car nearer the lane centre (the flank)
+    for mode in ("bottom-centre", "inner-corner"):
+        old = run([tracks((1, box, "car"))], cfg=DescriptorConfig(lateral_contact=mode))[0].agents[0].descriptor
+        assert abs(old.y) < abs(y_true) - 0.1
+
+
+def test_border_clipped_adjacent_car_uses_the_inner_corner() -> None:
+    box = car_box(6.0, 3.5)
+    assert box[0] < 0
+    box[0] = 0.0  # the detector's box stops at the image border
+    a = run([tracks((1, box, "car"))])[0].agents[0].descriptor
+    assert a.lane == "left" and a.phase == "during"
+    # no outer corner in view: the inner-corner fallback still reads the flank's far end (biased inward,
+    # ~1.1 m at 6 m range), unlike the clipped box's bottom centre it does not move with the clipping
+    assert a.y == pytest.approx(3.5, abs=1.2)
+
+
+def test_far_border_clipped_box_stays_pre_near_one_is_during() -> None:
+    far = box_at(18.0, 6.0)
+    far[0] = 0.0
+    near = box_at(9.0, 3.6)
+    near[0] = 0.0
+    rec = run([tracks((1, far, "car"), (2, near, "car"))])[0]
+    got = {a.descriptor.agent_id: a.descriptor.phase for a in rec.agents}
+    assert got == {"1": "pre", "2": "during"}
+    v1 = DescriptorConfig(during_edge_range_m=None)  # perception-v1: any border box is `during`
+    assert {a.descriptor.phase for a in run([tracks((1, far, "car"))], cfg=v1)[0].agents} == {"during"}
+
+
+def test_lateral_rate_is_robust_to_box_jitter() -> None:
+    # an adjacent-lane car holding its lane, box edges jittering by ±3 px: the forecast's 0.4 m/s
+    # "moving toward the ego lane" threshold must not fire from the noise
+    rng_ = np.random.default_rng(0)
+    frames = []
+    for _ in range(60):
+        b = np.array(box_at(20.0, 3.6)) + rng_.choice([-3.0, 0.0, 3.0], size=4) * np.array([1, 0, 1, 0])
+        b[3] += rng_.choice([-1.0, 0.0, 1.0])
+        frames.append(tracks((1, list(b), "car")))
+    new = [abs(r.agents[0].descriptor.lateral_rate) for r in run(frames)[30:]]
+    old_cfg = DescriptorConfig(lateral_rate_window_s=0.6, lateral_rate_estimator="least-squares")
+    old = [abs(r.agents[0].descriptor.lateral_rate) for r in run(frames, cfg=old_cfg)[30:]]
+    assert max(new) < 0.4 and float(np.median(new)) < float(np.median(old))
+    # a real drift of 0.8 m/s toward the ego lane is still reported
+    drift = [tracks((1, box_at(20.0, 3.6 - 0.8 * i / FPS), "car")) for i in range(40)]
+    assert run(drift)[-1].agents[0].descriptor.lateral_rate == pytest.approx(-0.8, abs=0.05)
+
+
+def test_theil_sen_and_config_choices() -> None:
+    assert desc.theil_sen([0, 1, 2, 3], [0, 1, 100, 3]) == pytest.approx(1.0)
+    assert desc.theil_sen([1.0], [2.0]) == 0.0 and desc.theil_sen([1.0, 1.0], [2.0, 3.0]) == 0.0
+    with pytest.raises(ValueError):
+        DescriptorConfig(lateral_contact="centre")
+    with pytest.raises(ValueError):
+        DescriptorConfig(lateral_rate_estimator="mean")
+    with pytest.raises(ValueError):
+        DescriptorConfig(during_edge_range_m=0.0)
+    from intentgate.perception.config import PERCEPTION_V1, PERCEPTION_V2
+    assert PERCEPTION_V1.content_hash() != PERCEPTION_V2.content_hash()
+    assert PERCEPTION_V2.descriptors.lateral_contact == "outer-corner"

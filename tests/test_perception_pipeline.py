@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from intentgate.perception.config import PERCEPTION_V1
+from intentgate.perception.config import PERCEPTION_V1, PERCEPTION_V2
 from intentgate.perception.detect import Detections
 from intentgate.types import AgentDescriptor
 
@@ -81,7 +81,7 @@ def test_descriptor_file_every_frame_and_valid_agents(full_run: tuple[dict, Path
     header, frames = read_descriptors(Path(res["descriptors_path"]))
     assert set(header) == {"video", "fps", "frames", "detector", "config_hash", "lane_width_m", "horizon_px",
                            "ego_speed_mps"}
-    assert header["config_hash"] == PERCEPTION_V1.content_hash() and header["ego_speed_mps"] == 25.0
+    assert header["config_hash"] == PERCEPTION_V2.content_hash() and header["ego_speed_mps"] == 25.0
     assert [f["frame"] for f in frames] == list(range(221))
     assert frames[10]["t"] == pytest.approx(0.4)
     per_track: dict[str, int] = {}

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from .config import (
     PERCEPTION_V1,
+    PERCEPTION_V2,
     CameraConfig,
     DescriptorConfig,
     DetectorConfig,
@@ -23,6 +24,7 @@ from .config import (
 
 __all__ = [
     "PERCEPTION_V1",
+    "PERCEPTION_V2",
     "CameraConfig",
     "DescriptorConfig",
     "DetectorConfig",

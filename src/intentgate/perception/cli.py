@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .config import PERCEPTION_V1, PerceptionConfig
+from .config import PERCEPTION_V2, PRESETS, PerceptionConfig
 
 #: Default detector weights, relative to the working directory (the shared data beside the repo).
 DEFAULT_WEIGHTS = str(Path("..") / "shared" / "data" / "weights" / "yolox_nano.onnx")
@@ -27,21 +27,24 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     from .detect import detector_names
 
     p.add_argument("video", help="dashcam video file (or a folder of frames)")
+    p.add_argument("--preset", default="v2", choices=sorted(PRESETS),
+                   help="frozen perception preset the other options override (default: %(default)s; v1 = the "
+                        "first release's bottom-centre lateral, border `during` at any range, 0.6 s lateral rate)")
     p.add_argument("--weights", default=DEFAULT_WEIGHTS,
                    help="detector weights file (default: %(default)s, relative to the working directory)")
-    p.add_argument("--detector", default=PERCEPTION_V1.detector.backend, choices=list(detector_names()),
+    p.add_argument("--detector", default=PERCEPTION_V2.detector.backend, choices=list(detector_names()),
                    help="detector backend (default: %(default)s)")
-    p.add_argument("--camera-height", type=float, default=PERCEPTION_V1.camera.height_m,
+    p.add_argument("--camera-height", type=float, default=PERCEPTION_V2.camera.height_m,
                    help="camera height above the road, m (default: %(default)s)")
-    p.add_argument("--hfov", type=float, default=PERCEPTION_V1.camera.hfov_deg,
+    p.add_argument("--hfov", type=float, default=PERCEPTION_V2.camera.hfov_deg,
                    help="horizontal field of view, deg (default: %(default)s); ignored with --fx")
     p.add_argument("--fx", type=float, default=None, help="focal length, px (intrinsics instead of --hfov)")
     p.add_argument("--cx", type=float, default=None, help="principal-point column, px (default: image centre)")
-    p.add_argument("--ego-speed", type=float, default=PERCEPTION_V1.descriptors.ego_speed_mps,
+    p.add_argument("--ego-speed", type=float, default=PERCEPTION_V2.descriptors.ego_speed_mps,
                    help="nominal ego speed written to the descriptors, m/s (default: %(default)s)")
-    p.add_argument("--lane-order", type=int, choices=(1, 2), default=PERCEPTION_V1.lanes.order,
+    p.add_argument("--lane-order", type=int, choices=(1, 2), default=PERCEPTION_V2.lanes.order,
                    help="lane fit order: 1 straight, 2 second order (default: %(default)s)")
-    p.add_argument("--threads", type=int, default=PERCEPTION_V1.detector.threads,
+    p.add_argument("--threads", type=int, default=PERCEPTION_V2.detector.threads,
                    help="detector threads (default: %(default)s)")
     p.add_argument("--fps", type=float, default=None, help="override the video frame rate, frames/s")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
@@ -49,7 +52,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> PerceptionConfig:
     """A new frozen config from the command-line overrides (its hash changes with them)."""
-    c = PERCEPTION_V1
+    c = PRESETS[getattr(args, "preset", "v2")]
     return c.replace(
         detector=dataclasses.replace(c.detector, backend=args.detector, threads=args.threads),
         lanes=dataclasses.replace(c.lanes, order=args.lane_order),

@@ -3,9 +3,15 @@
 Every threshold the stages use is a named field here, with its unit; the whole stack is one
 `PerceptionConfig` whose content hash is written into the descriptor file's header.
 
->>> PERCEPTION_V1.content_hash() == PerceptionConfig().content_hash()
+``PERCEPTION_V2`` is the default; ``PERCEPTION_V1`` keeps the first release's descriptor choices
+(bottom-centre lateral contact, border ``during`` at any range, 0.6 s least-squares lateral rate) so
+the two can be compared on the same clip.
+
+>>> PERCEPTION_V2.content_hash() == PerceptionConfig().content_hash()
 True
->>> PERCEPTION_V1.detector.classes
+>>> PERCEPTION_V1.content_hash() != PERCEPTION_V2.content_hash()
+True
+>>> PERCEPTION_V2.detector.classes
 ('car', 'truck', 'bus', 'motorcycle')
 """
 
@@ -144,16 +150,36 @@ CLASS_SIZES: tuple[tuple[str, float, float], ...] = (
 )
 
 
+#: Choices of `DescriptorConfig.lateral_contact`.
+LATERAL_CONTACTS: tuple[str, ...] = ("outer-corner", "inner-corner", "bottom-centre")
+#: Choices of `DescriptorConfig.lateral_rate_estimator`.
+RATE_ESTIMATORS: tuple[str, ...] = ("theil-sen", "least-squares")
+
+
 @dataclass(frozen=True, slots=True)
 class DescriptorConfig(_Hashable):
     """Per-frame descriptors from tracks, lanes and the ground plane (``descriptors.py``)."""
 
     ego_speed_mps: float = 25.0  # m/s, nominal ego speed (monocular video has no odometry)
-    rate_window_s: float = 0.6  # s, window of the least-squares range / lateral-rate fit
+    rate_window_s: float = 0.6  # s, window of the least-squares range-rate (closing speed) fit
     min_rate_samples: int = 4  # observations needed before a rate is reported (else 0)
     post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (SPEC §2)
     edge_margin_px: float = 4.0  # px, a box within this of the left/right/bottom border is leaving view
     during_range_m: float = 4.0  # m, a contact range below this counts as longitudinal overlap
+    # m, a box on the left/right/bottom border is `during` only below this contact range (a distant car
+    # clipped by the border stays `pre`); None: any range (perception-v1 behaviour)
+    during_edge_range_m: float | None = 12.0
+    # lateral contact point of a box beside the image lane centre (see `descriptors.agent_lateral`):
+    # "outer-corner" = bottom corner farthest from the lane centre (the rear face's outer edge), agent
+    # centre half a class width inward; falls back to the inner corner when the outer side is clipped by
+    # the border. "inner-corner" = bottom-edge point nearest the lane centre, centre half a width further
+    # out (the flank's far end: reads the car nearer the lane centre). "bottom-centre" = the box's bottom
+    # centre (perception-v1; includes the flank). A box spanning the lane centre always uses bottom centre.
+    lateral_contact: str = "outer-corner"
+    lateral_rate_window_s: float = 1.2  # s, window of the lateral-rate estimate (monocular lateral is noisy)
+    # lateral-rate estimator over that window: "theil-sen" (median of pairwise slopes, robust to box-edge
+    # jitter) or "least-squares"
+    lateral_rate_estimator: str = "theil-sen"
     oncoming_speed_mps: float = 3.0  # m/s, agent ground speed below −this → heading 180, oncoming
     min_oncoming_history_s: float = 0.4  # s, history needed before the oncoming test is trusted
     ego_lane_half: float = 0.5  # lane widths, |lateral| below this from the lane centre → ego lane
@@ -169,6 +195,20 @@ class DescriptorConfig(_Hashable):
             raise ValueError("min_rate_samples must be >= 2")
         if not 0.0 < self.ego_lane_half < self.offroad_lanes:
             raise ValueError("need 0 < ego_lane_half < offroad_lanes")
+        if self.lateral_contact not in LATERAL_CONTACTS:
+            raise ValueError(f"lateral_contact must be one of {LATERAL_CONTACTS}, got {self.lateral_contact!r}")
+        if self.lateral_rate_estimator not in RATE_ESTIMATORS:
+            raise ValueError(f"lateral_rate_estimator must be one of {RATE_ESTIMATORS}, "
+                             f"got {self.lateral_rate_estimator!r}")
+        if self.lateral_rate_window_s <= 0:
+            raise ValueError("lateral_rate_window_s must be > 0")
+        if self.during_edge_range_m is not None and self.during_edge_range_m <= 0:
+            raise ValueError("during_edge_range_m must be > 0 or None")
+
+    @property
+    def history_window_s(self) -> float:
+        """s, how much track history the rate estimates need."""
+        return max(self.rate_window_s, self.lateral_rate_window_s)
 
     def size_of(self, cls: str) -> tuple[float, float]:
         """(length, width) in m of a class; unknown classes get the car size."""
@@ -182,7 +222,7 @@ class DescriptorConfig(_Hashable):
 class PerceptionConfig(_Hashable):
     """The whole perception stack, frozen; ``version`` names the preset."""
 
-    version: str = "perception-v1"
+    version: str = "perception-v2"
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     lanes: LaneConfig = field(default_factory=LaneConfig)
@@ -194,4 +234,15 @@ class PerceptionConfig(_Hashable):
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
 
 
-PERCEPTION_V1 = PerceptionConfig()
+#: Default preset: outer-corner lateral contact, range-bounded border `during`, Theil-Sen lateral rate.
+PERCEPTION_V2 = PerceptionConfig()
+
+#: First release's descriptor choices (for before/after comparisons); otherwise identical to v2.
+PERCEPTION_V1 = PerceptionConfig(
+    version="perception-v1",
+    descriptors=DescriptorConfig(during_edge_range_m=None, lateral_contact="bottom-centre",
+                                 lateral_rate_window_s=0.6, lateral_rate_estimator="least-squares"),
+)
+
+#: Presets by name (``intentgate perceive --preset``).
+PRESETS: dict[str, PerceptionConfig] = {"v1": PERCEPTION_V1, "v2": PERCEPTION_V2}

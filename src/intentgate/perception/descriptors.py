@@ -1,18 +1,28 @@
 """Per-frame, per-vehicle descriptors (SPEC §2) from tracks, lane fits and the ground plane.
 
-For each confirmed track the box's bottom centre is put on the ground plane (contact range and
-lateral offset); the agent's centre is half a class length beyond the contact point. Closing speed
-and lateral rate are least-squares slopes over a short window of the track's history; the lane comes
-from the fitted boundaries at the box's row (the clip lane width when the frame has no fit). A track
+For each confirmed track the box's bottom edge gives the contact range; the agent's centre is half a
+class length beyond it. The lateral position comes from one bottom corner of the box put on the
+ground plane (``lateral_contact``, see `agent_lateral`): by default the *outer* corner, with the agent
+centre half a class width inward, because the box's inner side includes the car's visible flank
+(receding toward the vanishing point) and its bottom centre therefore reads the car too near the lane
+centre; the inner corner (centre half a width further out) when the outer side is clipped by the
+border. A box whose bottom edge spans the lane centre is ahead of the ego: its bottom centre is used.
+Closing speed is a least-squares slope over ``rate_window_s`` of the track's history; the lateral rate
+a Theil-Sen slope (median of pairwise slopes) over the longer ``lateral_rate_window_s``, since monocular
+lateral positions jitter with the box edges. The lane comes from the fitted boundaries at the agent
+centre's column on the box's row (the clip lane width when the frame has no fit). A track
 whose last box touched the left, right or bottom border and then disappears has *left the field of
 view*: from the next frame (its t0) it is reported ``occluded`` in phase ``post`` for
-``post_window_s``, extrapolated at constant rates. A box on the border, or closer than
-``during_range_m``, is in phase ``during``; otherwise ``pre``.
+``post_window_s``, extrapolated at constant rates. A box closer than ``during_range_m``, or on the
+border with a contact range below ``during_edge_range_m``, is in phase ``during``; otherwise ``pre``
+(a distant car clipped by the border has not reached the ego).
 
 State is explicit: ``step(state, inputs, cfg) -> (state, FrameRecord)``.
 
 >>> slope([0.0, 0.1, 0.2, 0.3], [10.0, 9.0, 8.0, 7.0])
 -10.0
+>>> theil_sen([0.0, 0.1, 0.2, 0.3, 0.4], [0.0, 0.1, 5.0, 0.3, 0.4])  # one outlier: slope kept
+1.0
 """
 
 from __future__ import annotations
@@ -48,6 +58,60 @@ def slope(t: Sequence[float], v: Sequence[float]) -> float:
     return float(np.dot(tc, va - va.mean()) / den)
 
 
+def theil_sen(t: Sequence[float], v: Sequence[float]) -> float:
+    """Theil-Sen slope dv/dt: median of the pairwise slopes (units of v per s); 0 if degenerate."""
+    ta, va = np.asarray(t, dtype=float), np.asarray(v, dtype=float)
+    i, j = np.triu_indices(ta.size, k=1)
+    dt = ta[j] - ta[i]
+    ok = dt > 0
+    if not ok.any():
+        return 0.0
+    return float(np.median((va[j] - va[i])[ok] / dt[ok]))
+
+
+def rate(t: Sequence[float], v: Sequence[float], estimator: str) -> float:
+    """Slope of ``v`` over ``t`` with the named estimator (``"theil-sen"`` or ``"least-squares"``)."""
+    return theil_sen(t, v) if estimator == "theil-sen" else slope(t, v)
+
+
+def lane_center_column(v: float, rng: float, lane: LaneFrame, gp: GroundPlane, ego_center_m: float) -> float:
+    """Image column (px) of the ego-lane centre at row ``v``: the lane fit's, else ``ego_center_m`` projected."""
+    c = lane.center_x(v)
+    if c is not None and math.isfinite(float(c)):
+        return float(c)
+    return gp.to_image(rng, ego_center_m)[0]
+
+
+def agent_lateral(box: tuple[float, float, float, float], rng: float, width_m: float, lane: LaneFrame,
+                  gp: GroundPlane, shape: tuple[int, int], ego_center_m: float, cfg: DescriptorConfig) -> \
+        tuple[float, float]:
+    """(agent-centre lateral m + left, its image column px) of a box (px xyxy) at contact range ``rng``.
+
+    A box beside the lane centre column shows the car's rear face plus, on its *inner* side, the flank,
+    which recedes toward the vanishing point. ``outer-corner``: the outer bottom corner is the rear face's
+    outer edge at the contact row; the centre is half ``width_m`` inward (a box clipped by the left/right
+    border has no outer corner and falls back to the inner one). ``inner-corner``: the bottom-edge point
+    nearest the lane centre, centre half ``width_m`` further out (that point is the flank's far end, so
+    it reads the car nearer the lane centre). A bottom edge spanning the lane centre (a car ahead) and
+    ``bottom-centre`` use the box's bottom centre.
+    """
+    x1, _, x2, v = box
+    uc = 0.5 * (x1 + x2)
+    mode = cfg.lateral_contact
+    if mode != "bottom-centre":
+        c = lane_center_column(v, rng, lane, gp, ego_center_m)
+        side = 1.0 if x2 < c else (-1.0 if x1 > c else 0.0)  # +1: box left of the lane centre
+        if side:
+            outer, inner = (x1, x2) if side > 0 else (x2, x1)
+            clipped = outer <= cfg.edge_margin_px or outer >= shape[1] - 1 - cfg.edge_margin_px
+            if mode == "outer-corner" and not clipped:
+                y = gp.lateral_m(outer, v) - side * 0.5 * width_m
+            else:
+                y = gp.lateral_m(inner, v) + side * 0.5 * width_m
+            return y, gp.to_image(rng, y)[0]
+    return gp.lateral_m(uc, v), uc
+
+
 @dataclass(frozen=True, slots=True)
 class TrackMemory:
     """What the descriptor stage remembers about one track between frames."""
@@ -56,7 +120,7 @@ class TrackMemory:
     cls: str  # COCO class name
     first_t: float  # s, first observation
     last_t: float  # s, last observation
-    history: tuple[tuple[float, float, float], ...]  # (t s, contact range m, lateral m) in the window
+    history: tuple[tuple[float, float, float], ...]  # (t s, contact range m, agent-centre lateral m)
     x: float  # m, last centre range (+ ahead)
     y: float  # m, last lateral position (+ left)
     closing: float  # m/s, last closing speed
@@ -201,27 +265,30 @@ def step(state: DescriptorState, inp: FrameInputs, cfg: DescriptorConfig) -> tup
         x1, y1, x2, y2 = (float(v) for v in inp.tracks.xyxy[k])
         tid, cls = int(inp.tracks.track_id[k]), names[k]
         seen.add(tid)
-        u, v = 0.5 * (x1 + x2), y2
-        rng, lat, noise = gp.to_ground(u, v)
+        v = y2
+        rng, _, noise = gp.to_ground(0.5 * (x1 + x2), v)
+        length, width = cfg.size_of(cls)
+        lat, u = agent_lateral((x1, y1, x2, y2), rng, width, inp.lane, gp, inp.shape, ego_center, cfg) \
+            if math.isfinite(rng) else (math.nan, math.nan)
         if not (math.isfinite(rng) and math.isfinite(lat)):
             dropped += 1
             continue
-        length, width = cfg.size_of(cls)
         prev = state.tracks.get(tid)
         hist = ((prev.history if prev else ()) + ((t, rng, lat),))
-        hist = tuple(s for s in hist if t - s[0] <= cfg.rate_window_s + 1e-9)
-        if len(hist) >= cfg.min_rate_samples:
-            closing = -slope([s[0] for s in hist], [s[1] for s in hist])
-            lat_rate = slope([s[0] for s in hist], [s[2] for s in hist])
-        else:
-            closing = lat_rate = 0.0
+        hist = tuple(s for s in hist if t - s[0] <= cfg.history_window_s + 1e-9)
+        near = [s for s in hist if t - s[0] <= cfg.rate_window_s + 1e-9]
+        closing = -slope([s[0] for s in near], [s[1] for s in near]) if len(near) >= cfg.min_rate_samples else 0.0
+        lat_hist = [s for s in hist if t - s[0] <= cfg.lateral_rate_window_s + 1e-9]
+        lat_rate = rate([s[0] for s in lat_hist], [s[2] for s in lat_hist], cfg.lateral_rate_estimator) \
+            if len(lat_hist) >= cfg.min_rate_samples else 0.0
         first_t = prev.first_t if prev else t
         history_s = t - first_t
         ground_speed = inp_ego_speed(cfg) - closing
         heading = 180.0 if (history_s >= cfg.min_oncoming_history_s and not noise
                             and ground_speed < -cfg.oncoming_speed_mps) else 0.0
         at_edge = x1 <= m or x2 >= w - 1 - m or y2 >= h - 1 - m
-        phase = "during" if (at_edge or rng < cfg.during_range_m) else "pre"
+        edge_during = at_edge and (cfg.during_edge_range_m is None or rng < cfg.during_edge_range_m)
+        phase = "during" if (edge_during or rng < cfg.during_range_m) else "pre"
         lane = assign_lane(u, v, lat, heading, inp.lane, wm or inp.lane_width_m, ego_center, cfg)
         xc = rng + 0.5 * length
         d = _descriptor(str(tid), x=xc, y=lat, closing_speed=closing, heading_offset=heading, lane=lane,
