@@ -68,3 +68,12 @@ def test_threshold_is_strict():
     assert forecast(agent(), EgoState(20.0, 0.0, 0.6), CFG) == "passes_clear"
     assert ego_forecast(EgoState(20.0, 0.0, 0.61), CFG) == "crosses_lane"
     assert ego_forecast(EgoState(20.0, 0.0, 0.0), CFG) == "ambiguous"
+
+
+def test_far_agent_with_lateral_rate_does_not_cross():
+    far = agent(lane="left", y=9.0, heading_offset=0.0, lateral_rate=-0.8, width=1.8)
+    near = agent(lane="left", y=3.5, heading_offset=0.0, lateral_rate=-0.8, width=1.8)
+    assert forecast(far, EgoState(20.0, 0.0, 0.0), CFG) == "passes_clear"
+    assert forecast(near, EgoState(20.0, 0.0, 0.0), CFG) == "crosses_lane"
+    v1 = ForecastConfig(version=1)
+    assert forecast(far, EgoState(20.0, 0.0, 0.0), v1) == "crosses_lane"

@@ -124,6 +124,7 @@ class SerializerConfig(_Hashable):
 class ForecastConfig(_Hashable):
     """Geometric forecast π_pred (SPEC §5)."""
 
+    version: int = 2  # 2: an agent's lateral conflict needs it to reach the ego lane within horizon_s
     lateral_rate_threshold: float = 0.6  # m/s, committed ego lateral rate → crosses_lane
     min_history_s: float = 0.3  # s, shorter track history → ambiguous
     closing_threshold: float = 0.5  # m/s, |closing| below this = holding the gap

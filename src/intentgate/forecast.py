@@ -6,7 +6,9 @@ Rules, in precedence order:
 2. a committed lateral excursion of the ego (``|committed_lateral_rate| > lateral_rate_threshold``)
    → ``crosses_lane``;
 3. an agent outside the ego lane moving laterally toward it faster than
-   ``agent_lateral_threshold`` → ``crosses_lane``;
+   ``agent_lateral_threshold`` and close enough to reach the ego lane within ``horizon_s`` at that
+   rate → ``crosses_lane`` (version 1 had no reach condition: a car two lanes over with a noisy
+   monocular lateral rate counted as crossing);
 4. an agent in the ego lane ahead: closing (``closing ≥ −closing_threshold``) → ``closes_gap``,
    receding → ``opens_gap``;
 5. an agent in the ego lane behind: closing → ``closes_gap``, else ``opens_gap``;
@@ -35,7 +37,9 @@ def forecast(agent: AgentDescriptor, ego: EgoState, cfg: ForecastConfig) -> str:
     if agent.lane != "ego":
         toward = -agent.lateral_rate if agent.y > 0 else agent.lateral_rate
         if agent.lane != "oncoming" and toward > cfg.agent_lateral_threshold:
-            return "crosses_lane"
+            gap = abs(agent.y) - agent.width / 2 - cfg.lane_half_width  # m to the ego lane boundary
+            if cfg.version < 2 or gap <= toward * cfg.horizon_s:
+                return "crosses_lane"
         return "passes_clear"
     return "closes_gap" if agent.closing_speed >= -cfg.closing_threshold else "opens_gap"
 
