@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -236,16 +235,14 @@ def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus) ->
 
 @pytest.mark.slow
 def test_real_default_model_scores_a_record() -> None:
-    """Loads SmolLM2-135M (dequantizing once into the cache) and scores one record, bounded in time."""
+    """Loads SmolLM2-135M (dequantizing once into the cache) and scores one record (bounded by the CI timeout)."""
     pytest.importorskip("gguf")
-    t0 = time.perf_counter()
     from intentgate.intent.lm import default_adapter_path
 
     m = LMIntentModel(adapter=default_adapter_path(), options=LMOptions(threads=int(os.environ.get("N", "2"))))
     z = m.logits([REC, REC.replace("lane=ego", "lane=left")])
     assert z.shape == (2, 5) and np.all(np.isfinite(z))
     assert all(m.tokens.single)
-    assert time.perf_counter() - t0 < 180
 
 
 def test_cli_train_and_bench_contract(tmp_path, tiny_dir, corpus) -> None:

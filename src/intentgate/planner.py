@@ -60,7 +60,7 @@ def plan(ego: EgoSim, y_perceived: float, gated: bool, cfg: PlannerConfig) -> Co
     for i in range(n):
         if gated:
             v_lat = max(-cfg.repair_rate, min(cfg.repair_rate, -cfg.offset_gain * y))
-            psi_des = math.asin(v_lat / v) if abs(v_lat) < v else math.copysign(math.pi / 2, v_lat)
+            psi_des = math.asin(max(-1.0, min(1.0, v_lat / v)))
             kappa = cfg.heading_gain * (psi_des - psi) / v
         else:
             e = y - y_perceived

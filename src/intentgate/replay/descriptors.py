@@ -8,6 +8,7 @@ with non-finite or invalid fields is dropped, and every drop is counted in `Load
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -16,8 +17,7 @@ from pathlib import Path
 from ..scenarios import Case, PerceptionFrame
 from ..types import AgentDescriptor, DescriptorError
 
-_AGENT_FIELDS = ("agent_id", "x", "y", "closing_speed", "heading_offset", "lane", "occluded", "phase",
-                 "length", "width", "history_s", "lateral_rate")
+_AGENT_FIELDS = tuple(f.name for f in dataclasses.fields(AgentDescriptor))
 
 
 @dataclass(frozen=True, slots=True)
@@ -30,8 +30,7 @@ class LoadReport:
 
 def _agent(d: dict) -> AgentDescriptor:
     kw = {k: d[k] for k in _AGENT_FIELDS if k in d}
-    for k in ("agent_id",):
-        kw[k] = str(kw.get(k, ""))
+    kw["agent_id"] = str(kw.get("agent_id", ""))
     kw["occluded"] = bool(kw.get("occluded", False))
     return AgentDescriptor(**kw)
 

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -125,7 +126,7 @@ def run_replay(case: Case, cfg: ExperimentConfig, arm: str, model: IntentModel, 
             fr = _frame_at(case.frames, t)
             if fr.lane_valid:
                 y_lane = fr.lane_center_offset
-            shifted = tuple(a.__class__(**{**_fields(a), "y": a.y - ego.y}) for a in fr.agents)
+            shifted = tuple(dataclasses.replace(a, y=a.y - ego.y) for a in fr.agents)
             ego_fields = EgoState(ego.speed, ego.y - y_lane, prev_rate)
             inp = CycleInput(k, t, ego_fields, shifted, y_lane, fr.lane_valid)
             t_start = clock()
@@ -185,10 +186,6 @@ def run_replay(case: Case, cfg: ExperimentConfig, arm: str, model: IntentModel, 
                         exit_cycle is not None, exit_cycle, gate_cycle, env_cycle, tuple(decisions),
                         tuple(compute), tuple(env_ms), tuple(ex_t), tuple(ex_y), tuple(s_bar),
                         tuple(risk), tuple(committed), misses)
-
-
-def _fields(a: Any) -> dict[str, Any]:
-    return {f: getattr(a, f) for f in a.__slots__}
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,7 +14,6 @@ only under ``realtime=True``). Bad input never crashes the loop:
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -157,10 +156,11 @@ def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: 
         k = best[1]
         ginp = GateInput(dists[k].confidence, dists[k].label, modes[k], agents[k].agent_id)
     else:
-        mode = max(modes, key=lambda m: m == "crosses_lane") if modes else ego_forecast(inp.ego, cfg.forecast)
+        if not modes:
+            mode = ego_forecast(inp.ego, cfg.forecast)
+        else:  # the geometry cue only asks whether any agent's forecast is crosses_lane
+            mode = "crosses_lane" if "crosses_lane" in modes else modes[0]
         ginp = GateInput(0.0, None, mode, None)
     gstate, decision = gate_step(state.gate, ginp, cfg.gate)
-    if not math.isfinite(decision.s_bar):  # defensive: never propagate NaN into the memory
-        raise RuntimeError("non-finite divergence")
     new = LayerState(gstate, inp.t, memory, decision)
     return new, LayerOutput(decision, agents, records, modes, dists, call, fallback, tuple(notes))
