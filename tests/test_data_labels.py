@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from intentgate.data.config import LabelConfig
-from intentgate.data.labels import FutureKinematics, cap_majority, label_future, split_scenes
+from intentgate.data.labels import FutureKinematics, cap_majority, label_future, label_window_explain, split_scenes
 
 CFG = LabelConfig()
 N = 21  # 2.0 s at 10 Hz, both ends included
@@ -14,87 +14,92 @@ DT = 0.1
 T = np.arange(N) * DT
 
 
-def fk(x, lat, lane, speed, rng=None, valid=None):
+def fk(x, lat, speed, rng=None, valid=None, heading_off=0.0, half_width=1.75, lane_known=True):
     x, lat = np.broadcast_to(np.asarray(x, float), (N,)), np.broadcast_to(np.asarray(lat, float), (N,))
-    lane = [lane] * N if isinstance(lane, str) else lane
     rng = np.hypot(x, lat) if rng is None else rng
-    speed = np.broadcast_to(np.asarray(speed, float), (N,))
-    return FutureKinematics.build(x, lat, lane, rng, speed, DT, valid)
+    return FutureKinematics.build(x, lat, rng, speed, DT, valid, half_width, heading_off, lane_known)
 
 
 def test_merge_enters_ego_lane_closing_laterally():
     lat = 3.5 - 2.0 * T  # 2 m/s toward the ego lane centre
-    lane = ["left" if v > 1.75 else "ego" for v in lat]
-    assert label_future(fk(15.0, lat, lane, 10.0), CFG) == "merge"
+    assert label_future(fk(15.0, lat, 10.0), CFG) == "merge"
+    e = label_window_explain(fk(15.0, lat, 10.0), CFG)
+    assert e["label"] == "merge" and e["entry_step"] == 9 and e["lateral_rate"] >= CFG.merge_lateral_rate
 
 
 def test_entering_ego_lane_without_lateral_closing_is_not_merge():
-    lat = np.full(N, 1.8)
-    lane = ["left"] + ["ego"] * (N - 1)  # lane flicker at the boundary, no lateral motion
-    assert label_future(fk(15.0, lat, lane, 10.0), CFG) != "merge"
+    half = np.r_[1.75, np.full(N - 1, 1.85)]  # the lane widens under a car at 1.8 m: no lateral motion
+    assert label_future(fk(15.0, 1.8, 10.0, rng=np.full(N, 15.0), half_width=half), CFG) != "merge"
+
+
+def test_merge_needs_the_ego_direction_and_motion():
+    lat = 3.5 - 2.0 * T
+    assert label_future(fk(15.0, lat, 10.0, heading_off=80.0), CFG) != "merge"  # crossing traffic
+    assert label_future(fk(15.0, lat, 0.5), CFG) != "merge"  # not actually moving
+    assert label_future(fk(15.0, lat, 10.0, lane_known=False), CFG) != "merge"  # ego lane unknown
 
 
 def test_pass_sign_change_out_of_ego_lane():
-    assert label_future(fk(5.0 - 8.0 * T, 3.5, "left", 15.0), CFG) == "pass"
-    assert label_future(fk(-6.0 + 8.0 * T, -3.5, "right", 15.0), CFG) == "pass"
-    assert label_future(fk(20.0 - 25.0 * T, -3.5, "oncoming", 12.0), CFG) == "pass"
+    assert label_future(fk(5.0 - 8.0 * T, 3.5, 15.0), CFG) == "pass"
+    assert label_future(fk(-6.0 + 8.0 * T, -3.5, 15.0), CFG) == "pass"
+    assert label_future(fk(20.0 - 25.0 * T, -3.5, 12.0, heading_off=180.0), CFG) == "pass"  # oncoming
 
 
 def test_sign_change_in_ego_lane_is_not_pass():
-    assert label_future(fk(5.0 - 8.0 * T, 0.0, "ego", 15.0), CFG) != "pass"
+    assert label_future(fk(5.0 - 8.0 * T, 0.0, 15.0), CFG) != "pass"
 
 
 def test_yield_decelerates_gap_not_shrinking():
     speed = 10.0 - 1.0 * T  # 2.0 m/s drop over 2 s
     x = 20.0 + 0.5 * T
-    assert label_future(fk(x, 0.0, "ego", speed), CFG) == "yield"
-    assert label_future(fk(20.0 - 3.0 * T, 0.0, "ego", speed), CFG) != "yield"  # gap shrinks
+    assert label_future(fk(x, 0.0, speed), CFG) == "yield"
+    assert label_future(fk(20.0 - 3.0 * T, 0.0, speed), CFG) != "yield"  # gap shrinks
 
 
 def test_block_holds_corridor_ahead_constant_speed_gap_not_growing():
-    assert label_future(fk(12.0 - 0.5 * T, 0.0, "ego", 8.0), CFG) == "block"
-    assert label_future(fk(12.0 + 3.0 * T, 0.0, "ego", 8.0), CFG) == "uncertain"  # gap grows
-    assert label_future(fk(12.0, 0.0, "ego", 8.0 + 0.8 * T), CFG) == "uncertain"  # |Δv| = 1.6 m/s
-    assert label_future(fk(-12.0, 0.0, "ego", 8.0), CFG) == "uncertain"  # behind, not ahead
+    assert label_future(fk(12.0 - 0.5 * T, 0.0, 8.0), CFG) == "block"
+    assert label_future(fk(12.0 + 3.0 * T, 0.0, 8.0), CFG) == "uncertain"  # gap grows
+    assert label_future(fk(12.0, 0.0, 8.0 + 0.8 * T), CFG) == "uncertain"  # |Δv| = 1.6 m/s
+    assert label_future(fk(-12.0, 0.0, 8.0), CFG) == "uncertain"  # behind, not ahead
+    assert label_future(fk(12.0, 0.0, 8.0, lane_known=False), CFG) == "uncertain"
 
 
 def test_uncertain_otherwise():
-    assert label_future(fk(30.0, 7.0, "left", 10.0), CFG) == "uncertain"
+    assert label_future(fk(30.0, 7.0, 10.0), CFG) == "uncertain"
 
 
 def test_precedence_merge_over_pass_yield_block():
     lat = 3.5 - 2.0 * T
-    lane = ["left" if v > 1.75 else "ego" for v in lat]
     x = 3.0 - 4.0 * T  # also changes sign
     speed = 10.0 - 1.0 * T  # also decelerates
-    assert label_future(fk(x, lat, lane, speed), CFG) == "merge"
+    assert label_future(fk(x, lat, speed), CFG) == "merge"
 
 
 def test_precedence_pass_over_yield():
     x = 2.0 - 2.0 * T  # sign change, range: |x| shrinks then grows
     speed = 10.0 - 1.0 * T
-    f = fk(x, 3.5, "left", speed, rng=np.full(N, 5.0))  # gap constant → yield also holds
-    assert label_future(f, CFG) == "pass"
+    f = fk(x, 3.5, speed, rng=np.full(N, 5.0))  # gap constant → yield also holds
+    e = label_window_explain(f, CFG)
+    assert e["pass"] and e["yield"] and e["label"] == "pass"
 
 
 def test_precedence_yield_over_block():
     speed = 10.0 - 0.4 * T  # 0.8 m/s: not a yield at the default threshold
-    f = fk(15.0, 0.0, "ego", speed, rng=np.full(N, 15.0))
+    f = fk(15.0, 0.0, speed, rng=np.full(N, 15.0))
     assert label_future(f, CFG) == "block"
     lowered = LabelConfig(yield_decel=0.5)
     assert label_future(f, lowered) == "yield"
 
 
-def test_unknown_lane_blocks_pass():
-    lane = ["left"] * 10 + ["unknown"] * (N - 10)
-    assert label_future(fk(5.0 - 8.0 * T, 3.5, lane, 15.0), CFG) != "pass"
+def test_unknown_ego_lane_blocks_pass():
+    assert label_future(fk(5.0 - 8.0 * T, 3.5, 15.0, lane_known=False), CFG) != "pass"
 
 
 def test_unobserved_end_is_refused():
     valid = np.ones(N, bool)
     valid[-1] = False
     with pytest.raises(ValueError):
-        label_future(fk(10.0, 0.0, "ego", 5.0, valid=valid), CFG)
+        label_future(fk(10.0, 0.0, 5.0, valid=valid), CFG)
 
 
 def test_cap_is_deterministic_and_order_free():

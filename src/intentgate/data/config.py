@@ -34,6 +34,12 @@ class SceneConfig(_Hashable):
     min_track_steps: int = 5  # steps, shorter tracks (after resampling) are dropped
     default_lane_width: float = 3.6  # m, lane width where the map gives none
     lane_point_spacing: float = 1.0  # m, lane centre lines are resampled to this spacing
+    #: m/s, an annotated velocity that differs from the position-derived one by more than this (vector
+    #: norm) is contradicted by the positions and replaced by the position-derived velocity (e.g. the zero
+    #: velocity on a ScenarioNet nuScenes track's last sample, NGSIM speed bumps the positions lack).
+    velocity_check_tol: float = 1.0
+    #: steps, half-window of the central difference the annotated velocity is checked against
+    velocity_check_half_window: int = 2
 
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.max_interp_gap_s < self.dt:
@@ -71,6 +77,25 @@ class LabelConfig(_Hashable):
     merge_lateral_rate: float = 0.2  # m/s, mean lateral closing rate required for a merge
     merge_dwell_s: float = 0.3  # s, time in the ego lane that counts as having entered it
     min_future_valid: float = 0.8  # fraction of future steps the agent must be observed
+    #: deg, a merge needs the agent's heading within this of the ego lane's direction at the entry step
+    #: (crossing traffic is not a merge)
+    merge_max_heading_deg: float = 45.0
+    #: m/s, a merge needs the agent's own speed at the entry step at least this (a parked car is not one)
+    merge_min_speed: float = 1.0
+    #: m, the ego-lane reference path reaches this far ahead of and behind the ego's lane (lanes chained)
+    lane_path_reach: float = 100.0
+    #: m, a lane continues another (successor) when its first centre point lies within this of the
+    #: other's last one
+    lane_chain_gap: float = 1.5
+    #: deg, ... and its first direction is within this of the other's last direction
+    lane_chain_heading_deg: float = 45.0
+    #: m, the reference path is extended by straight lines of this length beyond both of its ends
+    lane_path_extension: float = 100.0
+    #: m, scene fingerprints round positions to this grid (content de-duplication before the split)
+    dedup_round: float = 0.1
+    #: two scenes of one source are duplicates when both their ego states and all their states (rounded
+    #: world positions, times ignored) overlap by at least this Jaccard index
+    dedup_min_overlap: float = 0.9
     majority_cap: float = 2.0  # majority class capped at this multiple of the second class (paper: 2×)
     val_fraction: float = 0.2  # scenes per source in the validation split
     seed: int = 20240611  # split and cap seed
@@ -80,6 +105,8 @@ class LabelConfig(_Hashable):
             raise ValueError("horizon_s and window_step_s must be positive")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError("val_fraction must lie in (0, 1)")
+        if not 0.0 < self.dedup_min_overlap <= 1.0 or self.dedup_round <= 0:
+            raise ValueError("dedup_min_overlap must lie in (0, 1] and dedup_round be positive")
         if self.majority_cap < 1.0:
             raise ValueError("majority_cap must be >= 1 (use a large value to disable)")
 

@@ -34,11 +34,12 @@ from intentgate.serialize import serialize
 from intentgate.types import LABELS, LANES, PHASES
 
 from .config import SCHEMA_VERSION, CorpusConfig
-from .descriptors import SceneFeatures, describe, scene_features
-from .labels import FutureKinematics, cap_majority, label_future, split_scenes
+from .descriptors import SceneFeatures, describe, held_state, scene_features
+from .labels import FutureKinematics, cap_majority, find_duplicates, label_future, scene_fingerprint, split_scenes
+from .lanepath import EgoLanePaths
 from .mining import Interaction, mine_interactions, nominal_scenes
 from .readers import discover_all, get_reader
-from .scene import Scene, SceneError
+from .scene import Scene, SceneError, wrap_angle
 
 #: windows.parquet columns, in order, with their Arrow types.
 WINDOW_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -71,6 +72,8 @@ class SceneResult:
     rows: list[tuple[Any, ...]]
     interactions: list[Interaction]
     issues: tuple[str, ...]
+    diagnostics: dict[str, int] = field(default_factory=dict)  # `label_windows` diagnostics
+    fingerprint: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,26 +88,59 @@ class ItemResult:
     seconds: float = 0.0  # s, wall-clock of this item (reported, never written)
 
 
-def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tuple[Any, ...]]:
-    """Labelled windows of one scene (SPEC §3): every ``window_step_s`` for every described agent."""
+def _window_kinematics(scene: Scene, f: SceneFeatures, paths: EgoLanePaths, i: int, xy: np.ndarray,
+                       heading: np.ndarray, k: int, obs: np.ndarray, cfg: CorpusConfig) -> FutureKinematics:
+    """The labelling future of agent ``i`` from cycle ``k``: lane-relative lateral offsets against the ego
+    lane at ``k``, ego-relative longitudinal position and gap at each step."""
+    H = int(round(cfg.label.horizon_s / cfg.scene.dt))
+    sl = slice(k, k + H + 1)
+    path = paths.path(k)
+    n = H + 1
+    if path is None:
+        lat, half, hoff = np.full(n, np.inf), np.zeros(n), np.zeros(n)
+    else:
+        _, lat, half, tangent = path.frenet(xy[sl])
+        hoff = np.abs(np.degrees(wrap_angle(heading[sl] - tangent)))
+    return FutureKinematics(f.x[i, sl], lat, half, hoff, f.rng[i, sl], f.speed[i, sl], obs, cfg.scene.dt,
+                            path is not None)
+
+
+def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
+                                                                                 dict[str, int]]:
+    """Labelled windows of one scene (SPEC §3): every ``window_step_s`` for every described agent.
+
+    Returns the rows and diagnostics: ``truncated`` (windows skipped because the agent's track ends inside
+    the horizon), ``velocities_repaired`` (track steps of the scene whose annotated velocity the positions
+    contradicted).
+    """
     lc, dc, dt = cfg.label, cfg.descriptors, cfg.scene.dt
     H = int(round(lc.horizon_s / dt))
     step = int(round(lc.window_step_s / dt))
     T = len(scene.t)
     rows: list[tuple[Any, ...]] = []
+    tracks = {a.track_id: a for a in scene.agents if a.kind in dc.agent_kinds}
+    paths = EgoLanePaths(scene, cfg)
+    truncated = 0
     for i, aid in enumerate(f.agent_ids):
+        tr = tracks[aid]
+        seen = np.flatnonzero(tr.valid)
+        last = int(seen[-1]) if seen.size else -1
+        xy, heading, _, _ = held_state(tr, dt, dc.hold_s)
         for k in range(0, T - H, step):
-            if not (f.present[i, k] and f.observed[i, k + H] and f.ego_valid[k:k + H + 1].all()):
+            if not (f.present[i, k] and f.ego_valid[k:k + H + 1].all()) or f.rng[i, k] > dc.max_range:
                 continue
-            if f.rng[i, k] > dc.max_range:
+            if last < k:  # the track ended before t (a held estimate with no future at all)
+                continue
+            if last < k + H:  # the track ends inside the horizon: a truncated future, never labelled
+                truncated += 1
+                continue
+            if not f.observed[i, k + H]:
                 continue
             obs = f.observed[i, k:k + H + 1].copy()
             if obs.mean() < lc.min_future_valid:
                 continue
             obs[0] = True  # the held (occluded) estimate is the current state
-            sl = slice(k, k + H + 1)
-            fk = FutureKinematics(f.x[i, sl], f.road_lat[i, sl], f.lane[i, sl], f.rng[i, sl], f.speed[i, sl],
-                                  obs, dt)
+            fk = _window_kinematics(scene, f, paths, i, xy, heading, k, obs, cfg)
             label = label_future(fk, lc)
             agent, ego, pi = describe(f, i, k, cfg)
             rows.append((scene.source, scene.scene_id, aid, float(scene.t[k]), "", label,
@@ -112,7 +148,13 @@ def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tup
                          agent.x, agent.y, agent.closing_speed, agent.heading_offset, agent.lateral_rate,
                          agent.history_s, agent.lane, agent.phase, pi, agent.occluded, ego.speed,
                          ego.lane_offset, ego.committed_lateral_rate))
-    return rows
+    repaired = scene.ego.velocity_repaired + sum(a.velocity_repaired for a in scene.agents)
+    return rows, {"truncated": truncated, "velocities_repaired": int(repaired)}
+
+
+def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tuple[Any, ...]]:
+    """The labelled window rows of one scene (`label_windows` without its diagnostics)."""
+    return label_windows(scene, f, cfg)[0]
 
 
 def process_item(reader: str, item: str, cfg: CorpusConfig) -> ItemResult:
@@ -126,8 +168,12 @@ def process_item(reader: str, item: str, cfg: CorpusConfig) -> ItemResult:
     out = []
     for sc in scenes:
         f = scene_features(sc, cfg)
-        out.append(SceneResult(sc.source, sc.scene_id, sc.path, scene_windows(sc, f, cfg),
-                               mine_interactions(sc, f, cfg), sc.issues))
+        rows, diag = label_windows(sc, f, cfg)
+        others = [a.xy[a.valid] for a in sc.agents]
+        fp = scene_fingerprint(sc.ego.xy[sc.ego.valid],
+                               np.concatenate(others) if others else np.zeros((0, 2)), cfg.label)
+        out.append(SceneResult(sc.source, sc.scene_id, sc.path, rows, mine_interactions(sc, f, cfg), sc.issues,
+                               diag, fp))
     return ItemResult(reader, item, out, seconds=time.perf_counter() - t0)
 
 
@@ -227,6 +273,35 @@ def _atomic_write_bytes(path: Path, write: Callable[[str], None]) -> str:
     return tmp
 
 
+def label_diagnostics(scenes: Sequence[SceneResult], before_cap: Sequence[tuple[str, str]],
+                      after_cap: Sequence[tuple[str, str]], duplicates: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Per-source label diagnostics for the manifest.
+
+    Args:
+        scenes: the kept (de-duplicated) scenes; before_cap: (source, label) of every window
+        before the majority cap; after_cap: (source, label) of every written window; duplicates: from
+        `find_duplicates`.
+    Returns:
+        source → ``windows_truncated`` (skipped: the agent's track ends inside the horizon),
+        ``velocities_repaired`` (track steps whose annotated velocity the positions contradicted),
+        ``labels_before_cap`` / ``labels_after_cap`` (label → windows), ``duplicate_scenes`` (dropped).
+    """
+    out: dict[str, Any] = {}
+    sources = sorted({sc.source for sc in scenes} | {d["source"] for d in duplicates})
+    for src in sources:
+        mine = [sc for sc in scenes if sc.source == src]
+        before = Counter(lab for s, lab in before_cap if s == src)
+        after = Counter(lab for s, lab in after_cap if s == src)
+        out[src] = {
+            "windows_truncated": sum(sc.diagnostics.get("truncated", 0) for sc in mine),
+            "velocities_repaired": sum(sc.diagnostics.get("velocities_repaired", 0) for sc in mine),
+            "labels_before_cap": {lab: before.get(lab, 0) for lab in LABELS},
+            "labels_after_cap": {lab: after.get(lab, 0) for lab in LABELS},
+            "duplicate_scenes": sum(1 for d in duplicates if d["source"] == src),
+        }
+    return out
+
+
 def _rel(path: str, root: Path) -> str:
     try:
         return str(Path(path).resolve().relative_to(root.resolve()))
@@ -285,6 +360,11 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
                 problems.append(f"{sc.path}: {msg}")
     if strict and problems:
         raise CorpusError("strict build failed, nothing written:\n  " + "\n  ".join(problems))
+    duplicates = find_duplicates({sc.scene_id: (sc.source, *sc.fingerprint) for sc in scenes}, cfg.label)
+    dropped = {d["scene_id"] for d in duplicates}
+    for d in duplicates:
+        d["file"] = next(_rel(sc.path, root) for sc in scenes if sc.scene_id == d["scene_id"])
+    scenes = [sc for sc in scenes if sc.scene_id not in dropped]  # de-duplicated before the split
     rows = [r for sc in scenes for r in sc.rows]
     if not rows:
         raise CorpusError("no windows could be extracted; nothing written")
@@ -315,6 +395,8 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
                                 schema=ischema)
     label_counts = Counter(r[5] for r in rows)
     source_counts = Counter(r[0] for r in rows)
+    diagnostics = label_diagnostics(scenes, [(r[0], r[5]) for sc in scenes for r in sc.rows],
+                                    [(r[0], r[5]) for r in rows], duplicates)
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "config_hash": chash,
@@ -334,6 +416,8 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
                   "val_scenes": sorted(s for s, v in split.items() if v == "val")},
         "files": sorted(_rel(it, root) for _, it in items),
         "skipped": [{"file": f, "reason": r} for f, r in sorted(skipped)],
+        "duplicates": duplicates,
+        "label_diagnostics": diagnostics,
         "issues": sorted(issues, key=lambda d: (d["file"], d["issue"])),
         "vocab": {"labels": list(LABELS), "lanes": list(LANES), "phases": list(PHASES)},
     }

@@ -37,6 +37,7 @@ class LaneIndex:
     dirs: np.ndarray  # (N, 2) float, unit driving direction
     widths: np.ndarray  # (N,) float, m
     tree: object  # scipy.spatial.cKDTree over points
+    lane_of: np.ndarray  # (N,) int, index into Scene.lanes of the lane each point belongs to
 
     @staticmethod
     def build(scene: Scene) -> LaneIndex | None:
@@ -44,8 +45,8 @@ class LaneIndex:
             return None
         from scipy.spatial import cKDTree
 
-        pts, dirs, wid = [], [], []
-        for lane in scene.lanes:
+        pts, dirs, wid, of = [], [], [], []
+        for li, lane in enumerate(scene.lanes):
             c = lane.centre
             d = np.gradient(c, axis=0)
             n = np.hypot(d[:, 0], d[:, 1])
@@ -53,8 +54,9 @@ class LaneIndex:
             pts.append(c[ok])
             dirs.append(d[ok] / n[ok, None])
             wid.append(lane.width[ok])
+            of.append(np.full(int(ok.sum()), li))
         p = np.concatenate(pts)
-        return LaneIndex(p, np.concatenate(dirs), np.concatenate(wid), cKDTree(p))
+        return LaneIndex(p, np.concatenate(dirs), np.concatenate(wid), cKDTree(p), np.concatenate(of))
 
     def match(self, xy: np.ndarray, heading: np.ndarray, cfg: DescriptorConfig) -> tuple[np.ndarray,
                                                                                        np.ndarray]:
@@ -103,7 +105,7 @@ class SceneFeatures:
     ego_length: float  # m
 
 
-def _held(tr: Track, dt: float, hold_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def held_state(tr: Track, dt: float, hold_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Fill unobserved steps up to ``hold_s`` after the last observation by constant-velocity
     extrapolation (a tracker's held state). Returns xy (T, 2), heading (T,), velocity (T, 2), present."""
     xy, h, v = tr.xy.copy(), tr.heading.copy(), tr.velocity.copy()
@@ -154,7 +156,7 @@ def scene_features(scene: Scene, cfg: CorpusConfig) -> SceneFeatures:
     present = np.zeros(shape, bool)
     observed = np.zeros(shape, bool)
     for i, tr in enumerate(tracks):
-        xy, h, v, pres = _held(tr, dt, dc.hold_s)
+        xy, h, v, pres = held_state(tr, dt, dc.hold_s)
         pres &= ego_ok
         present[i], observed[i] = pres, tr.valid & ego_ok
         xy0, h0 = np.where(pres[:, None], xy, 0.0), np.where(pres, h, 0.0)

@@ -1,17 +1,24 @@
 """The deterministic labelling rule (SPEC §3), windowing, majority cap and the by-scene split.
 
-For an agent at time t, over its future annotated kinematics on [t, t + 2.0 s] relative to the ego:
+For an agent at time t, over its future kinematics on [t, t + 2.0 s]. Lateral positions are measured
+against the ego lane at t (`lanepath.LanePath`: map lanes / lanelets chained along the ego's route, or
+the ego's recorded path without a map), never in the ego frame; longitudinal positions and the gap are
+relative to the ego at each step. An agent is *in the ego lane* at a step where its lateral offset from
+the lane centre is at most half the lane width there.
 
-- ``merge``: it enters the ego lane (stays in it ``merge_dwell_s``) while closing laterally at
-  ``merge_lateral_rate`` or faster;
-- ``pass``: its longitudinal position changes sign while it stays out of the ego lane (in known lanes);
-- ``yield``: its speed drops by ``yield_decel`` or more while the gap does not shrink;
-- ``block``: it holds the ego corridor ahead at constant speed (|Δv| < ``block_dv`` throughout) with the
-  gap not growing;
-- ``uncertain`` otherwise. Precedence: merge, pass, yield, block.
+- ``merge``: it is outside the ego lane at t and enters it (stays ``merge_dwell_s``), closing laterally at
+  ``merge_lateral_rate`` or faster on average from t to the entry step; at the entry step its heading is
+  within ``merge_max_heading_deg`` of the lane direction and its speed at least ``merge_min_speed``;
+- ``pass``: its longitudinal position changes sign while it stays out of the ego lane;
+- ``yield``: its speed drops by ``yield_decel`` or more while the gap does not shrink (by more than
+  ``gap_tolerance``);
+- ``block``: it stays in the ego lane ahead of the ego at constant speed (|v − v(t)| < ``block_dv``
+  throughout) with the gap not growing (by more than ``gap_tolerance``);
+- ``uncertain`` otherwise. Precedence: merge, pass, yield, block. Where the ego lane is unknown (a map,
+  but the ego is on no lane) merge, pass and block cannot hold.
 
->>> fk = FutureKinematics.build(x=[10, 5, -1], road_lat=[3.5, 3.5, 3.5], lane=["left"] * 3,
-...                             rng=[10.6, 6.1, 3.6], speed=[20, 20, 20], dt=1.0)
+>>> fk = FutureKinematics.build(x=[10, 5, -1], lat=[3.5, 3.5, 3.5], rng=[10.6, 6.1, 3.6],
+...                             speed=[20, 20, 20], dt=1.0)
 >>> label_future(fk, LabelConfig())
 'pass'
 """
@@ -22,56 +29,73 @@ import hashlib
 import random
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from intentgate.types import LABELS, LANES
+from intentgate.types import LABELS
 
 from .config import LabelConfig
-
-_EGO = LANES.index("ego")
-_UNKNOWN = LANES.index("unknown")
 
 
 @dataclass(frozen=True, slots=True)
 class FutureKinematics:
     """One agent's kinematics over a labelling horizon; every array is (n,) with n = horizon/dt + 1."""
 
-    x: np.ndarray  # m, ego-frame longitudinal position, + ahead
-    road_lat: np.ndarray  # m, lateral position relative to the ego lane centre, + left
-    lane: np.ndarray  # int, index into LANES
+    x: np.ndarray  # m, longitudinal position in the ego frame of each step, + ahead
+    lat: np.ndarray  # m, lateral offset from the ego-lane centre (lane at t, world-anchored), + left
+    half_width: np.ndarray  # m, half the ego lane's width at the agent's foot point
+    heading_off: np.ndarray  # deg, |agent heading − ego-lane direction at its foot point|, in [0, 180]
     rng: np.ndarray  # m, centre distance to the ego (the gap)
     speed: np.ndarray  # m/s, agent speed
     valid: np.ndarray  # bool, observed at this step
     dt: float  # s, step
+    lane_known: bool = True  # False: the ego lane at t is unknown (no merge / pass / block)
 
     @staticmethod
-    def build(x: Sequence[float], road_lat: Sequence[float], lane: Sequence[str | int], rng: Sequence[float],
-              speed: Sequence[float], dt: float, valid: Sequence[bool] | None = None) -> FutureKinematics:
-        """From plain lists; ``lane`` may name lanes (``"ego"``, ``"left"``…) or give their indices."""
-        codes = np.array([LANES.index(v) if isinstance(v, str) else int(v) for v in lane], dtype=np.int8)
-        n = len(codes)
+    def build(x: Sequence[float], lat: Sequence[float], rng: Sequence[float], speed: Sequence[float],
+              dt: float, valid: Sequence[bool] | None = None, half_width: float | Sequence[float] = 1.8,
+              heading_off: float | Sequence[float] = 0.0, lane_known: bool = True) -> FutureKinematics:
+        """From plain lists (scalars broadcast)."""
+        x_ = np.asarray(x, float)
+        n = len(x_)
         ok = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
-        return FutureKinematics(np.asarray(x, float), np.asarray(road_lat, float), codes,
-                                np.asarray(rng, float), np.asarray(speed, float), ok, float(dt))
+        return FutureKinematics(x_, np.broadcast_to(np.asarray(lat, float), (n,)).copy(),
+                                np.broadcast_to(np.asarray(half_width, float), (n,)).copy(),
+                                np.broadcast_to(np.asarray(heading_off, float), (n,)).copy(),
+                                np.broadcast_to(np.asarray(rng, float), (n,)).copy(),
+                                np.broadcast_to(np.asarray(speed, float), (n,)).copy(), ok, float(dt),
+                                bool(lane_known))
+
+    def in_lane(self) -> np.ndarray:
+        """(n,) bool: observed and in the ego lane (|lat| ≤ half width)."""
+        return self.valid & (np.abs(self.lat) <= self.half_width) & self.lane_known
+
+
+def _merge_entry(fk: FutureKinematics, cfg: LabelConfig) -> int | None:
+    """First step j ≥ 1 from which the agent stays ``merge_dwell_s`` in the ego lane (None: never)."""
+    dwell = max(1, int(round(cfg.merge_dwell_s / fk.dt)))
+    inside = fk.in_lane()
+    for j in range(1, len(inside) - dwell + 1):
+        if inside[j:j + dwell].all():
+            return j
+    return None
 
 
 def _is_merge(fk: FutureKinematics, cfg: LabelConfig) -> bool:
-    lane, ok = fk.lane, fk.valid
-    if lane[0] in (_EGO, _UNKNOWN):  # it must come from a known lane other than the ego's
+    if not fk.lane_known or fk.in_lane()[0]:
         return False
-    dwell = max(1, int(round(cfg.merge_dwell_s / fk.dt)))
-    in_ego = (lane == _EGO) & ok
-    for j in range(1, len(lane) - dwell + 1):
-        if in_ego[j:j + dwell].all():
-            rate = (abs(fk.road_lat[0]) - abs(fk.road_lat[j])) / (j * fk.dt)
-            return bool(rate >= cfg.merge_lateral_rate)
-    return False
+    j = _merge_entry(fk, cfg)
+    if j is None:
+        return False
+    rate = (abs(fk.lat[0]) - abs(fk.lat[j])) / (j * fk.dt)
+    return bool(rate >= cfg.merge_lateral_rate and fk.heading_off[j] <= cfg.merge_max_heading_deg
+                and fk.speed[j] >= cfg.merge_min_speed)
 
 
 def _is_pass(fk: FutureKinematics) -> bool:
     ok = fk.valid
-    if (fk.lane[ok] == _EGO).any() or (fk.lane[ok] == _UNKNOWN).any() or fk.x[0] == 0.0:
+    if not fk.lane_known or fk.in_lane().any() or fk.x[0] == 0.0:
         return False
     s0 = np.sign(fk.x[0])
     return bool((np.sign(fk.x[ok]) == -s0).any())
@@ -83,7 +107,7 @@ def _is_yield(fk: FutureKinematics, cfg: LabelConfig) -> bool:
 
 def _is_block(fk: FutureKinematics, cfg: LabelConfig) -> bool:
     ok = fk.valid
-    if not ((fk.lane[ok] == _EGO).all() and (fk.x[ok] > 0).all()):
+    if not (fk.lane_known and (fk.in_lane()[ok]).all() and (fk.x[ok] > 0).all()):
         return False
     if np.abs(fk.speed[ok] - fk.speed[0]).max() >= cfg.block_dv:
         return False
@@ -105,8 +129,104 @@ def label_future(fk: FutureKinematics, cfg: LabelConfig) -> str:
     return "uncertain"
 
 
+def label_window_explain(fk: FutureKinematics, cfg: LabelConfig) -> dict[str, Any]:
+    """The label of one window and the quantities that decided it (for galleries and audits).
+
+    Keys: ``label``; ``lane_known``; ``lat0`` / ``lat_end`` (m, lane-relative lateral offset at t and t + H);
+    ``half_width0`` (m); ``in_lane0`` / ``in_lane_steps`` (observed steps in the ego lane);
+    ``entry_step`` (merge entry step or None), ``lateral_rate`` (m/s, mean lateral closing rate to the entry),
+    ``heading_off_entry`` (deg) and ``speed_entry`` (m/s); ``x0`` / ``x_end`` (m, longitudinal);
+    ``speed0`` / ``speed_end`` / ``dv`` (m/s, end − start) / ``dv_max`` (m/s, max |v − v0|);
+    ``gap0`` / ``gap_end`` / ``dgap`` (m); and the booleans ``merge``, ``pass``, ``yield``, ``block``.
+
+    >>> fk = FutureKinematics.build(x=[12, 11.9, 11.8], lat=[0, 0, 0], rng=[12, 11.9, 11.8],
+    ...                             speed=[8, 8, 8], dt=1.0)
+    >>> e = label_window_explain(fk, LabelConfig())
+    >>> e["label"], e["block"], e["dgap"]
+    ('block', True, -0.2)
+    """
+    inside = fk.in_lane()
+    j = _merge_entry(fk, cfg)
+    ok = fk.valid
+    out: dict[str, Any] = {
+        "label": label_future(fk, cfg), "lane_known": fk.lane_known,
+        "lat0": round(float(fk.lat[0]), 3), "lat_end": round(float(fk.lat[-1]), 3),
+        "half_width0": round(float(fk.half_width[0]), 3), "in_lane0": bool(inside[0]),
+        "in_lane_steps": int(inside.sum()), "entry_step": j, "lateral_rate": None,
+        "heading_off_entry": None, "speed_entry": None,
+        "x0": round(float(fk.x[0]), 3), "x_end": round(float(fk.x[-1]), 3),
+        "speed0": round(float(fk.speed[0]), 3), "speed_end": round(float(fk.speed[-1]), 3),
+        "dv": round(float(fk.speed[-1] - fk.speed[0]), 3),
+        "dv_max": round(float(np.abs(fk.speed[ok] - fk.speed[0]).max()), 3),
+        "gap0": round(float(fk.rng[0]), 3), "gap_end": round(float(fk.rng[-1]), 3),
+        "dgap": round(float(fk.rng[-1] - fk.rng[0]), 3),
+        "merge": _is_merge(fk, cfg), "pass": _is_pass(fk), "yield": _is_yield(fk, cfg),
+        "block": _is_block(fk, cfg),
+    }
+    if j is not None:
+        out["lateral_rate"] = round(float((abs(fk.lat[0]) - abs(fk.lat[j])) / (j * fk.dt)), 3)
+        out["heading_off_entry"] = round(float(fk.heading_off[j]), 2)
+        out["speed_entry"] = round(float(fk.speed[j]), 3)
+    return out
+
+
 def _key(seed: int, *parts: str) -> str:
     return hashlib.sha256("\x1f".join((str(seed), *parts)).encode()).hexdigest()
+
+
+def scene_fingerprint(xy_ego: np.ndarray, xy_agents: np.ndarray, cfg: LabelConfig) -> tuple[np.ndarray,
+                                                                                             np.ndarray]:
+    """Content fingerprint of a scene: sorted unique int64 hashes of its rounded ego and (ego + agent)
+    world positions (m; times and track ids ignored, so a renamed or re-timed copy matches).
+
+    Args:
+        xy_ego: (n, 2) m, valid ego positions; xy_agents: (m, 2) m, valid positions of every other track.
+    Returns:
+        (ego hashes, all hashes).
+    """
+    def h(xy: np.ndarray, tag: int) -> np.ndarray:
+        q = np.round(np.asarray(xy, float).reshape(-1, 2) / cfg.dedup_round).astype(np.int64)
+        return np.unique((q[:, 0] * 1_000_003 + q[:, 1]) * 4 + tag)
+
+    ego = h(xy_ego, 1)
+    return ego, np.union1d(ego, h(xy_agents, 0))
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> float:
+    union = len(np.union1d(a, b))
+    return len(np.intersect1d(a, b, assume_unique=True)) / union if union else 1.0
+
+
+def find_duplicates(fingerprints: dict[str, tuple[str, np.ndarray, np.ndarray]],
+                    cfg: LabelConfig) -> list[dict[str, Any]]:
+    """Scenes carrying the same recorded traffic under different names.
+
+    Args:
+        fingerprints: scene_id → (source, ego hashes, all hashes) from `scene_fingerprint`.
+    Returns:
+        One entry per dropped scene, sorted: ``{"scene_id", "duplicate_of", "source", "overlap"}``; of each
+        group of duplicates the scene with the smallest id is kept (``duplicate_of``).
+
+    >>> e, a = np.array([1, 2]), np.array([1, 2, 3, 4])
+    >>> [d["scene_id"] for d in find_duplicates({"s/b": ("s", e, a), "s/a": ("s", e, a)}, LabelConfig())]
+    ['s/b']
+    """
+    ids = sorted(fingerprints)
+    kept: list[str] = []
+    out: list[dict[str, Any]] = []
+    for sid in ids:
+        src, ego, allh = fingerprints[sid]
+        for kid in kept:
+            ksrc, kego, kall = fingerprints[kid]
+            if ksrc != src:
+                continue
+            ov = _overlap(allh, kall)
+            if ov >= cfg.dedup_min_overlap and _overlap(ego, kego) >= cfg.dedup_min_overlap:
+                out.append({"scene_id": sid, "duplicate_of": kid, "source": src, "overlap": round(ov, 4)})
+                break
+        else:
+            kept.append(sid)
+    return out
 
 
 def split_scenes(scenes_by_source: dict[str, Sequence[str]], cfg: LabelConfig) -> dict[str, str]:
@@ -154,4 +274,5 @@ def cap_majority(labels: Sequence[str], keys: Sequence[str], cfg: LabelConfig) -
     return keep
 
 
-__all__ = ["LABELS", "FutureKinematics", "cap_majority", "label_future", "split_scenes"]
+__all__ = ["LABELS", "FutureKinematics", "cap_majority", "find_duplicates", "label_future",
+           "label_window_explain", "scene_fingerprint", "split_scenes"]

@@ -41,6 +41,7 @@ class Track:
     valid: np.ndarray  # (T,) bool, observed at this step
     length: float  # m
     width: float  # m
+    velocity_repaired: int = 0  # steps whose annotated velocity the positions contradicted (replaced)
 
     def speed(self) -> np.ndarray:
         """(T,) float, m/s."""
@@ -97,8 +98,11 @@ def grid(duration: float, cfg: SceneConfig) -> np.ndarray:
     return np.round(np.arange(n) * cfg.dt, 6)
 
 
-def derive_velocity(xy: np.ndarray, valid: np.ndarray, dt: float, half: int) -> np.ndarray:
-    """(T, 2) central-difference velocity over ±half steps inside runs of valid steps."""
+def derive_velocity(xy: np.ndarray, valid: np.ndarray, dt: float, half: int,
+                    undefined: float = 0.0) -> np.ndarray:
+    """(T, 2) central-difference velocity over ±half steps inside runs of valid steps.
+
+    Single-step runs (no difference possible) get ``undefined`` (0 by default, NaN to mark them)."""
     T = len(xy)
     v = np.full((T, 2), np.nan)
     idx = np.arange(T)
@@ -112,9 +116,35 @@ def derive_velocity(xy: np.ndarray, valid: np.ndarray, dt: float, half: int) -> 
             hi -= 1
         if hi > lo:
             v[k] = (xy[hi] - xy[lo]) / ((hi - lo) * dt)
-    # single-step runs: zero velocity is unknown; copy nearest estimate within the run, else 0
-    v[valid & np.isnan(v[:, 0])] = 0.0
+    v[valid & np.isnan(v[:, 0])] = undefined
     return v
+
+
+def validate_velocity(xy: np.ndarray, velocity: np.ndarray, valid: np.ndarray,
+                      cfg: SceneConfig) -> tuple[np.ndarray, int]:
+    """Replace annotated velocities the positions contradict.
+
+    Args:
+        xy: (T, 2) m on the cycle grid; velocity: (T, 2) m/s annotated; valid: (T,) bool.
+    Returns:
+        (T, 2) m/s velocity where every valid step whose annotation differs from the central-difference
+        velocity of the positions by more than ``cfg.velocity_check_tol`` (vector norm) carries the
+        position-derived value instead, and the number of such steps.
+
+    >>> xy = np.c_[np.arange(6.0), np.zeros(6)] * 1.0   # 10 m/s at dt 0.1
+    >>> v = np.c_[np.r_[np.full(5, 10.0), 0.0], np.zeros(6)]  # the last sample says "stopped"
+    >>> out, n = validate_velocity(xy, v, np.ones(6, bool), SceneConfig())
+    >>> n, round(float(out[-1, 0]), 1)
+    (1, 10.0)
+    """
+    pos_v = derive_velocity(xy, valid, cfg.dt, cfg.velocity_check_half_window, undefined=np.nan)
+    known = valid & np.isfinite(pos_v).all(1) & np.isfinite(velocity).all(1)
+    err = np.full(len(xy), 0.0)
+    err[known] = np.hypot(*(velocity[known] - pos_v[known]).T)
+    bad = known & (err > cfg.velocity_check_tol)
+    out = velocity.copy()
+    out[bad] = pos_v[bad]
+    return out, int(bad.sum())
 
 
 def resample_track(track_id: str, kind: str, t_src: np.ndarray, xy: np.ndarray, heading: np.ndarray,
@@ -126,6 +156,9 @@ def resample_track(track_id: str, kind: str, t_src: np.ndarray, xy: np.ndarray, 
         t_src: (n,) s, source timestamps (need not be uniform).
         xy: (n, 2) m; heading: (n,) rad; velocity: (n, 2) m/s or None (derived from positions);
         valid: (n,) bool, source validity; NaN samples are treated as invalid.
+
+    An annotated velocity is checked against the resampled positions (`validate_velocity`); the steps
+    it replaced are counted in ``Track.velocity_repaired``.
     """
     t_src = np.asarray(t_src, float)
     xy = np.asarray(xy, float)[:, :2]
@@ -161,10 +194,13 @@ def resample_track(track_id: str, kind: str, t_src: np.ndarray, xy: np.ndarray, 
             if pv is not None:
                 out_v[k] = (1 - w) * pv[a] + w * pv[b]
             out_ok[k] = True
+    repaired = 0
     if velocity is None:
         out_v = derive_velocity(out_xy, out_ok, cfg.dt, cfg.velocity_half_window)
+    else:
+        out_v, repaired = validate_velocity(out_xy, out_v, out_ok, cfg)
     out_h = np.where(out_ok, wrap_angle(out_h), np.nan)
-    return Track(track_id, kind, out_xy, out_h, out_v, out_ok, float(length), float(width))
+    return Track(track_id, kind, out_xy, out_h, out_v, out_ok, float(length), float(width), repaired)
 
 
 def to_ego_frame(scene: Scene, k: int, xy: np.ndarray) -> np.ndarray:
