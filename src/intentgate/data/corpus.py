@@ -149,7 +149,8 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
                          agent.history_s, agent.lane, agent.phase, pi, agent.occluded, ego.speed,
                          ego.lane_offset, ego.committed_lateral_rate))
     repaired = scene.ego.velocity_repaired + sum(a.velocity_repaired for a in scene.agents)
-    return rows, {"truncated": truncated, "velocities_repaired": int(repaired)}
+    return rows, {"truncated": truncated, "velocities_repaired": int(repaired),
+                  "library_warnings": int(getattr(scene, "library_warnings", 0))}
 
 
 def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tuple[Any, ...]]:
@@ -284,7 +285,8 @@ def label_diagnostics(scenes: Sequence[SceneResult], before_cap: Sequence[tuple[
     Returns:
         source → ``windows_truncated`` (skipped: the agent's track ends inside the horizon),
         ``velocities_repaired`` (track steps whose annotated velocity the positions contradicted),
-        ``labels_before_cap`` / ``labels_after_cap`` (label → windows), ``duplicate_scenes`` (dropped).
+        ``labels_before_cap`` / ``labels_after_cap`` (label → windows), ``duplicate_scenes`` (dropped),
+        ``library_warnings_silenced`` (notices a reader's library printed and the reader counted instead).
     """
     out: dict[str, Any] = {}
     sources = sorted({sc.source for sc in scenes} | {d["source"] for d in duplicates})
@@ -298,6 +300,7 @@ def label_diagnostics(scenes: Sequence[SceneResult], before_cap: Sequence[tuple[
             "labels_before_cap": {lab: before.get(lab, 0) for lab in LABELS},
             "labels_after_cap": {lab: after.get(lab, 0) for lab in LABELS},
             "duplicate_scenes": sum(1 for d in duplicates if d["source"] == src),
+            "library_warnings_silenced": sum(sc.diagnostics.get("library_warnings", 0) for sc in mine),
         }
     return out
 
