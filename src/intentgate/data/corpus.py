@@ -88,21 +88,36 @@ class ItemResult:
     seconds: float = 0.0  # s, wall-clock of this item (reported, never written)
 
 
-def _window_kinematics(scene: Scene, f: SceneFeatures, paths: EgoLanePaths, i: int, xy: np.ndarray,
-                       heading: np.ndarray, k: int, obs: np.ndarray, cfg: CorpusConfig) -> FutureKinematics:
+def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, lane: tuple[np.ndarray, ...] | None,
+                       cfg: CorpusConfig) -> FutureKinematics:
     """The labelling future of agent ``i`` from cycle ``k``: lane-relative lateral offsets against the ego
-    lane at ``k``, ego-relative longitudinal position and gap at each step."""
+    lane at ``k`` (``lane``: the agent's (T,) lat, half width, heading offset against that lane, or None
+    where it is unknown), ego-relative longitudinal position and gap at each step."""
     H = int(round(cfg.label.horizon_s / cfg.scene.dt))
     sl = slice(k, k + H + 1)
-    path = paths.path(k)
     n = H + 1
-    if path is None:
+    if lane is None:
         lat, half, hoff = np.full(n, np.inf), np.zeros(n), np.zeros(n)
     else:
-        _, lat, half, tangent = path.frenet(xy[sl])
-        hoff = np.abs(np.degrees(wrap_angle(heading[sl] - tangent)))
+        lat, half, hoff = lane[0][sl], lane[1][sl], lane[2][sl]
     return FutureKinematics(f.x[i, sl], lat, half, hoff, f.rng[i, sl], f.speed[i, sl], obs, cfg.scene.dt,
-                            path is not None)
+                            lane is not None)
+
+
+def agent_lane_track(paths: EgoLanePaths, k: int, xy: np.ndarray, heading: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(T,) lat (m), half width (m), |heading offset| (deg) of one agent against the ego lane of cycle ``k``
+    at every cycle (None where that ego lane is unknown); NaN positions give NaN."""
+    path = paths.path(k)
+    if path is None:
+        return None
+    ok = np.isfinite(xy).all(1) & np.isfinite(heading)
+    lat, half, hoff = np.full(len(xy), np.nan), np.full(len(xy), np.nan), np.full(len(xy), np.nan)
+    if ok.any():
+        _, d, hw, tangent = path.frenet(xy[ok])
+        lat[ok], half[ok] = d, hw
+        hoff[ok] = np.abs(np.degrees(wrap_angle(heading[ok] - tangent)))
+    return lat, half, hoff
 
 
 def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
@@ -126,6 +141,7 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
         seen = np.flatnonzero(tr.valid)
         last = int(seen[-1]) if seen.size else -1
         xy, heading, _, _ = held_state(tr, dt, dc.hold_s)
+        per_lane: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray] | None] = {}
         for k in range(0, T - H, step):
             if not (f.present[i, k] and f.ego_valid[k:k + H + 1].all()) or f.rng[i, k] > dc.max_range:
                 continue
@@ -140,7 +156,10 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
             if obs.mean() < lc.min_future_valid:
                 continue
             obs[0] = True  # the held (occluded) estimate is the current state
-            fk = _window_kinematics(scene, f, paths, i, xy, heading, k, obs, cfg)
+            key = paths.key(k)
+            if key not in per_lane:
+                per_lane[key] = agent_lane_track(paths, k, xy, heading)
+            fk = _window_kinematics(f, i, k, obs, per_lane[key], cfg)
             label = label_future(fk, lc)
             agent, ego, pi = describe(f, i, k, cfg)
             rows.append((scene.source, scene.scene_id, aid, float(scene.t[k]), "", label,

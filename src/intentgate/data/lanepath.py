@@ -33,15 +33,16 @@ from .scene import Scene, resample_polyline
 
 @dataclass(frozen=True, slots=True)
 class LanePath:
-    """A lane centre polyline. Arrays: points (N, 2) m, widths (N,) m; N ≥ 2."""
+    """A lane centre polyline. Arrays: points (N, 2) m, widths (N,) m, s (N,) m arc length; N ≥ 2."""
 
     points: np.ndarray
     widths: np.ndarray
+    s: np.ndarray
 
     @staticmethod
-    def from_polyline(points: np.ndarray, widths: np.ndarray, extension: float) -> LanePath:
+    def from_polyline(points: np.ndarray, widths: np.ndarray, extension: float, spacing: float = 1.0) -> LanePath:
         """From a centre polyline (N ≥ 2 distinct points) with widths, extended straight by ``extension``
-        m at both ends."""
+        m at both ends (points every ``spacing`` m on the extensions)."""
         p = np.asarray(points, float)
         w = np.asarray(widths, float)
         keep = np.r_[True, np.hypot(*np.diff(p, axis=0).T) > 1e-6]
@@ -50,12 +51,15 @@ class LanePath:
             raise ValueError("a lane path needs two distinct points")
         d0 = (p[0] - p[1]) / max(float(np.hypot(*(p[0] - p[1]))), 1e-9)
         d1 = (p[-1] - p[-2]) / max(float(np.hypot(*(p[-1] - p[-2]))), 1e-9)
-        p = np.vstack([p[0] + d0 * extension, p, p[-1] + d1 * extension])
-        w = np.r_[w[0], w, w[-1]]
-        return LanePath(p, w)
+        steps = np.arange(1, int(np.ceil(extension / spacing)) + 1) * (extension / np.ceil(extension / spacing))
+        head = p[0] + steps[::-1, None] * d0
+        tail = p[-1] + steps[:, None] * d1
+        p = np.vstack([head, p, tail])
+        w = np.r_[np.full(len(head), w[0]), w, np.full(len(tail), w[-1])]
+        return LanePath(p, w, np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
 
     def frenet(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Project world points onto the path (nearest segment).
+        """Project world points onto the path (nearest segment among those next to the nearest points).
 
         Args:
             xy: (M, 2) m, world frame.
@@ -64,24 +68,28 @@ class LanePath:
             direction), half (M,) m half lane width at the foot, tangent (M,) rad direction of the path there.
         """
         q = np.asarray(xy, float).reshape(-1, 2)
-        a, b = self.points[:-1], self.points[1:]
+        n_seg = len(self.points) - 1
+        kk = min(4, len(self.points))
+        d2 = ((q[:, None, :] - self.points[None]) ** 2).sum(-1)
+        near = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
+        cand = np.clip(np.concatenate([near - 1, near], axis=1), 0, n_seg - 1)  # (M, C) segment ids
+        a, b = self.points[cand], self.points[cand + 1]
         seg = b - a
-        ln = np.hypot(seg[:, 0], seg[:, 1])
-        u = seg / ln[:, None]
-        rel = q[:, None, :] - a[None, :, :]  # (M, S, 2)
-        along = np.clip((rel * u[None]).sum(-1), 0.0, ln[None, :])
-        foot = a[None] + along[..., None] * u[None]
+        ln = np.maximum(np.hypot(seg[..., 0], seg[..., 1]), 1e-12)
+        u = seg / ln[..., None]
+        rel = q[:, None, :] - a
+        along = np.clip((rel * u).sum(-1), 0.0, ln)
+        foot = a + along[..., None] * u
         dist = np.hypot(*(q[:, None, :] - foot).transpose(2, 0, 1))
-        j = dist.argmin(1)
+        c = dist.argmin(1)
         rows = np.arange(len(q))
-        uj = u[j]
-        r = q - a[j]
+        j = cand[rows, c]
+        uj, lj, aj = u[rows, c], ln[rows, c], along[rows, c]
+        r = q - self.points[j]
         d = uj[:, 0] * r[:, 1] - uj[:, 1] * r[:, 0]
-        s0 = np.r_[0.0, np.cumsum(ln)]
-        s = s0[j] + along[rows, j]
-        frac = along[rows, j] / ln[j]
+        frac = aj / lj
         half = ((1 - frac) * self.widths[j] + frac * self.widths[j + 1]) / 2
-        return s, d, half, np.arctan2(uj[:, 1], uj[:, 0])
+        return self.s[j] + aj, d, half, np.arctan2(uj[:, 1], uj[:, 0])
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -109,6 +117,10 @@ class EgoLanePaths:
             on = dist <= self.index.widths[idx] / 2 + dc.offroad_margin
             self.lane_at[np.flatnonzero(ok)] = np.where(on, self.index.lane_of[idx], -1)
         self._no_map: LanePath | None = None
+
+    def key(self, k: int) -> int:
+        """Identity of the ego lane at cycle ``k``: its index in ``Scene.lanes``, -1 unknown, -2 no map."""
+        return -2 if self.index is None else int(self.lane_at[k])
 
     def path(self, k: int) -> LanePath | None:
         """The ego lane at cycle ``k``; None where it is unknown (a map, but the ego is on no lane)."""
