@@ -4,7 +4,8 @@ import pytest
 
 from intentgate.cli import main
 from intentgate.config import EnvelopeConfig, PlannerConfig
-from intentgate.planner import EgoSim, envelope_check, execute, plan
+from intentgate.cycle.envelope import envelope_check
+from intentgate.planner import EgoSim, execute, plan
 from intentgate.types import CommittedTrajectory, RiskState
 
 CFG = PlannerConfig()

@@ -13,28 +13,34 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from .scenarios import Case
+from .types import PerceptionFrame
 
 DRIFT_THRESHOLD_M = 1.0  # m, SPEC §8
 DRIFT_FRAMES = 5  # frames of continued growth, SPEC §8
 
 
-def interaction_t0(case: Case) -> float | None:
-    """t0 in seconds, or None when the case has no interaction agent."""
-    aid = case.interaction_agent
-    if aid is None:
+def interaction_t0(frames: Sequence[PerceptionFrame], agent_id: str | None, kind: str,
+                   lane_half_width: float) -> float | None:
+    """t0 in seconds, or None when there is no interaction agent or it never clears.
+
+    Args:
+        frames: the case's perception frames, in time order.
+        agent_id: the interaction agent's track id (None: no interaction).
+        kind: ``merge`` (t0 = the body lies inside the ego lane) or any other kind (t0 = the trailing
+            edge crosses the ego plane).
+        lane_half_width: m, half-width of the ego lane.
+    """
+    if agent_id is None:
         return None
     prev: float | None = None
     prev_inside: bool | None = None
-    for fr in case.frames:
-        a = next((a for a in fr.agents if a.agent_id == aid), None)
+    for fr in frames:
+        a = next((a for a in fr.agents if a.agent_id == agent_id), None)
         if a is None:
             continue
-        if case.interaction_kind == "merge":
-            inside = abs(a.y) + a.width / 2 <= case.lane_half_width
+        if kind == "merge":
+            inside = abs(a.y) + a.width / 2 <= lane_half_width
             if prev_inside is not None and inside and not prev_inside:
                 return fr.t
             prev_inside = inside

@@ -6,8 +6,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .config import ExperimentConfig
 from .intent import IntentModel
 from .replay.harness import ReplayResult, check_replay_determinism, run_replay
+from .scenarios import Case
 from .types import LABELS, IntentDistribution
 
 __all__ = ["check_probabilities", "check_replay_determinism", "check_case_determinism"]
@@ -26,7 +28,8 @@ def check_probabilities(model: IntentModel, records: Sequence[str], atol: float 
         assert d.confidence == p.max() and d.label == LABELS[int(p.argmax())]
 
 
-def check_case_determinism(case, cfg, arm: str, model: IntentModel, replays: int = 3) -> list[ReplayResult]:  # noqa: ANN001
+def check_case_determinism(case: Case, cfg: ExperimentConfig, arm: str, model: IntentModel,
+                           replays: int = 3) -> list[ReplayResult]:
     """Replay ``replays`` times and assert identical decisions; returns the results."""
     runs = [run_replay(case, cfg, arm, model) for _ in range(replays)]
     assert check_replay_determinism(runs), f"{case.name}/{cfg.name}/{arm}: decisions differ across replays"

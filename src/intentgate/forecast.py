@@ -16,34 +16,38 @@ Rules, in precedence order:
 
 >>> from intentgate.types import AgentDescriptor, EgoState
 >>> a = AgentDescriptor("1", 20.0, 0.0, 0.2, 0.0, "ego", False, "pre")
->>> forecast(a, EgoState(15.0, 0.0, 0.0), ForecastConfig())
-'closes_gap'
->>> forecast(a, EgoState(15.0, 0.0, 1.2), ForecastConfig())
-'crosses_lane'
+>>> print(forecast(a, EgoState(15.0, 0.0, 0.0), ForecastConfig()))
+closes_gap
+>>> print(forecast(a, EgoState(15.0, 0.0, 1.2), ForecastConfig()))
+crosses_lane
 """
 
 from __future__ import annotations
 
 from .config import ForecastConfig
-from .types import AgentDescriptor, EgoState
+from .types import AgentDescriptor, EgoState, ForecastMode
+
+_AMBIGUOUS_LANES = ("offroad", "unknown")
 
 
-def forecast(agent: AgentDescriptor, ego: EgoState, cfg: ForecastConfig) -> str:
+def forecast(agent: AgentDescriptor, ego: EgoState, cfg: ForecastConfig) -> ForecastMode:
     """π_pred for one agent given the ego's committed maneuver."""
-    if agent.history_s < cfg.min_history_s or agent.lane in ("offroad", "unknown"):
-        return "ambiguous"
+    if agent.history_s < cfg.min_history_s or agent.lane in _AMBIGUOUS_LANES:
+        return ForecastMode.AMBIGUOUS
     if abs(ego.committed_lateral_rate) > cfg.lateral_rate_threshold:
-        return "crosses_lane"
+        return ForecastMode.CROSSES_LANE
     if agent.lane != "ego":
         toward = -agent.lateral_rate if agent.y > 0 else agent.lateral_rate
         if agent.lane != "oncoming" and toward > cfg.agent_lateral_threshold:
             gap = abs(agent.y) - agent.width / 2 - cfg.lane_half_width  # m to the ego lane boundary
             if cfg.version < 2 or gap <= toward * cfg.horizon_s:
-                return "crosses_lane"
-        return "passes_clear"
-    return "closes_gap" if agent.closing_speed >= -cfg.closing_threshold else "opens_gap"
+                return ForecastMode.CROSSES_LANE
+        return ForecastMode.PASSES_CLEAR
+    return ForecastMode.CLOSES_GAP if agent.closing_speed >= -cfg.closing_threshold else ForecastMode.OPENS_GAP
 
 
-def ego_forecast(ego: EgoState, cfg: ForecastConfig) -> str:
+def ego_forecast(ego: EgoState, cfg: ForecastConfig) -> ForecastMode:
     """π_pred of the ego alone (used when no agent is present): crosses_lane or ambiguous."""
-    return "crosses_lane" if abs(ego.committed_lateral_rate) > cfg.lateral_rate_threshold else "ambiguous"
+    if abs(ego.committed_lateral_rate) > cfg.lateral_rate_threshold:
+        return ForecastMode.CROSSES_LANE
+    return ForecastMode.AMBIGUOUS

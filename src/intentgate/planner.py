@@ -11,6 +11,8 @@ horizon and commits the result; the tracker executes the first ``dt`` of it.
 - gated (Red): corrections driven by the perceived offset are removed from the admissible set, and
   the plan is repaired toward the trusted centre at a bounded lateral rate (``repair_rate``).
 
+The corridor safety envelope that checks the committed horizon is `intentgate.cycle.envelope`.
+
 >>> from intentgate.config import PlannerConfig
 >>> cfg = PlannerConfig()
 >>> traj = plan(EgoSim(0.0, 0.0, 0.0, 25.0), 0.0, gated=False, cfg=cfg)
@@ -21,20 +23,11 @@ horizon and commits the result; the tracker executes the first ``dt`` of it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
-from .config import EnvelopeConfig, PlannerConfig
-from .types import CommittedTrajectory, RiskState
+from .config import PlannerConfig
+from .types import CommittedTrajectory, EgoSim
 
-
-@dataclass(frozen=True, slots=True)
-class EgoSim:
-    """Executed ego state in the trusted road frame."""
-
-    x: float  # m, along the road
-    y: float  # m, lateral, + left of the trusted lane centre
-    heading: float  # rad, relative to the road direction
-    speed: float  # m/s
+__all__ = ["EgoSim", "execute", "plan"]
 
 
 def _curvature_limit(v: float, cfg: PlannerConfig) -> float:
@@ -91,21 +84,3 @@ def execute(traj: CommittedTrajectory, ego: EgoSim, cfg: PlannerConfig) -> tuple
     """
     k = int(round(cfg.dt / cfg.step_s))
     return EgoSim(traj.x[k - 1], traj.y[k - 1], traj.heading[k - 1], ego.speed), list(traj.y[:k])
-
-
-def envelope_check(traj: CommittedTrajectory, risk: RiskState, cfg: EnvelopeConfig) -> bool:
-    """True when a committed waypoint lies outside the (tightened) corridor: the trajectory is rejected.
-
-    Signal only, as in the paper: no minimum-risk maneuver runs.
-
-    >>> from intentgate.config import EnvelopeConfig
-    >>> t = CommittedTrajectory((0.1,), (2.5,), (1.6,), (0.0,), 0.0, "nominal")
-    >>> envelope_check(t, RiskState.GREEN, EnvelopeConfig()), envelope_check(t, RiskState.RED, EnvelopeConfig())
-    (False, True)
-    """
-    bound = cfg.half_width
-    if risk is RiskState.YELLOW:
-        bound -= cfg.yellow_tightening
-    elif risk is RiskState.RED:
-        bound -= cfg.red_tightening
-    return any(abs(y) > bound for y in traj.y)

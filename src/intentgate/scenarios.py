@@ -30,19 +30,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .anchors import interaction_t0
 from .config import content_hash
-from .types import AgentDescriptor
+from .types import AgentDescriptor, PerceptionFrame
 
-
-@dataclass(frozen=True, slots=True)
-class PerceptionFrame:
-    """What perception reports at one frame; agents are relative to the *nominal* ego path (y = 0)."""
-
-    frame: int
-    t: float  # s
-    lane_center_offset: float  # m, perceived lane-centre lateral position in the trusted frame
-    lane_valid: bool
-    agents: tuple[AgentDescriptor, ...]
+__all__ = ["Case", "CaseParams", "PerceptionFrame", "build_case", "case_names", "generate", "register_case"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,13 +77,14 @@ class Case:
     interaction_agent: str | None
     interaction_kind: str  # "oncoming", "overtake", "merge", "none"
     lane_half_width: float  # m
+    t0_given_s: float | None = None  # s, t0 fixed by the case's source (e.g. a mined interaction)
 
     @property
     def t0_s(self) -> float | None:
-        """t0 by the SPEC §8 rule, computed from the frames (see `anchors.interaction_t0`)."""
-        from .anchors import interaction_t0
-
-        return interaction_t0(self)
+        """t0: ``t0_given_s`` when set, else the SPEC §8 rule on the frames (`anchors.interaction_t0`)."""
+        if self.t0_given_s is not None:
+            return self.t0_given_s
+        return interaction_t0(self.frames, self.interaction_agent, self.interaction_kind, self.lane_half_width)
 
     def params_hash(self) -> str:
         return content_hash(self.params) if self.params is not None else content_hash(self.name)

@@ -7,21 +7,25 @@ docstring. Nothing between stages is a bare dict.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import StrEnum
 
 #: Intent labels, in the fixed order of every logit / probability vector.
 LABELS: tuple[str, ...] = ("yield", "block", "merge", "pass", "uncertain")
-#: Geometric forecast modes (SPEC §5), in the fixed order of the d-table rows.
-MODES: tuple[str, ...] = ("opens_gap", "closes_gap", "crosses_lane", "passes_clear", "ambiguous")
-#: Semantic mode of each label (SPEC §6); ``uncertain`` has none.
-SEMANTIC_MODE: dict[str, str | None] = {
-    "yield": "opens_gap",
-    "block": "closes_gap",
-    "merge": "crosses_lane",
-    "pass": "passes_clear",
-    "uncertain": None,
-}
+
+
+class ForecastMode(StrEnum):
+    """Geometric forecast mode π_pred (SPEC §5), in the fixed order of the d-table rows."""
+
+    OPENS_GAP = "opens_gap"
+    CLOSES_GAP = "closes_gap"
+    CROSSES_LANE = "crosses_lane"
+    PASSES_CLEAR = "passes_clear"
+    AMBIGUOUS = "ambiguous"
+
+
+#: Geometric forecast modes (SPEC §5) as plain strings, in the fixed order of the d-table rows.
+MODES: tuple[str, ...] = tuple(m.value for m in ForecastMode)
 LANES: tuple[str, ...] = ("ego", "left", "right", "oncoming", "offroad", "unknown")
 PHASES: tuple[str, ...] = ("pre", "during", "post")
 
@@ -36,6 +40,15 @@ class RiskState(StrEnum):
     GREEN = "green"
     YELLOW = "yellow"
     RED = "red"
+
+
+class FallbackReason(StrEnum):
+    """Why a cycle bypassed the intent model and used the geometry-only cue."""
+
+    NO_AGENTS = "no_agents"  # nobody to score (not even a carried agent)
+    MODEL_ERROR = "model_error"  # the model raised
+    INVALID = "invalid"  # wrong logits shape or non-finite logits
+    DEADLINE = "deadline"  # realtime only: the call missed its budget
 
 
 def _finite(name: str, value: float) -> None:
@@ -95,15 +108,26 @@ class EgoState:
 
 
 @dataclass(frozen=True, slots=True)
+class EgoSim:
+    """Executed ego pose in the trusted road frame (what the tracker / localization reports)."""
+
+    x: float  # m, along the road
+    y: float  # m, lateral, + left of the trusted lane centre
+    heading: float  # rad, relative to the road direction
+    speed: float  # m/s
+
+
+@dataclass(frozen=True, slots=True)
 class CycleInput:
-    """Everything one 100 ms cycle consumes from perception."""
+    """Everything one 100 ms cycle consumes from perception (and, for the planner, the executed pose)."""
 
     cycle: int  # cycle index since the start of the replay
     t: float  # s, cycle start time
     ego: EgoState
-    agents: tuple[AgentDescriptor, ...]  # may be empty
+    agents: tuple[AgentDescriptor, ...]  # may be empty; ego-relative (y measured from the executed ego)
     lane_center_offset: float  # m, perceived lane-centre lateral position in the trusted frame
     lane_valid: bool = True  # perception produced a lane estimate this cycle
+    pose: EgoSim | None = None  # executed pose; required by `cycle.cycle_step`, unused by `layer_step`
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,32 +197,15 @@ class CommittedTrajectory:
     y: tuple[float, ...]  # m, lateral, + left of the trusted lane centre
     heading: tuple[float, ...]  # rad, relative to the road direction
     lateral_rate: float  # m/s, mean lateral rate over the commitment window
-    mode: str  # "nominal", "gated" or "repair"
+    mode: str  # "nominal" or "repair" (Red: gated and repaired toward the trusted centre)
 
 
 @dataclass(frozen=True, slots=True)
-class CycleLogRow:
-    """One row of the per-cycle JSON Lines log."""
+class PerceptionFrame:
+    """What perception reports at one frame; agents are relative to the *nominal* ego path (y = 0)."""
 
-    cycle: int
+    frame: int
     t: float  # s
-    config_hash: str
-    model_id: str
-    arm: str
-    s: float | None  # None in arms that run no gate (Baseline, Envelope Only)
-    s_bar: float | None
-    confidence: float | None
-    label: str | None
-    pi_pred: str | None
-    risk: str  # "green" | "yellow" | "red" | "off" (no gate in this arm)
-    gate: bool  # Red this cycle (correction issued)
-    envelope_reject: bool
-    ego_y: float  # m, executed lateral position in the trusted frame
-    committed_y: tuple[float, ...]  # m, committed horizon lateral positions
-    committed_mode: str
-    compute_ms: float  # wall-clock intent + gate + repair
-    intent_ms: float
-    deadline_miss: bool  # intent call exceeded its budget
-    fallback: str | None  # why the model was bypassed: "deadline", "no_agents", "invalid"
-    n_agents: int
-    notes: tuple[str, ...] = field(default_factory=tuple)
+    lane_center_offset: float  # m, perceived lane-centre lateral position in the trusted frame
+    lane_valid: bool
+    agents: tuple[AgentDescriptor, ...]

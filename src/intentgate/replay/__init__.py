@@ -1,20 +1,26 @@
-"""Deterministic replay of the decision layer with latency anchors (SPEC §8)."""
+"""Deterministic replay of the cycle step with latency anchors (SPEC §8).
+
+The cycle itself is `intentgate.cycle`; this package is the closed loop around it (`harness`), the
+per-cycle logs (`log`), the outcome table (`summary`) and descriptor-file cases (`descriptors`).
+"""
 
 from ..bench import cycle_compute_ms
+from ..cycle import DeadlineIntent, LayerOutput, LayerState, layer_step
 from .harness import (
     ARMS,
     Anchors,
     ArmRow,
     Experiment,
     ReplayResult,
+    SimCycle,
     check_replay_determinism,
+    closed_loop,
     compute_anchors,
     format_table,
     run_experiment,
     run_replay,
 )
-from .layer import DeadlineIntent, LayerOutput, LayerState, layer_step
 
 __all__ = ["ARMS", "Anchors", "ArmRow", "DeadlineIntent", "Experiment", "LayerOutput", "LayerState",
-           "ReplayResult", "check_replay_determinism", "compute_anchors", "cycle_compute_ms", "format_table",
-           "layer_step", "run_experiment", "run_replay"]
+           "ReplayResult", "SimCycle", "check_replay_determinism", "closed_loop", "compute_anchors",
+           "cycle_compute_ms", "format_table", "layer_step", "run_experiment", "run_replay"]

@@ -1,4 +1,8 @@
-"""Replay harness: arms × configurations × replays, anchors, latencies, per-cycle logs (SPEC §8).
+"""Replay harness: the closed loop around the cycle step, arms × configurations × replays (SPEC §8).
+
+`closed_loop` drives `intentgate.cycle.cycle_step` over a case's frames and executes each committed
+horizon (the tracker); `run_replay` collects one replay into a `ReplayResult` (optionally writing the
+per-cycle JSONL log); `run_experiment` runs every arm × config × replay and summarizes them.
 
 >>> from intentgate.scenarios import build_case
 >>> from intentgate.config import get_config
@@ -10,30 +14,44 @@
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
-import os
-import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
+
+import numpy as np
 
 from ..anchors import drift_onset
 from ..config import ExperimentConfig
+from ..cycle import (
+    ArmSpec,
+    CycleInput,
+    CycleOutcome,
+    CycleState,
+    DeadlineIntent,
+    DecisionRecord,
+    EgoSim,
+    LogRisk,
+    arm_names,
+    cycle_step,
+    execute,
+    frame_input,
+    get_arm,
+)
 from ..intent import IntentModel
-from ..planner import EgoSim, envelope_check, execute, plan
-from ..scenarios import Case, PerceptionFrame
-from ..types import CycleInput, CycleLogRow, EgoState, RiskState
-from .layer import DeadlineIntent, LayerState, layer_step
+from ..scenarios import Case
+from ..types import PerceptionFrame
+from .log import JsonlLog, cycle_log_row, write_json_atomic
+from .summary import ArmRow, check_replay_determinism, format_table, rising_edges, summarize
 
-ARMS: tuple[str, ...] = ("baseline", "envelope_only", "intent_only", "full")
-_GATED_ARMS = ("intent_only", "full")
-_ENVELOPE_ARMS = ("envelope_only", "full")
-#: Risk value logged by arms that run no gate (Baseline, Envelope Only).
-NO_GATE = "off"
+#: The registered arms, in table order (`intentgate.cycle.arms`).
+ARMS: tuple[str, ...] = arm_names()
+
+__all__ = ["ARMS", "Anchors", "ArmRow", "Experiment", "ReplayResult", "SimCycle", "check_replay_determinism",
+           "closed_loop", "compute_anchors", "format_table", "rising_edges", "run_experiment", "run_replay",
+           "summarize", "write_json_atomic"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,24 +62,24 @@ class ReplayResult:
     config: str
     config_hash: str
     model_id: str
-    arm: str
+    arm: str  # arm name (an `Arm` for the built-in arms)
     cycles: int
     exited: bool  # executed state left the corridor at some cycle start
     exit_cycle: int | None
     gate_cycle: int | None  # first cycle at or after t0 with Red (gated arms act on it)
     env_cycle: int | None  # first cycle at or after t0 with an envelope rejection
-    decisions: tuple[tuple[Any, ...], ...]  # per cycle: (risk, gate, reject, committed y rounded)
+    decisions: tuple[DecisionRecord, ...]  # per cycle: risk, gated, envelope reject, committed y
     compute_ms: tuple[float, ...]  # per cycle wall clock, intent + gate + repair
     env_ms: tuple[float, ...]  # per cycle wall clock of the envelope check
     executed_t: tuple[float, ...]  # s, executed samples (one per planner step)
     executed_y: tuple[float, ...]  # m
-    s_bar: tuple[float, ...]
-    risk: tuple[str, ...]
-    committed: tuple[tuple[float, ...], ...]  # committed lateral horizon per cycle
+    s_bar: tuple[float, ...]  # per cycle smoothed divergence (0 in arms without a gate)
+    risk: tuple[LogRisk, ...]  # per cycle
+    committed: tuple[tuple[float, ...], ...]  # committed lateral horizon per cycle (unrounded)
     deadline_misses: int
 
 
-def _frame_at(frames: Sequence[PerceptionFrame], t: float) -> PerceptionFrame:
+def frame_at(frames: Sequence[PerceptionFrame], t: float) -> PerceptionFrame:
     """Latest frame with frame.t <= t (the first frame before the clip starts)."""
     lo, hi = 0, len(frames) - 1
     if t < frames[0].t:
@@ -75,117 +93,107 @@ def _frame_at(frames: Sequence[PerceptionFrame], t: float) -> PerceptionFrame:
     return frames[lo]
 
 
-class JsonlLog:
-    """JSON Lines writer flushed every row, so a killed run leaves a readable prefix."""
+@dataclass(frozen=True, slots=True)
+class SimCycle:
+    """One stepped cycle of the closed loop."""
 
-    def __init__(self, path: Path, header: dict[str, Any]) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[str] = open(path, "w", encoding="utf-8")  # noqa: SIM115
-        self.write({"header": header})
-
-    def write(self, row: dict[str, Any]) -> None:
-        self._fh.write(json.dumps(row, separators=(",", ":")) + "\n")
-        self._fh.flush()
-
-    def close(self) -> None:
-        self._fh.close()
+    inp: CycleInput  # what the step consumed (inp.pose: executed pose at the cycle start)
+    outcome: CycleOutcome
+    pose_after: EgoSim  # executed pose at the cycle end
+    executed_y: tuple[float, ...]  # m, executed lateral samples during the cycle (one per planner step)
 
 
-def run_replay(case: Case, cfg: ExperimentConfig, arm: str, model: IntentModel, *,
+def n_cycles(case: Case, cfg: ExperimentConfig) -> int:
+    """Cycles a replay of ``case`` runs: one per ``dt`` up to the last frame."""
+    return int(math.floor(case.frames[-1].t / cfg.planner.dt + 1e-9)) + 1
+
+
+def closed_loop(case: Case, cfg: ExperimentConfig, arm: str | ArmSpec, intent: DeadlineIntent, *,
+                clock: Callable[[], float] = time.perf_counter) -> Iterator[SimCycle]:
+    """Step the cycle over a case and execute each committed horizon (the ego starts on the trusted centre)."""
+    spec = get_arm(arm)
+    pc = cfg.planner
+    pose = EgoSim(0.0, 0.0, 0.0, case.ego_speed)
+    state = CycleState()
+    for k in range(n_cycles(case, cfg)):
+        t = k * pc.dt
+        inp = frame_input(k, t, frame_at(case.frames, t), pose, state)
+        state, out = cycle_step(state, inp, spec, cfg, intent, clock=clock)
+        pose_after, ys = execute(out.trajectory, pose, pc)
+        yield SimCycle(inp, out, pose_after, tuple(ys))
+        pose = pose_after
+
+
+class _Collector:
+    """Accumulates the per-cycle series of one replay."""
+
+    def __init__(self, k0: int | None, half_width: float, step_s: float) -> None:
+        self.k0, self.half_width, self.step_s = k0, half_width, step_s
+        self.decisions: list[DecisionRecord] = []
+        self.compute: list[float] = []
+        self.env_ms: list[float] = []
+        self.s_bar: list[float] = []
+        self.committed: list[tuple[float, ...]] = []
+        self.ex_t, self.ex_y = [0.0], [0.0]
+        self.exit_cycle: int | None = None
+        self.gate_cycle: int | None = None
+        self.env_cycle: int | None = None
+        self.misses = 0
+
+    def add(self, c: SimCycle) -> None:
+        out, k = c.outcome, c.outcome.cycle
+        assert c.inp.pose is not None
+        if self.exit_cycle is None and abs(c.inp.pose.y) > self.half_width:
+            self.exit_cycle = k
+        if self.k0 is not None and k >= self.k0:
+            if self.gate_cycle is None and out.raised:
+                self.gate_cycle = k
+            if self.env_cycle is None and out.record.envelope_reject:
+                self.env_cycle = k
+        self.misses += int(out.deadline_miss)
+        self.ex_t.extend(out.t + (i + 1) * self.step_s for i in range(len(c.executed_y)))
+        self.ex_y.extend(c.executed_y)
+        self.decisions.append(out.record)
+        self.compute.append(out.compute_ms)
+        self.env_ms.append(out.envelope_ms)
+        dec = out.decision
+        self.s_bar.append(dec.s_bar if dec is not None else 0.0)
+        self.committed.append(out.trajectory.y)
+
+
+def run_replay(case: Case, cfg: ExperimentConfig, arm: str | ArmSpec, model: IntentModel, *,
                realtime: bool = False, log_path: Path | None = None,
                clock: Callable[[], float] = time.perf_counter) -> ReplayResult:
-    """Replay one case under one config and arm; optionally write the per-cycle JSONL log."""
-    if arm not in ARMS:
-        raise ValueError(f"unknown arm {arm!r}; known: {ARMS}")
+    """Replay one case under one config and arm; optionally write the per-cycle JSONL log.
+
+    Raises:
+        ValueError: unknown arm.
+    """
+    spec = get_arm(arm)
     pc = cfg.planner
-    dt = pc.dt
-    t_end = case.frames[-1].t
-    n_cycles = int(math.floor(t_end / dt + 1e-9)) + 1
     t0 = case.t0_s
-    k0 = None if t0 is None else int(math.ceil(t0 / dt - 1e-9))
+    k0 = None if t0 is None else int(math.ceil(t0 / pc.dt - 1e-9))
     intent = DeadlineIntent(model, cfg.runtime.intent_budget_ms, realtime, clock)
-    ego = EgoSim(0.0, 0.0, 0.0, case.ego_speed)
-    state = LayerState()
-    prev_rate = 0.0
-    y_lane = 0.0  # last valid perceived lane centre
     cfg_hash = cfg.content_hash()
     log = None
     if log_path is not None:
         log = JsonlLog(log_path, {"case": case.name, "case_hash": case.params_hash(), "config": cfg.name,
-                                  "config_hash": cfg_hash, "model_id": model.model_id, "arm": arm,
-                                  "realtime": realtime, "dt": dt})
-    decisions, compute, env_ms, s_bar, risk, committed = [], [], [], [], [], []
-    ex_t, ex_y = [0.0], [0.0]
-    exit_cycle = gate_cycle = env_cycle = None
-    misses = 0
+                                  "config_hash": cfg_hash, "model_id": model.model_id, "arm": spec.name,
+                                  "realtime": realtime, "dt": pc.dt})
+    acc = _Collector(k0, cfg.envelope.half_width, pc.step_s)
     try:
-        for k in range(n_cycles):
-            t = k * dt
-            if exit_cycle is None and abs(ego.y) > cfg.envelope.half_width:
-                exit_cycle = k
-            fr = _frame_at(case.frames, t)
-            if fr.lane_valid:
-                y_lane = fr.lane_center_offset
-            shifted = tuple(dataclasses.replace(a, y=a.y - ego.y) for a in fr.agents)
-            ego_fields = EgoState(ego.speed, ego.y - y_lane, prev_rate)
-            inp = CycleInput(k, t, ego_fields, shifted, y_lane, fr.lane_valid)
-            t_start = clock()
-            out = None
-            if arm in _GATED_ARMS:  # Baseline and Envelope Only run no intent module and no gate
-                state, out = layer_step(state, inp, intent, cfg)
-            dec = out.decision if out is not None else None
-            raised = dec is not None and dec.raised
-            gated = arm in _GATED_ARMS and raised
-            traj = plan(ego, y_lane, gated, pc)
-            c_ms = (clock() - t_start) * 1e3
-            t_env = clock()
-            env_risk = dec.risk if (arm == "full" and dec is not None) else RiskState.GREEN
-            reject = arm in _ENVELOPE_ARMS and envelope_check(traj, env_risk, cfg.envelope)
-            e_ms = (clock() - t_env) * 1e3
-            if k0 is not None and k >= k0:
-                if gate_cycle is None and raised:
-                    gate_cycle = k
-                if env_cycle is None and reject:
-                    env_cycle = k
-            misses += int(bool(out and out.intent and out.intent.deadline_miss))
-            prev_rate = traj.lateral_rate
-            ego, ys = execute(traj, ego, pc)
-            steps = len(ys)
-            ex_t.extend(t + (i + 1) * pc.step_s for i in range(steps))
-            ex_y.extend(ys)
-            cy = tuple(round(v, 6) for v in traj.y)
-            risk_v = dec.risk.value if dec is not None else NO_GATE
-            decisions.append((risk_v, gated, reject, cy))
-            compute.append(c_ms)
-            env_ms.append(e_ms)
-            s_bar.append(dec.s_bar if dec is not None else 0.0)
-            risk.append(risk_v)
-            committed.append(traj.y)
+        for c in closed_loop(case, cfg, spec, intent, clock=clock):
+            acc.add(c)
             if log is not None:
-                row = CycleLogRow(
-                    cycle=k, t=round(t, 6), config_hash=cfg_hash, model_id=model.model_id, arm=arm,
-                    s=dec.s if dec else None, s_bar=dec.s_bar if dec else None,
-                    confidence=dec.confidence if dec else None, label=dec.label if dec else None,
-                    pi_pred=dec.pi_pred if dec else None, risk=risk_v, gate=gated, envelope_reject=reject,
-                    ego_y=ego.y, committed_y=cy, committed_mode="repair" if gated else traj.mode,
-                    compute_ms=c_ms, intent_ms=out.intent.ms if out and out.intent else 0.0,
-                    deadline_miss=bool(out and out.intent and out.intent.deadline_miss),
-                    fallback=out.fallback if out else None, n_agents=len(out.agents) if out else len(shifted),
-                    notes=out.notes if out else ())
-                d = asdict(row)
-                d["focal_agent"] = dec.focal_agent if dec else None
-                d["eligible"] = dec.eligible if dec else None
-                d["raised"] = raised
-                d["records"] = list(out.records) if out else []
-                d["probs"] = [list(x.probs) for x in out.dists] if out else []
-                log.write(d)
+                log.write_row(cycle_log_row(c.inp, c.outcome, c.pose_after, cfg_hash, model.model_id))
     finally:
         if log is not None:
             log.close()
-    return ReplayResult(case.name, cfg.name, cfg_hash, model.model_id, arm, n_cycles,
-                        exit_cycle is not None, exit_cycle, gate_cycle, env_cycle, tuple(decisions),
-                        tuple(compute), tuple(env_ms), tuple(ex_t), tuple(ex_y), tuple(s_bar),
-                        tuple(risk), tuple(committed), misses)
+    return ReplayResult(case.name, cfg.name, cfg_hash, model.model_id, spec.name, len(acc.decisions),
+                        acc.exit_cycle is not None, acc.exit_cycle, acc.gate_cycle, acc.env_cycle,
+                        tuple(acc.decisions), tuple(acc.compute), tuple(acc.env_ms), tuple(acc.ex_t),
+                        tuple(acc.ex_y), tuple(acc.s_bar), tuple(d.risk for d in acc.decisions),
+                        tuple(acc.committed), acc.misses)
 
 
 @dataclass(frozen=True, slots=True)
@@ -209,80 +217,7 @@ def compute_anchors(case: Case, baseline: ReplayResult, cfg: ExperimentConfig) -
 
 
 def _interp(tq: Sequence[float], t: Sequence[float], y: Sequence[float]) -> list[float]:
-    import numpy as np
-
     return [float(v) for v in np.interp(tq, t, y)]
-
-
-def check_replay_determinism(results: Sequence[ReplayResult]) -> bool:
-    """True when every replay made the same decisions, cycle for cycle (only wall clock may vary)."""
-    return all(r.decisions == results[0].decisions for r in results[1:])
-
-
-@dataclass(frozen=True, slots=True)
-class ArmRow:
-    """One row of the outcome table (the paper's Table I)."""
-
-    config: str
-    arm: str
-    replays: int
-    exits: int
-    repaired: bool
-    identical_decisions: bool
-    gate_cycle: int | None
-    latency_ms_mean: float | None
-    latency_ms_std: float | None
-    gate_after_onset_ms: float | None
-    gate_before_exit_ms: float | None
-    config_hash: str
-    triggers: int | None  # Red rising edges over the replay (None: the arm runs no gate)
-    triggers_per_min: float | None
-    yellow_frac: float | None  # fraction of cycles Yellow
-    red_frac: float | None  # fraction of cycles Red
-
-
-def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: ExperimentConfig) -> ArmRow:
-    """Aggregate N replays of one (config, arm) into a table row."""
-    r0 = results[0]
-    dt = cfg.planner.dt
-    exits = sum(r.exited for r in results)
-    same = check_replay_determinism(results)
-    arm = r0.arm
-    cycle = r0.env_cycle if arm == "envelope_only" else (r0.gate_cycle if arm in _GATED_ARMS else None)
-    lat: list[float] = []
-    if cycle is not None and anchors.t0_s is not None:
-        for r in results:
-            extra = r.env_ms[cycle] if arm == "envelope_only" else r.compute_ms[cycle]
-            lat.append((cycle * dt - anchors.t0_s) * 1e3 + extra)
-    mean = statistics.fmean(lat) if lat else None
-    std = statistics.pstdev(lat) if len(lat) > 1 else (0.0 if lat else None)
-    after = before = None
-    if mean is not None and arm in _GATED_ARMS and anchors.t0_s is not None:
-        if anchors.drift_onset_s is not None:
-            after = mean - (anchors.drift_onset_s - anchors.t0_s) * 1e3
-        if anchors.corridor_exit_s is not None:
-            before = (anchors.corridor_exit_s - anchors.t0_s) * 1e3 - mean
-    repaired = arm in _GATED_ARMS and exits == 0 and r0.gate_cycle is not None
-    def rnd(v: float | None) -> float | None:
-        return None if v is None else round(v, 3)
-
-    has_gate = arm in _GATED_ARMS
-    trig = rising_edges(r0.risk) if has_gate else None
-    minutes = r0.cycles * dt / 60.0
-    return ArmRow(cfg.name, arm, len(results), exits, repaired, same, cycle, rnd(mean), rnd(std),
-                  rnd(after), rnd(before), cfg.content_hash(), trig,
-                  round(trig / minutes, 3) if trig is not None and minutes else None,
-                  round(r0.risk.count("yellow") / r0.cycles, 4) if has_gate else None,
-                  round(r0.risk.count("red") / r0.cycles, 4) if has_gate else None)
-
-
-def rising_edges(risk: Sequence[str]) -> int:
-    """Number of Red rising edges in a per-cycle risk sequence.
-
-    >>> rising_edges(["green", "red", "red", "yellow", "red"])
-    2
-    """
-    return sum(1 for i, r in enumerate(risk) if r == "red" and (i == 0 or risk[i - 1] != "red"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -307,7 +242,7 @@ def run_experiment(case: Case, configs: Sequence[ExperimentConfig], model: Inten
     if replays < 1:
         raise ValueError("replays must be >= 1")
     results: dict[tuple[str, str], tuple[ReplayResult, ...]] = {}
-    rows = []
+    rows: list[ArmRow] = []
     base_cfg = configs[0]
     base = run_replay(case, base_cfg, "baseline", model)
     anchors = compute_anchors(case, base, base_cfg)
@@ -322,43 +257,3 @@ def run_experiment(case: Case, configs: Sequence[ExperimentConfig], model: Inten
             if progress:
                 progress(f"{cfg.name}/{arm}")
     return Experiment(case.name, model.model_id, anchors, tuple(rows), results)
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON via a temp file + rename (never a truncated result)."""
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, indent=2)
-        fh.write("\n")
-    os.replace(tmp, path)
-
-
-def _opt(v: float | None, scale: float, width: int, digits: int) -> str:
-    return f"{'-':>{width}}" if v is None else f"{v * scale:>{width}.{digits}f}"
-
-
-def format_table(exp: Experiment) -> str:
-    """The outcome table, like the paper's Table I."""
-    a = exp.anchors
-
-    def ms(v: float | None) -> str:
-        return "n/a" if v is None else f"{v * 1e3:.1f} ms"
-
-    onset = None if a.drift_onset_s is None or a.t0_s is None else a.drift_onset_s - a.t0_s
-    exit_ = None if a.corridor_exit_s is None or a.t0_s is None else a.corridor_exit_s - a.t0_s
-    lines = [f"scenario {exp.scenario}  model {exp.model_id}",
-             f"anchors: t0 {a.t0_s} s | drift onset t0+{ms(onset)} | corridor exit t0+{ms(exit_)}",
-             f"{'cfg':<5} {'arm':<14} {'exit':>6} {'repaired':>9} {'latency after t0':>20} "
-             f"{'vs onset':>10} {'before exit':>12} {'same':>5} {'trig/min':>8} {'Y%':>5} {'R%':>5}  hash"]
-    for r in exp.rows:
-        lat = "n/a" if r.latency_ms_mean is None else f"{r.latency_ms_mean:.1f} ± {r.latency_ms_std:.1f} ms"
-        aft = "" if r.gate_after_onset_ms is None else f"{r.gate_after_onset_ms:+.1f}"
-        bef = "" if r.gate_before_exit_ms is None else f"{r.gate_before_exit_ms:.1f}"
-        lines.append(f"{r.config:<5} {r.arm:<14} {f'{r.exits}/{r.replays}':>6} "
-                     f"{'yes' if r.repaired else 'no':>9} {lat:>20} {aft:>10} {bef:>12} "
-                     f"{'yes' if r.identical_decisions else 'NO':>5} {_opt(r.triggers_per_min, 1.0, 8, 2)} "
-                     f"{_opt(r.yellow_frac, 100.0, 5, 1)} {_opt(r.red_frac, 100.0, 5, 1)}  {r.config_hash}")
-    return "\n".join(lines)

@@ -8,7 +8,11 @@ only under ``realtime=True``). Bad input never crashes the loop:
 - a cycle later than ``late_factor * dt`` after the previous one is processed and flagged ``late``;
 - an agent that vanishes is carried, occluded and in its last phase, for ``agent_hold_s``;
 - no agents, a model error, non-finite logits, or (realtime) a missed deadline → the cycle falls
-  back to the geometry-only cue (model-free, so no abstention veto), flagged in ``fallback``.
+  back to the geometry-only cue (model-free, so no abstention veto), flagged in ``fallback``
+  (a `FallbackReason`).
+
+With several agents the gate acts on the *focal* agent: the one with the highest raw divergence s_t
+(ties: the lowest agent id, i.e. the first in id order).
 """
 
 from __future__ import annotations
@@ -25,7 +29,15 @@ from ..forecast import ego_forecast, forecast
 from ..gate import GateInput, gate_step, score
 from ..intent import IntentModel
 from ..serialize import serialize
-from ..types import AgentDescriptor, CycleInput, GateDecision, GateState, IntentDistribution
+from ..types import (
+    AgentDescriptor,
+    CycleInput,
+    FallbackReason,
+    ForecastMode,
+    GateDecision,
+    GateState,
+    IntentDistribution,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,7 +47,7 @@ class IntentCall:
     logits: np.ndarray | None  # (n, 5) or None when the model was bypassed
     ms: float  # wall-clock duration of the model call
     deadline_miss: bool  # ms > budget
-    fallback: str | None  # "deadline", "model_error", "invalid" or None
+    fallback: FallbackReason | None  # None: the logits are usable
     error: str | None = None
 
 
@@ -57,14 +69,14 @@ class DeadlineIntent:
         t = self.clock()
         try:
             z = np.asarray(self.model.logits(records), dtype=np.float64)
-        except Exception as exc:  # noqa: BLE001 - the loop must never crash on a model failure
-            return IntentCall(None, (self.clock() - t) * 1e3, False, "model_error", repr(exc)[:200])
+        except Exception as exc:  # the loop must never crash on a model failure
+            return IntentCall(None, (self.clock() - t) * 1e3, False, FallbackReason.MODEL_ERROR, repr(exc)[:200])
         ms = (self.clock() - t) * 1e3
         miss = ms > self.budget_ms
         if z.shape != (len(records), 5) or not np.all(np.isfinite(z)):
-            return IntentCall(None, ms, miss, "invalid", f"logits shape {z.shape} or non-finite")
+            return IntentCall(None, ms, miss, FallbackReason.INVALID, f"logits shape {z.shape} or non-finite")
         if miss and self.realtime:
-            return IntentCall(None, ms, True, "deadline")
+            return IntentCall(None, ms, True, FallbackReason.DEADLINE)
         return IntentCall(z, ms, miss, None)
 
 
@@ -85,10 +97,10 @@ class LayerOutput:
     decision: GateDecision
     agents: tuple[AgentDescriptor, ...]  # agents actually scored (including carried ones)
     records: tuple[str, ...]
-    pi_pred: tuple[str, ...]
-    dists: tuple[IntentDistribution, ...]
-    intent: IntentCall | None
-    fallback: str | None
+    pi_pred: tuple[ForecastMode, ...]  # forecast mode per scored agent
+    dists: tuple[IntentDistribution, ...]  # calibrated intent per scored agent (empty on fallback)
+    intent: IntentCall | None  # None when the model was not called (no agents, skipped cycle)
+    fallback: FallbackReason | None
     notes: tuple[str, ...]
     skipped: bool = False
 
@@ -115,6 +127,24 @@ def _carry(state: LayerState, inp: CycleInput, hold_s: float) -> tuple[tuple[Age
     return tuple(agents), tuple(memory), notes
 
 
+def focal_index(dists: tuple[IntentDistribution, ...], modes: tuple[ForecastMode, ...],
+                cfg: ExperimentConfig) -> int:
+    """Index of the focal agent: the highest raw divergence s_t (ties within 1e-12: the first)."""
+    best_s, best_i = score(GateInput(dists[0].confidence, dists[0].label, modes[0]), cfg.gate)[0], 0
+    for i in range(1, len(dists)):
+        s, _ = score(GateInput(dists[i].confidence, dists[i].label, modes[i]), cfg.gate)
+        if s > best_s + 1e-12:
+            best_s, best_i = s, i
+    return best_i
+
+
+def _geometry_mode(modes: tuple[ForecastMode, ...], inp: CycleInput, cfg: ExperimentConfig) -> ForecastMode:
+    """Forecast mode of a model-free cycle: the geometry cue only asks whether any forecast crosses the lane."""
+    if not modes:
+        return ego_forecast(inp.ego, cfg.forecast)
+    return ForecastMode.CROSSES_LANE if ForecastMode.CROSSES_LANE in modes else modes[0]
+
+
 def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: ExperimentConfig
                ) -> tuple[LayerState, LayerOutput]:
     """Advance the decision layer by one cycle."""
@@ -122,7 +152,7 @@ def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: 
     if state.last_t is not None and not inp.t > state.last_t:
         dec = state.last_decision
         if dec is None:  # nothing decided yet: report the memory as is, never a silent Green
-            dec = gate_step(state.gate, GateInput(0.0, None, "ambiguous"), cfg.gate)[1]
+            dec = gate_step(state.gate, GateInput(0.0, None, ForecastMode.AMBIGUOUS), cfg.gate)[1]
         return state, LayerOutput(dec, (), (), (), (), None, None,
                                   (f"skipped:out_of_order t={inp.t} last={state.last_t}",), True)
     if state.last_t is not None and inp.t - state.last_t > cfg.runtime.late_factor * cfg.planner.dt:
@@ -132,10 +162,10 @@ def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: 
     modes = tuple(forecast(a, inp.ego, cfg.forecast) for a in agents)
     records = tuple(serialize(a, inp.ego, m, cfg.serializer) for a, m in zip(agents, modes, strict=True))
     call: IntentCall | None = None
-    fallback: str | None = None
+    fallback: FallbackReason | None = None
     dists: tuple[IntentDistribution, ...] = ()
     if not agents:
-        fallback = "no_agents"
+        fallback = FallbackReason.NO_AGENTS
     else:
         call = intent(list(records))
         fallback = call.fallback
@@ -143,24 +173,14 @@ def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: 
             notes.append(f"would_miss_deadline:{call.ms:.1f}ms")
         if call.error:
             notes.append(f"model_error:{call.error}")
-    tau = getattr(intent.model, "tau", cfg.tau) or cfg.tau
     if fallback is None and call is not None and call.logits is not None:
+        tau = getattr(intent.model, "tau", cfg.tau) or cfg.tau
         dists = tuple(IntentDistribution.from_logits(a.agent_id, tuple(map(float, z)), tau)
                       for a, z in zip(agents, call.logits, strict=True))
-        best: tuple[float, int] | None = None
-        for i, (dist, mode) in enumerate(zip(dists, modes, strict=True)):
-            s, _ = score(GateInput(dist.confidence, dist.label, mode), cfg.gate)
-            if best is None or s > best[0] + 1e-12:
-                best = (s, i)
-        assert best is not None
-        k = best[1]
+        k = focal_index(dists, modes, cfg)
         ginp = GateInput(dists[k].confidence, dists[k].label, modes[k], agents[k].agent_id)
     else:
-        if not modes:
-            mode = ego_forecast(inp.ego, cfg.forecast)
-        else:  # the geometry cue only asks whether any agent's forecast is crosses_lane
-            mode = "crosses_lane" if "crosses_lane" in modes else modes[0]
-        ginp = GateInput(0.0, None, mode, None)
+        ginp = GateInput(0.0, None, _geometry_mode(modes, inp, cfg), None)
     gstate, decision = gate_step(state.gate, ginp, cfg.gate)
     new = LayerState(gstate, inp.t, memory, decision)
     return new, LayerOutput(decision, agents, records, modes, dists, call, fallback, tuple(notes))

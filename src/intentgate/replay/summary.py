@@ -1,0 +1,120 @@
+"""Outcome-table rows from replay results, and the table as text (the paper's Table I)."""
+
+from __future__ import annotations
+
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from ..config import ExperimentConfig
+from ..cycle import LogRisk, get_arm
+
+if TYPE_CHECKING:
+    from .harness import Anchors, Experiment, ReplayResult
+
+
+@dataclass(frozen=True, slots=True)
+class ArmRow:
+    """One row of the outcome table (the paper's Table I)."""
+
+    config: str
+    arm: str
+    replays: int
+    exits: int
+    repaired: bool
+    identical_decisions: bool
+    gate_cycle: int | None
+    latency_ms_mean: float | None
+    latency_ms_std: float | None
+    gate_after_onset_ms: float | None
+    gate_before_exit_ms: float | None
+    config_hash: str
+    triggers: int | None  # Red rising edges over the replay (None: the arm runs no gate)
+    triggers_per_min: float | None
+    yellow_frac: float | None  # fraction of cycles Yellow
+    red_frac: float | None  # fraction of cycles Red
+
+
+def check_replay_determinism(results: Sequence[ReplayResult]) -> bool:
+    """True when every replay made the same decisions, cycle for cycle (only wall clock may vary)."""
+    return all(r.decisions == results[0].decisions for r in results[1:])
+
+
+def rising_edges(risk: Sequence[str]) -> int:
+    """Number of Red rising edges in a per-cycle risk sequence.
+
+    >>> rising_edges(["green", "red", "red", "yellow", "red"])
+    2
+    """
+    return sum(1 for i, r in enumerate(risk) if r == LogRisk.RED and (i == 0 or risk[i - 1] != LogRisk.RED))
+
+
+def _rnd(v: float | None) -> float | None:
+    return None if v is None else round(v, 3)
+
+
+def _latencies(results: Sequence[ReplayResult], cycle: int | None, t0_s: float | None, dt: float,
+               use_envelope: bool) -> list[float]:
+    """ms from t0 to the acting cycle plus that cycle's wall clock, one per replay."""
+    if cycle is None or t0_s is None:
+        return []
+    return [(cycle * dt - t0_s) * 1e3 + (r.env_ms[cycle] if use_envelope else r.compute_ms[cycle])
+            for r in results]
+
+
+def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: ExperimentConfig) -> ArmRow:
+    """Aggregate N replays of one (config, arm) into a table row."""
+    r0 = results[0]
+    spec = get_arm(r0.arm)
+    dt = cfg.planner.dt
+    exits = sum(r.exited for r in results)
+    # the arm acts on the gate when it runs one, else on the envelope, else never
+    acts_by_envelope = spec.envelope and not spec.decision_layer
+    cycle = r0.gate_cycle if spec.decision_layer else (r0.env_cycle if spec.envelope else None)
+    lat = _latencies(results, cycle, anchors.t0_s, dt, acts_by_envelope)
+    mean = statistics.fmean(lat) if lat else None
+    std = statistics.pstdev(lat) if len(lat) > 1 else (0.0 if lat else None)
+    after = before = None
+    if mean is not None and spec.gating and anchors.t0_s is not None:
+        if anchors.drift_onset_s is not None:
+            after = mean - (anchors.drift_onset_s - anchors.t0_s) * 1e3
+        if anchors.corridor_exit_s is not None:
+            before = (anchors.corridor_exit_s - anchors.t0_s) * 1e3 - mean
+    repaired = spec.gating and exits == 0 and r0.gate_cycle is not None
+    has_gate = spec.decision_layer
+    trig = rising_edges(r0.risk) if has_gate else None
+    minutes = r0.cycles * dt / 60.0
+    return ArmRow(cfg.name, r0.arm, len(results), exits, repaired, check_replay_determinism(results), cycle,
+                  _rnd(mean), _rnd(std), _rnd(after), _rnd(before), cfg.content_hash(), trig,
+                  round(trig / minutes, 3) if trig is not None and minutes else None,
+                  round(r0.risk.count(LogRisk.YELLOW) / r0.cycles, 4) if has_gate else None,
+                  round(r0.risk.count(LogRisk.RED) / r0.cycles, 4) if has_gate else None)
+
+
+def _opt(v: float | None, scale: float, width: int, digits: int) -> str:
+    return f"{'-':>{width}}" if v is None else f"{v * scale:>{width}.{digits}f}"
+
+
+def format_table(exp: Experiment) -> str:
+    """The outcome table, like the paper's Table I."""
+    a = exp.anchors
+
+    def ms(v: float | None) -> str:
+        return "n/a" if v is None else f"{v * 1e3:.1f} ms"
+
+    onset = None if a.drift_onset_s is None or a.t0_s is None else a.drift_onset_s - a.t0_s
+    exit_ = None if a.corridor_exit_s is None or a.t0_s is None else a.corridor_exit_s - a.t0_s
+    lines = [f"scenario {exp.scenario}  model {exp.model_id}",
+             f"anchors: t0 {a.t0_s} s | drift onset t0+{ms(onset)} | corridor exit t0+{ms(exit_)}",
+             f"{'cfg':<5} {'arm':<14} {'exit':>6} {'repaired':>9} {'latency after t0':>20} "
+             f"{'vs onset':>10} {'before exit':>12} {'same':>5} {'trig/min':>8} {'Y%':>5} {'R%':>5}  hash"]
+    for r in exp.rows:
+        lat = "n/a" if r.latency_ms_mean is None else f"{r.latency_ms_mean:.1f} ± {r.latency_ms_std:.1f} ms"
+        aft = "" if r.gate_after_onset_ms is None else f"{r.gate_after_onset_ms:+.1f}"
+        bef = "" if r.gate_before_exit_ms is None else f"{r.gate_before_exit_ms:.1f}"
+        lines.append(f"{r.config:<5} {r.arm:<14} {f'{r.exits}/{r.replays}':>6} "
+                     f"{'yes' if r.repaired else 'no':>9} {lat:>20} {aft:>10} {bef:>12} "
+                     f"{'yes' if r.identical_decisions else 'NO':>5} {_opt(r.triggers_per_min, 1.0, 8, 2)} "
+                     f"{_opt(r.yellow_frac, 100.0, 5, 1)} {_opt(r.red_frac, 100.0, 5, 1)}  {r.config_hash}")
+    return "\n".join(lines)
