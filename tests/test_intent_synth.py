@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from intentgate.config import SerializerConfig
+from intentgate.data.store import write_manifest
 from intentgate.serialize import serialize
 from intentgate.types import AgentDescriptor, EgoState
 
@@ -29,8 +30,6 @@ def _label(lane: str, x: float, closing: float, heading: float, y: float) -> str
 
 def make_corpus(root: Path, n_scenes: int = 24, agents: int = 4, steps: int = 4, seed: int = 0) -> Path:
     """Write ``root/windows.parquet`` + ``manifest.json``; labels follow a simple causal rule."""
-    import json
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -65,7 +64,7 @@ def make_corpus(root: Path, n_scenes: int = 24, agents: int = 4, steps: int = 4,
     table = pa.table(rows).replace_schema_metadata({"schema_version": "1", "config_hash": "synthetic"})
     root.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, root / "windows.parquet")
-    (root / "manifest.json").write_text(json.dumps({"synthetic": True, "windows": len(rows["label"])}))
+    write_manifest(root, {"synthetic": True, "windows": len(rows["label"])})  # with the content hashes
     return root
 
 

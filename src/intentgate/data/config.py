@@ -34,6 +34,7 @@ class SceneConfig(_Hashable):
     min_track_steps: int = 5  # steps, shorter tracks (after resampling) are dropped
     default_lane_width: float = 3.6  # m, lane width where the map gives none
     lane_point_spacing: float = 1.0  # m, lane centre lines are resampled to this spacing
+    max_abs_position: float = 1.0e7  # m, |x| or |y| beyond this is off the Earth in any projection: corrupt
 
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.max_interp_gap_s < self.dt:

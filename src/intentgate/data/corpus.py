@@ -9,8 +9,9 @@ Layout of a corpus folder (other stages depend on it):
 - ``manifest.json``: schema version, config hash, sources, counts, split, skipped files with reasons.
 
 The build reads every item first (``--engine local``: a process pool; ``--engine ray``: Ray tasks),
-then splits, caps and writes; each file goes to a temporary name and is moved in place with
-`os.replace`, the manifest last, so an interrupted or failed build never leaves a partial corpus.
+then splits, caps and writes; `store.commit_corpus` writes every file into a new folder and swaps it in
+as one unit, so an interrupted or failed build never leaves a partial corpus or a mix of two builds,
+and every reader checks the files against the content hashes in the manifest.
 Nothing engine- or time-dependent is written, so both engines give byte-identical files.
 """
 
@@ -19,7 +20,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 import time
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
@@ -39,6 +39,7 @@ from .labels import FutureKinematics, cap_majority, label_future, split_scenes
 from .mining import Interaction, mine_interactions, nominal_scenes
 from .readers import discover_all, get_reader
 from .scene import Scene, SceneError
+from .store import check_out, commit_corpus, verified_file
 
 #: windows.parquet columns, in order, with their Arrow types.
 WINDOW_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -120,15 +121,27 @@ def process_item(reader: str, item: str, cfg: CorpusConfig) -> ItemResult:
     t0 = time.perf_counter()
     try:
         scenes = get_reader(reader).read(item, cfg)
+        out = []
+        for sc in scenes:
+            f = scene_features(sc, cfg)
+            out.append(SceneResult(sc.source, sc.scene_id, sc.path, scene_windows(sc, f, cfg),
+                                   mine_interactions(sc, f, cfg), sc.issues))
     except SceneError as exc:
-        return ItemResult(reader, item, error=exc.reason, damaged=getattr(exc, "damaged", True),
+        where = "" if os.path.abspath(exc.path) == os.path.abspath(item) else f"{os.path.basename(exc.path)}: "
+        return ItemResult(reader, item, error=where + exc.reason, damaged=getattr(exc, "damaged", True),
                           seconds=time.perf_counter() - t0)
-    out = []
-    for sc in scenes:
-        f = scene_features(sc, cfg)
-        out.append(SceneResult(sc.source, sc.scene_id, sc.path, scene_windows(sc, f, cfg),
-                               mine_interactions(sc, f, cfg), sc.issues))
+    except Exception as exc:  # noqa: BLE001 - one bad file never costs the build: it is skipped with a reason
+        return ItemResult(reader, item, error=f"unreadable ({one_line(exc)})", seconds=time.perf_counter() - t0)
     return ItemResult(reader, item, out, seconds=time.perf_counter() - t0)
+
+
+def one_line(exc: BaseException, limit: int = 300) -> str:
+    """``Type: message`` on one line, without ANSI colour codes, at most ``limit`` characters."""
+    import re
+
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip().splitlines()
+    msg = f"{type(exc).__name__}: {text[-1] if text else ''}".rstrip(": ")
+    return msg if len(msg) <= limit else msg[: limit - 1] + "…"
 
 
 def _process_star(args: tuple[str, str, CorpusConfig]) -> ItemResult:
@@ -187,7 +200,14 @@ def run_ray(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
             done, pending = ray.wait(pending, num_returns=1)
             bar.update(len(done))
         bar.close()
-        return list(ray.get(futures))
+        results: list[ItemResult] = []
+        for (r, it), fut in zip(items, futures, strict=True):
+            try:
+                results.append(ray.get(fut))
+            except Exception as exc:  # noqa: BLE001 - a crashed worker: the item is skipped, as locally
+                cause = getattr(exc, "cause", None)
+                results.append(ItemResult(r, it, error=f"unreadable ({one_line(cause or exc)})"))
+        return results
     finally:
         if started:
             ray.shutdown()
@@ -216,17 +236,6 @@ def _schema(cols: Sequence[tuple[str, str]], meta: dict[str, str] | None = None)
     return pa.schema([pa.field(n, types[t], nullable=False) for n, t in cols], metadata=meta)
 
 
-def _atomic_write_bytes(path: Path, write: Callable[[str], None]) -> str:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return tmp
-
-
 def _rel(path: str, root: Path) -> str:
     try:
         return str(Path(path).resolve().relative_to(root.resolve()))
@@ -252,6 +261,7 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
     if engine not in RUNNERS:
         raise ValueError(f"unknown engine {engine!r}; known: {list(ENGINES)}")
     root = Path(root)
+    check_out(Path(out))  # a file or an unrelated folder is refused before any data is read
     if items is None:
         if not root.is_dir():
             raise FileNotFoundError(f"data folder {root} does not exist")
@@ -287,7 +297,10 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
         raise CorpusError("strict build failed, nothing written:\n  " + "\n  ".join(problems))
     rows = [r for sc in scenes for r in sc.rows]
     if not rows:
-        raise CorpusError("no windows could be extracted; nothing written")
+        why = [f"{f}: {r}" for f, r in sorted(skipped)] + [f"{d['file']}: {d['issue']}" for d in issues]
+        raise CorpusError("no windows could be extracted; nothing written" + (
+            ":\n  " + "\n  ".join(why[:50]) + (f"\n  … and {len(why) - 50} more" if len(why) > 50 else "")
+            if why else f" ({len(scenes)} scene(s) read, none gave a window)"))
     rows.sort(key=lambda r: (r[1], r[2], r[3]))
     by_source: dict[str, list[str]] = defaultdict(list)
     for sc in scenes:
@@ -337,25 +350,12 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
         "issues": sorted(issues, key=lambda d: (d["file"], d["issue"])),
         "vocab": {"labels": list(LABELS), "lanes": list(LANES), "phases": list(PHASES)},
     }
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     pq_opts = {"compression": "zstd", "write_statistics": True}
-    tmps: list[tuple[str, Path]] = []
-    try:
-        for name, table in (("windows.parquet", wtab), ("interactions.parquet", itab)):
-            dest = out / name
-            tmps.append((_atomic_write_bytes(dest, lambda p, t=table: pq.write_table(t, p, **pq_opts)), dest))
-        for name, obj in (("nominal_scenes.json", nominal), ("manifest.json", manifest)):
-            dest = out / name
-            text = json.dumps(obj, indent=2, sort_keys=False) + "\n"
-            tmps.append((_atomic_write_bytes(dest, lambda p, s=text: Path(p).write_text(s)), dest))
-    except BaseException:
-        for tmp, _ in tmps:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        raise
-    for tmp, dest in tmps:  # manifest is last: a corpus is complete once its manifest is in place
-        os.replace(tmp, dest)
+    commit_corpus(Path(out), {  # one unit: a new folder swapped in whole (data/store.py)
+        "windows.parquet": lambda p: pq.write_table(wtab, p, **pq_opts),
+        "interactions.parquet": lambda p: pq.write_table(itab, p, **pq_opts),
+        "nominal_scenes.json": lambda p: p.write_text(json.dumps(nominal, indent=2, sort_keys=False) + "\n"),
+    }, manifest)
     return BuildReport(out, len(rows), len(split), len(inter), skipped, time.perf_counter() - t_start,
                        read_seconds)
 
@@ -365,9 +365,7 @@ def corpus_stats(folder: Path) -> dict[str, Any]:
     import pyarrow.parquet as pq
 
     folder = Path(folder)
-    wpath = folder / "windows.parquet"
-    if not wpath.is_file():
-        raise FileNotFoundError(f"{wpath} does not exist (build the corpus first)")
+    wpath = verified_file(folder, "windows.parquet")  # manifest present, every file matches its hash
     try:
         pf = pq.ParquetFile(wpath)
         meta = {k.decode(): v.decode() for k, v in (pf.schema_arrow.metadata or {}).items()}

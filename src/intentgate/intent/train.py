@@ -139,12 +139,10 @@ def source_licence(source: str) -> str:
 
 
 def corpus_file(corpus: str | os.PathLike[str]) -> Path:
-    """``corpus/windows.parquet`` (or a parquet file given directly); raises if absent."""
-    p = Path(corpus)
-    f = p / "windows.parquet" if p.is_dir() else p
-    if not f.is_file():
-        raise FileNotFoundError(f"corpus {str(corpus)!r}: no windows.parquet (build the corpus first)")
-    return f
+    """``corpus/windows.parquet`` (or a parquet file given directly) once its folder matches its manifest."""
+    from ..data.store import verified_file  # refuses a corpus without a manifest or with changed files
+
+    return verified_file(corpus, "windows.parquet")
 
 
 def corpus_hash(corpus: str | os.PathLike[str]) -> str:

@@ -23,7 +23,12 @@ def require(module: str, package: str, path: str) -> ModuleType:
 def build_track(issues: list[str], track_id: str, kind: str, t_src: np.ndarray, xy: np.ndarray,
                 heading: np.ndarray, velocity: np.ndarray | None, valid: np.ndarray, length: float,
                 width: float, t_grid: np.ndarray, cfg: SceneConfig) -> Track | None:
-    """Resample one track; records NaN samples and too-short tracks in ``issues``; None = dropped."""
+    """Resample one track; None = dropped.
+
+    Non-finite samples and positions beyond ``cfg.max_abs_position`` are marked invalid and recorded in
+    ``issues``, and so is a track that those samples leave too short (dropped). A track that is short in
+    the source is normal data and dropped without an issue.
+    """
     xy = np.asarray(xy, float)
     valid = np.asarray(valid, bool)
     bad = valid & ~(np.isfinite(xy[:, :2]).all(1) & np.isfinite(np.asarray(heading, float)))
@@ -31,12 +36,21 @@ def build_track(issues: list[str], track_id: str, kind: str, t_src: np.ndarray, 
         bad |= valid & ~np.isfinite(np.asarray(velocity, float)[:, :2]).all(1)
     if bad.any():
         issues.append(f"track {track_id}: {int(bad.sum())} non-finite sample(s) marked invalid")
+    with np.errstate(invalid="ignore"):
+        far = valid & ~bad & (np.abs(xy[:, :2]) > cfg.max_abs_position).any(1)
+    if far.any():
+        issues.append(f"track {track_id}: {int(far.sum())} implausible position(s) (|x| or |y| > "
+                      f"{cfg.max_abs_position:g} m) marked invalid")
+        bad |= far
     if not np.isfinite(length) or length <= 0 or not np.isfinite(width) or width <= 0:
         issues.append(f"track {track_id}: invalid size ({length!r} x {width!r}), default used")
         length, width = 4.5, 1.8
     tr = resample_track(track_id, kind, t_src, xy, heading, velocity, valid & ~bad, length, width,
                         t_grid, cfg)
     if tr.valid.sum() < cfg.min_track_steps:
+        if bad.any():
+            issues.append(f"track {track_id}: {int(tr.valid.sum())} valid step(s) left after marking "
+                          f"invalid samples (< {cfg.min_track_steps}), dropped")
         return None
     return tr
 

@@ -36,6 +36,10 @@ DEFAULT_SIZE: dict[str, tuple[float, float]] = {
     "vehicle": (4.5, 1.9), "pedestrian": (0.6, 0.6), "cyclist": (1.8, 0.7), "static": (1.0, 1.0),
     "other": (1.0, 1.0),
 }
+#: Columns the sensor-log tables must have.
+SENSOR_ANN_COLUMNS = ("timestamp_ns", "track_uuid", "category", "qw", "qx", "qy", "qz", "tx_m", "ty_m",
+                      "length_m", "width_m")
+SENSOR_POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m")
 AV2_EGO_SIZE = (4.9, 2.0)  # m, Argoverse 2 data-collection vehicle (length, width), approximate
 NS = 1e-9  # s per ns
 
@@ -82,10 +86,15 @@ def _read_map(path: Path, cfg: CorpusConfig) -> tuple[tuple[Lane, ...], tuple[Ro
     lines: list[RoadLine] = []
     for sid in sorted(segs, key=lambda s: int(s) if str(s).isdigit() else 0):
         s = segs[sid]
-        if s.get("lane_type") == "BIKE":
-            continue
-        left = np.array([[p["x"], p["y"]] for p in s["left_lane_boundary"]], float)
-        right = np.array([[p["x"], p["y"]] for p in s["right_lane_boundary"]], float)
+        try:
+            if s.get("lane_type") == "BIKE":
+                continue
+            left = np.array([[p["x"], p["y"]] for p in s["left_lane_boundary"]], float).reshape(-1, 2)
+            right = np.array([[p["x"], p["y"]] for p in s["right_lane_boundary"]], float).reshape(-1, 2)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise SceneError(str(path), f"lane segment {sid}: malformed ({type(exc).__name__}: {exc})") from None
+        lim = cfg.scene.max_abs_position  # NaN / Inf / implausible boundary points are dropped
+        left, right = left[(np.abs(left) <= lim).all(1)], right[(np.abs(right) <= lim).all(1)]
         if len(left) < 2 or len(right) < 2:
             continue
         span = max(np.hypot(*np.diff(left, axis=0).T).sum(), np.hypot(*np.diff(right, axis=0).T).sum())
@@ -123,6 +132,11 @@ def _read_sensor(path: str, cfg: CorpusConfig) -> Scene:
         pose = feather.read_table(folder / "city_SE3_egovehicle.feather").to_pydict()
     except Exception as exc:  # noqa: BLE001 - any Arrow error means a damaged file
         raise SceneError(path, f"unreadable feather ({type(exc).__name__}: {exc})") from None
+    for name, table, need in (("annotations.feather", ann, SENSOR_ANN_COLUMNS),
+                              ("city_SE3_egovehicle.feather", pose, SENSOR_POSE_COLUMNS)):
+        missing = [k for k in need if k not in table]
+        if missing:
+            raise SceneError(path, f"{name}: missing columns {missing}")
     ts_all = np.asarray(ann["timestamp_ns"], np.int64)
     if ts_all.size == 0:
         raise SceneError(path, "annotations.feather has no rows")

@@ -99,6 +99,8 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
         if parts[2] == "DontCare":
             continue
         tid = parts[1]
+        if not tid.lstrip("-").isdigit():
+            raise SceneError(path, f"line {ln}: track id {tid!r} is not an integer")
         if parts[2] not in TYPE_MAP:
             if tid not in kinds:
                 issues.append(f"track {tid}: unknown agent type {parts[2]!r}, skipped")
@@ -115,10 +117,10 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
         if not kinds.get(tid):
             continue
         a = np.array(rows[tid])
-        f = a[:, 0].astype(int)
-        if (f < 0).any() or (f >= n_frames).any():
+        if not (np.isfinite(a[:, 0]).all() and (a[:, 0] >= 0).all() and (a[:, 0] < n_frames).all()):
             issues.append(f"track {tid}: frames outside the OXTS range, skipped")
             continue
+        f = a[:, 0].astype(int)
         h, w, length, ry = a[:, 1], a[:, 2], a[:, 3], a[:, 7]
         p_cam = np.c_[a[:, 4], a[:, 5] - h / 2, a[:, 6], np.ones(len(a))]  # box centre (y is down)
         p_imu = (cam_to_imu @ p_cam.T).T[:, :2]

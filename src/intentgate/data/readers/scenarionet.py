@@ -1,7 +1,15 @@
-"""ScenarioNet scenario pickles (nuScenes-mini, Waymo Open Motion): tracks, ego (`sdc_id`), map."""
+"""ScenarioNet scenario pickles (nuScenes-mini, Waymo Open Motion): tracks, ego (`sdc_id`), map.
+
+A pickle can run code while it loads, so these files go through `SafeUnpickler`: it admits only the
+globals a ScenarioNet scenario contains (builtin containers and scalars, numpy arrays, dtypes and
+scalars, ``collections.defaultdict`` / ``OrderedDict``); any other global refuses the file as damaged,
+naming the global, before anything it names is imported or called.
+"""
 
 from __future__ import annotations
 
+import collections
+import io
 import pickle
 from pathlib import Path
 from typing import Any
@@ -21,6 +29,57 @@ TYPE_MAP: dict[str, str] = {
 }
 #: Dataset names in ScenarioNet metadata → corpus source names.
 SOURCES: dict[str, str] = {"nuscenes": "scenarionet-nuscenes", "waymo": "scenarionet-waymo"}
+
+
+def _numpy_globals() -> dict[tuple[str, str], Any]:
+    from numpy._core import multiarray, numeric
+
+    out: dict[tuple[str, str], Any] = {("numpy", "ndarray"): np.ndarray, ("numpy", "dtype"): np.dtype}
+    for mod in ("numpy.core", "numpy._core"):  # numpy 1.x and 2.x spell the pickled module differently
+        out[(f"{mod}.multiarray", "_reconstruct")] = multiarray._reconstruct
+        out[(f"{mod}.multiarray", "scalar")] = multiarray.scalar
+        out[(f"{mod}.numeric", "_frombuffer")] = numeric._frombuffer
+    return out
+
+
+#: (module, name) → object: the only globals a ScenarioNet pickle may reference.
+SAFE_GLOBALS: dict[tuple[str, str], Any] = {
+    **{("builtins", t.__name__): t for t in (dict, list, tuple, set, frozenset, str, bytes, bytearray, int,
+                                               float, complex, bool, slice, range)},
+    ("collections", "defaultdict"): collections.defaultdict,
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    **_numpy_globals(),
+}
+
+
+class UnsafePickleError(pickle.UnpicklingError):
+    """The pickle references a global outside `SAFE_GLOBALS` (never imported, never called)."""
+
+
+class SafeUnpickler(pickle.Unpickler):
+    """`pickle.Unpickler` that resolves only `SAFE_GLOBALS` and has no persistent ids.
+
+    >>> safe_load(pickle.dumps({"a": np.zeros(2)}))["a"].shape
+    (2,)
+    >>> safe_load(pickle.dumps(print))
+    Traceback (most recent call last):
+    ...
+    intentgate.data.readers.scenarionet.UnsafePickleError: refused global builtins.print
+    """
+
+    def find_class(self, module: str, name: str) -> Any:
+        try:
+            return SAFE_GLOBALS[(module, name)]
+        except KeyError:
+            raise UnsafePickleError(f"refused global {module}.{name}") from None
+
+    def persistent_load(self, pid: Any) -> Any:
+        raise UnsafePickleError("refused persistent id")
+
+
+def safe_load(data: bytes) -> Any:
+    """Unpickle ``data`` through `SafeUnpickler`."""
+    return SafeUnpickler(io.BytesIO(data)).load()
 
 
 def parse_line_type(raw: str) -> str:
@@ -96,7 +155,10 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     """One pickle → one scene; raises `SceneError` on a corrupt file or a missing ego."""
     try:
         with open(path, "rb") as fh:
-            d = pickle.load(fh)
+            d = safe_load(fh.read())
+    except UnsafePickleError as exc:
+        raise SceneError(path, f"damaged file: {exc} (a ScenarioNet pickle holds only builtin containers "
+                               "and numpy arrays; nothing was run)") from None
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
         raise SceneError(path, f"cannot unpickle ({type(exc).__name__}: {exc})") from None
     if not isinstance(d, dict) or not {"tracks", "metadata"} <= set(d):
