@@ -55,10 +55,13 @@ def build_track(issues: list[str], track_id: str, kind: str, t_src: np.ndarray, 
     return tr
 
 
-def check_ego(path: str, ego: Track | None, cfg: SceneConfig) -> Track:
-    """The ego must exist and be valid at most steps; raises `SceneError` otherwise."""
+def check_ego(path: str, ego: Track | None, cfg: SceneConfig, issues: list[str] | tuple[str, ...] = (),
+              ego_id: str | None = None) -> Track:
+    """The ego must exist and be valid at most steps; raises `SceneError` otherwise (naming the ego's
+    recorded problems from ``issues`` when ``ego_id`` is given)."""
     if ego is None:
-        raise SceneError(path, "no ego track")
+        why = [i.split(": ", 1)[1] for i in issues if ego_id is not None and i.startswith(f"track {ego_id}: ")]
+        raise SceneError(path, "no ego track" + (f" ({'; '.join(why)})" if why else ""))
     if ego.valid.mean() < 0.9:
         raise SceneError(path, f"ego track valid at only {ego.valid.mean():.0%} of cycles")
     return ego

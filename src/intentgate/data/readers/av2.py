@@ -156,7 +156,7 @@ def _read_sensor(path: str, cfg: CorpusConfig) -> Scene:
     issues: list[str] = []
     ego = build_track(issues, "ego", "vehicle", t_src, ego_xy, ego_yaw, None, np.ones(len(frames), bool),
                       *AV2_EGO_SIZE, t_grid, cfg.scene)
-    ego = check_ego(path, ego, cfg.scene)
+    ego = check_ego(path, ego, cfg.scene, issues, "ego")
     frame_idx = np.searchsorted(frames, ts_all)
     cols = {k: np.asarray(ann[k], float) for k in ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "length_m",
                                                   "width_m")}
@@ -229,7 +229,7 @@ def _read_forecasting(path: str, cfg: CorpusConfig) -> Scene:
             ego = tr
         else:
             agents.append(tr)
-    ego = check_ego(path, ego, cfg.scene)
+    ego = check_ego(path, ego, cfg.scene, issues, "AV")
     folder = Path(path).parent
     lanes, lines = _read_map(_map_file(folder, path), cfg)
     sid = Path(path).stem.removeprefix("scenario_")

@@ -106,7 +106,7 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
                 ego = tr
             else:
                 agents.append(tr)
-        ego = check_ego(path, ego, cfg.scene)
+        ego = check_ego(path, ego, cfg.scene, sc_issues, ego_raw[0])
         sid = f"{SOURCE}/{stem}" if n == 0 else f"{SOURCE}/{stem}#ego{ego_raw[0]}"
         scenes.append(Scene(SOURCE, sid, path, t_grid, ego, tuple(agents), tuple(lanes), tuple(lines),
                             tuple(sc_issues)))

@@ -83,7 +83,7 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     issues: list[str] = []
     ego = build_track(issues, "ego", "vehicle", t_src, ego_xy, yaw, ego_v, np.ones(n_frames, bool),
                       *KITTI_EGO_SIZE, t_grid, cfg.scene)
-    ego = check_ego(path, ego, cfg.scene)
+    ego = check_ego(path, ego, cfg.scene, issues, "ego")
     rows: dict[str, list[list[float]]] = {}
     kinds: dict[str, str] = {}
     try:

@@ -2,12 +2,14 @@
 
 A pickle can run code while it loads, so these files go through `SafeUnpickler`: it admits only the
 globals a ScenarioNet scenario contains (builtin containers and scalars, numpy arrays, dtypes and
-scalars, ``collections.defaultdict`` / ``OrderedDict``); any other global refuses the file as damaged,
-naming the global, before anything it names is imported or called.
+scalars, ``collections.defaultdict`` / ``OrderedDict``, ``_codecs.encode`` for bytes in old protocols);
+any other global refuses the file as damaged, naming the global, before anything it names is imported
+or called.
 """
 
 from __future__ import annotations
 
+import codecs
 import collections
 import io
 import pickle
@@ -48,6 +50,7 @@ SAFE_GLOBALS: dict[tuple[str, str], Any] = {
                                                float, complex, bool, slice, range)},
     ("collections", "defaultdict"): collections.defaultdict,
     ("collections", "OrderedDict"): collections.OrderedDict,
+    ("_codecs", "encode"): codecs.encode,  # protocol 0–2 pickles carry numpy bytes as latin-1 text
     **_numpy_globals(),
 }
 
@@ -68,6 +71,11 @@ class SafeUnpickler(pickle.Unpickler):
     """
 
     def find_class(self, module: str, name: str) -> Any:
+        import _compat_pickle  # Python 2 names of protocol 0–2 pickles (``__builtin__.set``)
+
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         try:
             return SAFE_GLOBALS[(module, name)]
         except KeyError:
@@ -205,7 +213,7 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
             ego = track
         else:
             agents.append(track)
-    ego = check_ego(path, ego, cfg.scene)
+    ego = check_ego(path, ego, cfg.scene, issues, sdc)
     lanes, lines = _map(d.get("map_features", {}) or {}, cfg)
     scene_name = str(md.get("scenario_id", md.get("id", Path(path).stem)))
     return [Scene(source, f"{source}/{scene_name}", path, t_grid, ego, tuple(agents), lanes, lines,
