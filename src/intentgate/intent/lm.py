@@ -310,6 +310,26 @@ def read_adapter_meta(adapter: str | os.PathLike[str]) -> dict[str, Any]:
     return meta
 
 
+def check_adapter_base(adapter: Path, meta: dict[str, Any], base_id: str) -> None:
+    """Refuse an adapter whose ``base_id`` (intentgate metadata) or ``base_model_name_or_path`` (PEFT
+    ``adapter_config.json``) names a model other than the loaded base ``base_id``."""
+    named = [("base_id", str(meta.get("base_id")))]
+    acfg_p = adapter / "adapter_config.json"
+    if acfg_p.is_file():
+        try:
+            acfg = json.loads(acfg_p.read_text())
+        except (OSError, ValueError) as exc:
+            raise AdapterError(f"adapter {adapter.name!r}: unreadable adapter_config.json ({exc})") from None
+        if not isinstance(acfg, dict):
+            raise AdapterError(f"adapter {adapter.name!r}: adapter_config.json is not an object")
+        if acfg.get("base_model_name_or_path") is not None:
+            named.append(("base_model_name_or_path", Path(str(acfg["base_model_name_or_path"])).name))
+    for key, name in named:
+        if name != base_id:
+            raise AdapterError(f"adapter {adapter.name!r}: its {key} names base model {name!r}, but the base "
+                               f"loaded is {base_id!r}; refusing to mix them")
+
+
 def prompt_from_dict(d: dict[str, Any]) -> PromptConfig:
     d = dict(d)
     d["label_words"] = tuple(d.get("label_words", LABELS))
@@ -354,6 +374,8 @@ class LMIntentModel:
             self.prompt = prompt or PromptConfig()
         t0 = time.perf_counter()
         base_dir, self.base_id = resolve_base(base)
+        if self.meta is not None:  # the adapter must name the base it is loaded onto, in both its files
+            check_adapter_base(Path(adapter), self.meta, self.base_id)  # type: ignore[arg-type]
         if self.options.device == "auto":
             self.device = "cuda" if torch.cuda.is_available() else "cpu"
         else:

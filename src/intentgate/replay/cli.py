@@ -1,41 +1,191 @@
-"""`intentgate replay` and `intentgate bench gate`."""
+"""`intentgate replay` and `intentgate bench gate`.
+
+Model trust: a model that fails to load, or fails its load check (a short batch of probe records must
+give finite ``(n, 5)`` logits), fails the command. During the run a model failure (exception or invalid
+logits) makes that cycle fall back to the geometry-only cue, as the layer must never stop; those
+fallbacks are counted per (config, arm) in the table, the JSON rows and a warning line, and the run
+fails (rc 1, after writing its outputs) when any row's fallback rate exceeds ``--max-fallback-rate``
+(default `DEFAULT_MAX_FALLBACK_RATE`; ``--strict-model``: any fallback fails).
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from ..config import config_names, get_config
+import numpy as np
+
+from ..config import ExperimentConfig, config_names, get_config
+from ..intent import IntentModel
 from ..scenarios import build_case, case_names
 from .harness import ARMS, format_table, run_experiment, write_json_atomic
 
+#: Most replays per (config, arm): decisions are deterministic, so more only repeats them.
+MAX_REPLAYS = 1000
+#: Default ceiling of the share of intent calls per (config, arm) that may fall back (model failures).
+DEFAULT_MAX_FALLBACK_RATE = 0.05
+
+
+class ModelCheckError(ValueError):
+    """The intent model could not be loaded or failed its load check."""
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[-1] if text else ''}"[:300]
+
 
 def _default_model_name() -> str:
-    """The LM when its shipped adapter exists, else the kinematic heuristic."""
+    """The LM when its shipped adapter exists, else the kinematic heuristic (said on stderr)."""
     try:
-        from ..intent import lm  # noqa: F401
-
-        if lm.default_adapter_path() is not None:
-            return "lm"
-    except Exception:  # noqa: BLE001 - the LM extra is optional
-        pass
+        from ..intent import lm
+    except ImportError as exc:  # only a missing optional extra falls back; any other error is raised
+        print(f"model: heuristic (the LM extra is not installed: {_one_line(exc)})", file=sys.stderr)
+        return "heuristic"
+    if lm.default_adapter_path() is not None:
+        return "lm"
+    print("model: heuristic (no default LM adapter shipped)", file=sys.stderr)
     return "heuristic"
 
 
-def _make_model(name: str, adapter: str | None):
+def _probe_records(cfgs: Sequence[ExperimentConfig]) -> list[str]:
+    from ..forecast import forecast
+    from ..serialize import serialize
+    from ..types import AgentDescriptor, EgoState
+
+    ego = EgoState(25.0, 0.0, 0.0)
+    agents = (AgentDescriptor("probe-1", 30.0, 3.4, 45.0, 180.0, "oncoming", False, "pre"),
+              AgentDescriptor("probe-2", 20.0, 0.1, 0.5, 0.0, "ego", False, "pre"))
+    return [serialize(a, ego, forecast(a, ego, c.forecast), c.serializer) for c in cfgs for a in agents]
+
+
+def _make_model(name: str, adapter: str | None, cfgs: Sequence[ExperimentConfig]) -> IntentModel:
+    """Create the model and run its load check; any failure raises `ModelCheckError` (no fallback)."""
     from ..intent import create_model
 
-    if name == "lm":
-        return create_model("lm", adapter=adapter)
-    return create_model(name)
+    if adapter is not None and name != "lm":
+        raise ValueError(f"--adapter is for --model lm, not {name!r}")
+    try:
+        model = create_model("lm", adapter=adapter) if name == "lm" else create_model(name)
+    except KeyError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - every load failure fails the command, with one line
+        raise ModelCheckError(f"intent model {name!r} could not be loaded: {_one_line(exc)}") from None
+    recs = _probe_records(cfgs)
+    try:
+        z = np.asarray(model.logits(recs), dtype=np.float64)
+    except Exception as exc:  # noqa: BLE001
+        raise ModelCheckError(f"intent model {model.model_id} failed its load check: {_one_line(exc)}") from None
+    if z.shape != (len(recs), 5) or not np.isfinite(z).all():
+        raise ModelCheckError(f"intent model {model.model_id} failed its load check: logits of shape {z.shape}"
+                              f"{'' if z.shape != (len(recs), 5) else ' with non-finite values'} for "
+                              f"{len(recs)} probe records (corrupt weights?)")
+    return model
+
+
+class CountingModel:
+    """An `IntentModel` proxy that counts calls and failures (exception or invalid logits)."""
+
+    def __init__(self, model: IntentModel) -> None:
+        self.inner = model
+        self.model_id = model.model_id
+        self.calls = 0
+        self.failures: Counter[str] = Counter()
+        self.example: dict[str, str] = {}
+
+    @property
+    def tau(self) -> float:
+        return float(getattr(self.inner, "tau", 1.0))
+
+    def logits(self, records: Sequence[str]) -> np.ndarray:
+        self.calls += 1
+        try:
+            z = self.inner.logits(records)
+        except Exception as exc:
+            self.failures["model_error"] += 1
+            self.example.setdefault("model_error", _one_line(exc))
+            raise
+        try:
+            arr = np.asarray(z, dtype=np.float64)
+            ok = arr.shape == (len(records), 5) and bool(np.isfinite(arr).all())
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            self.failures["invalid"] += 1
+            self.example.setdefault("invalid", "logits of the wrong shape or non-finite")
+        return z
+
+    def snapshot(self) -> tuple[int, int]:
+        return self.calls, sum(self.failures.values())
+
+
+def _check_out_path(flag: str, value: str | None, want_dir: bool) -> None:
+    """Clear errors for an output path of the wrong kind, before anything runs."""
+    if value is None:
+        return
+    p = Path(value)
+    if want_dir and p.exists() and not p.is_dir():
+        raise ValueError(f"{flag} {p} is a file; give a folder")
+    if not want_dir and p.is_dir():
+        raise ValueError(f"{flag} {p} is a folder; give a file path")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"{flag} {p}: {parent} is a file")
+            break
+
+
+def _fallback_rows(exp: Any, marks: list[tuple[int, int]]) -> list[dict[str, Any]]:
+    """Per table row: model calls, fallbacks and rate (from the counter snapshots after each row)."""
+    out, prev = [], (0, 0)
+    for cur in marks:
+        calls, fails = cur[0] - prev[0], cur[1] - prev[1]
+        out.append({"model_calls": calls, "model_fallbacks": fails,
+                    "model_fallback_rate": round(fails / calls, 4) if calls else 0.0})
+        prev = cur
+    return out
+
+
+def _table_with_fallbacks(table: str, exp: Any, fb: list[dict[str, Any]]) -> str:
+    lines = table.split("\n")
+    keys = [f"{r.config:<5} {r.arm:<14} " for r in exp.rows]
+    idx = [next((i for i, ln in enumerate(lines) if ln.startswith(k)), None) for k in keys]
+    if len(fb) == len(keys) and all(i is not None for i in idx) and len(set(idx)) == len(idx):
+        head = min(i for i in idx if i is not None) - 1
+        lines[head] += "  model fb"
+        for i, f in zip(idx, fb, strict=True):
+            if i is not None:
+                lines[i] += f"  {f['model_fallbacks']}/{f['model_calls']}" if f["model_calls"] else "  -"
+        return "\n".join(lines)
+    extra = [f"{r.config}/{r.arm}: {f['model_fallbacks']}/{f['model_calls']}"
+             for r, f in zip(exp.rows, fb, strict=False)]
+    return table + "\nmodel fallbacks (failed intent calls / calls): " + ", ".join(extra)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    report = None
+    if args.descriptors and args.case:
+        raise ValueError(f"give either a case name ({args.case!r}) or --descriptors FILE, not both")
+    if not 1 <= args.replays <= MAX_REPLAYS:
+        raise ValueError(f"--replays must be between 1 and {MAX_REPLAYS}, got {args.replays}")
+    max_rate = 0.0 if args.strict_model else args.max_fallback_rate
+    if not 0.0 <= max_rate <= 1.0:
+        raise ValueError(f"--max-fallback-rate must lie in [0, 1], got {args.max_fallback_rate}")
+    _check_out_path("--json", args.json, want_dir=False)
+    _check_out_path("--out", args.out, want_dir=True)
+    _check_out_path("--log-dir", args.log_dir, want_dir=True)
     if args.descriptors:
-        from .descriptors import load_descriptor_case
+        from .descriptors import load_descriptor_case_report
 
-        case = load_descriptor_case(Path(args.descriptors))
+        case, report = load_descriptor_case_report(Path(args.descriptors))
+        print(report.summary(), file=sys.stderr)
+        if report.problems:
+            print(f"intentgate: warning: {args.descriptors}: {report.problems} descriptor problem(s), see the "
+                  f"counts above (the JSON's 'descriptors' holds them all)", file=sys.stderr)
     elif args.case:
         case = build_case(args.case)
     else:
@@ -47,15 +197,30 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if a not in ARMS:
             raise ValueError(f"unknown arm {a!r}; known: {ARMS}")
     model_name = args.model or _default_model_name()
-    model = _make_model(model_name, args.adapter)
-    print(f"model: {model.model_id} (tau={getattr(model, 'tau', 1.0):.3f})", file=sys.stderr)
+    model = CountingModel(_make_model(model_name, args.adapter, cfgs))
+    print(f"model: {model.model_id} (tau={model.tau:.3f})", file=sys.stderr)
     out = Path(args.out) if args.out else None
     log_dir = (out / "logs") if out else (Path(args.log_dir) if args.log_dir else None)
-    exp = run_experiment(case, cfgs, model, replays=args.replays, arms=arms, realtime=args.realtime,
-                         log_dir=log_dir)
-    print(format_table(exp))
+    marks: list[tuple[int, int]] = []
+    exp = run_experiment(case, cfgs, model, replays=args.replays, arms=arms, realtime=args.realtime,  # type: ignore[arg-type]
+                         log_dir=log_dir, progress=lambda _name: marks.append(model.snapshot()))
+    fb = _fallback_rows(exp, marks)
+    print(_table_with_fallbacks(format_table(exp), exp, fb))
+    worst = max(fb, key=lambda f: f["model_fallback_rate"], default=None)
+    total = sum(f["model_fallbacks"] for f in fb)
+    if total:
+        why = "; ".join(f"{k} x{n} ({model.example.get(k, '')})" for k, n in model.failures.most_common())
+        print(f"intentgate: warning: {total} of {sum(f['model_calls'] for f in fb)} intent calls failed and fell "
+              f"back to the geometry-only cue: {why}", file=sys.stderr)
+    failed = worst is not None and worst["model_fallback_rate"] > max_rate
     if args.json:
-        write_json_atomic(Path(args.json), exp.to_json())
+        res = exp.to_json()
+        for row, f in zip(res.get("rows", []), fb, strict=False):
+            row.update(f)
+        res["model_check"] = {"max_fallback_rate": max_rate, "passed": not failed}
+        if report is not None:
+            res["descriptors"] = report.to_json()
+        write_json_atomic(Path(args.json), res)
     if out is not None:
         from ..viz import plot_birdseye, plot_timeline
 
@@ -69,6 +234,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
                                        cfgs[-1].envelope.half_width, 2 * case.lane_half_width,
                                        speed=case.ego_speed, perceived=perceived))
         print("figures: " + ", ".join(str(p) for p in paths), file=sys.stderr)
+    if failed and worst is not None:
+        i = fb.index(worst)
+        print(f"intentgate replay: error: the intent model fell back on {worst['model_fallbacks']} of "
+              f"{worst['model_calls']} calls ({worst['model_fallback_rate']:.1%}) in {exp.rows[i].config}/"
+              f"{exp.rows[i].arm}, above --max-fallback-rate {max_rate:g}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -88,6 +259,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", help="write the result JSON here")
     p.add_argument("--out", help="directory for figures (timeline.png, birdseye.png) and cycle logs")
     p.add_argument("--log-dir", help="directory for per-cycle JSONL logs (default OUT/logs)")
+    p.add_argument("--max-fallback-rate", type=float, default=DEFAULT_MAX_FALLBACK_RATE,
+                   help="fail (rc 1) when the intent model fails on more than this share of its calls in any "
+                        "(config, arm); those cycles use the geometry-only cue (default: %(default)s)")
+    p.add_argument("--strict-model", action="store_true",
+                   help="fail on any intent-model fallback (same as --max-fallback-rate 0) (default: %(default)s)")
     p.set_defaults(func=cmd_replay)
 
 
@@ -100,6 +276,8 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
 
     def run(args: argparse.Namespace) -> int:
         from ..bench import bench_gate
+
+        _check_out_path("--json", args.json, want_dir=False)
 
         res = bench_gate(args.cycles, args.repeats, get_config(args.config).gate)
         print(res.pretty())
