@@ -53,7 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
-    except (KeyError, ValueError, FileNotFoundError) as exc:  # clear message, no traceback
+    except (KeyError, ValueError, OSError) as exc:  # clear message, no traceback (OSError: a bad path)
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"intentgate: error: {msg}", file=sys.stderr)
         return 2

@@ -28,6 +28,8 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _stats(args: argparse.Namespace) -> int:
+    if args.json and Path(args.json).is_dir():
+        raise ValueError(f"--json {args.json} is a folder; give a file path")
     stats = corpus_stats(Path(args.corpus))
     print(format_table(Path(args.corpus)))
     print(f"scenes {stats['scenes']} (train {len(stats['split']['train_scenes'])}, "

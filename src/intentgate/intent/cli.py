@@ -88,6 +88,8 @@ def score(model: Any, records: Sequence[str], batch_size: int = 32, progress: bo
 def _subsample(split: Any, n: int, seed: int = 0) -> Any:
     from .train import Split
 
+    if n < 0:
+        raise ValueError(f"--max-windows must be >= 0 (0: all), got {n}")
     if not n or len(split.records) <= n:
         return split
     idx = np.sort(np.random.default_rng(seed).choice(len(split.records), n, replace=False))

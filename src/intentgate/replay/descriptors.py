@@ -95,7 +95,7 @@ def _is_number(v: Any) -> bool:
 def _agent(d: Any) -> AgentDescriptor:
     """One agent object → `AgentDescriptor`; raises `DescriptorError` with the reason kind."""
     if not isinstance(d, dict):
-        raise DescriptorError(f"agent is not an object ({type(d).__name__})")
+        raise DescriptorError(f"not an object ({type(d).__name__})")
     missing = [k for k in _REQUIRED if k not in d]
     if missing:
         raise DescriptorError(f"missing field(s) {', '.join(missing)}")
