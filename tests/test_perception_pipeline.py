@@ -28,7 +28,7 @@ VIDEO = DATA / "video" / "solidWhiteRight.mp4"
 WEIGHTS = DATA / "weights" / "yolox_nano.onnx"
 KEYS = {"video": str, "frames": int, "fps_video": float, "lane_fit_rate": float, "horizon_px": float,
         "lane_width_m": float, "tracks": int, "detections": int, "descriptors_path": str, "stage_fps": dict,
-        "detector": str}
+        "detector": str, "truncated": bool, "frames_expected": int, "unreadable_frames": int}
 
 
 def _need_data() -> None:

@@ -75,7 +75,14 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     from .detect import make_detector
     from .pipeline import FrameSource, perceive
 
-    cfg = config_from_args(args)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; give a folder")
+    if args.json and Path(args.json).is_dir():
+        raise ValueError(f"--json {args.json} is a folder; give a file path")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+    cfg = config_from_args(args)  # bad --fx / --ego-speed / --camera-height: a clear ValueError
     source = FrameSource.open(args.video, args.fps)  # clear errors before the weights are loaded
     weights = Path(args.weights)
     if not weights.is_file():
@@ -89,6 +96,13 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     result = perceive(source, detector, cfg, args.out, figures=not args.no_figures, video=not args.no_video,
                       figure_frames=_parse_frames(args.figure_frames), progress=progress,
                       max_frames=args.max_frames)
+    if result.get("truncated"):
+        print(f"intentgate: warning: {args.video}: decoding stopped after {result['frames']} of "
+              f"{result.get('frames_expected') or '?'} frames (truncated or damaged file); the descriptors cover "
+              f"those frames only", file=sys.stderr)
+    if result.get("unreadable_frames"):
+        print(f"intentgate: warning: {args.video}: {result['unreadable_frames']} image(s) could not be decoded "
+              f"(kept as frames without detections)", file=sys.stderr)
     text = json.dumps(result, indent=2, allow_nan=False)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

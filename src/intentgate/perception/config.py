@@ -18,6 +18,7 @@ True
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from intentgate.config import content_hash
@@ -135,8 +136,17 @@ class CameraConfig(_Hashable):
     min_rows_below_horizon: float = 2.0  # px, a contact point closer to the horizon has no range
 
     def __post_init__(self) -> None:
-        if self.height_m <= 0 or not 1.0 < self.hfov_deg < 179.0:
-            raise ValueError("height_m must be > 0 and hfov_deg in (1, 179)")
+        if not (math.isfinite(self.height_m) and self.height_m > 0) or not 1.0 < self.hfov_deg < 179.0:
+            raise ValueError(f"camera height must be a finite number > 0 m and the horizontal field of view in "
+                             f"(1, 179) deg, got {self.height_m!r} m and {self.hfov_deg!r} deg")
+        for name in ("fx", "fy"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"focal length {name} must be a finite number > 0 px, got {v!r}")
+        for name in ("cx", "cy"):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"principal point {name} must be a finite number of px, got {v!r}")
         if self.max_range_m <= 0:
             raise ValueError("max_range_m must be > 0")
 
@@ -150,6 +160,8 @@ CLASS_SIZES: tuple[tuple[str, float, float], ...] = (
 )
 
 
+#: m/s, the largest plausible ego speed (360 km/h); the replay loader uses the same limit.
+MAX_EGO_SPEED_MPS = 100.0
 #: Choices of `DescriptorConfig.lateral_contact`.
 LATERAL_CONTACTS: tuple[str, ...] = ("outer-corner", "inner-corner", "bottom-centre")
 #: Choices of `DescriptorConfig.lateral_rate_estimator`.
@@ -189,6 +201,9 @@ class DescriptorConfig(_Hashable):
     forget_s: float = 1.5  # s, a track unseen this long (not leaving view) is forgotten
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.ego_speed_mps) and 0.0 <= self.ego_speed_mps <= MAX_EGO_SPEED_MPS):
+            raise ValueError(f"ego speed must be a finite number in [0, {MAX_EGO_SPEED_MPS:g}] m/s, "
+                             f"got {self.ego_speed_mps!r}")
         if self.ego_speed_mps < 0 or self.post_window_s <= 0 or self.rate_window_s <= 0:
             raise ValueError("ego_speed_mps >= 0, post_window_s > 0 and rate_window_s > 0 required")
         if self.min_rate_samples < 2:

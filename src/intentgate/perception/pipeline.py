@@ -38,6 +38,10 @@ class VideoError(ValueError):
     """The input cannot be read as a video or an image sequence."""
 
 
+#: frames/s, the highest frame rate accepted as an override (``--fps``).
+MAX_FPS = 1000.0
+
+
 @dataclass
 class FrameSource:
     """A re-iterable sequence of BGR frames from a video file or a folder of images.
@@ -61,6 +65,8 @@ class FrameSource:
         import cv2
 
         p = Path(path)
+        if fps is not None and not (math.isfinite(fps) and 0.0 < fps <= MAX_FPS):
+            raise ValueError(f"frame rate must be a finite number in (0, {MAX_FPS:g}] frames/s, got {fps!r}")
         if not p.exists():
             raise FileNotFoundError(f"video not found: {p}")
         if p.is_dir():
@@ -342,6 +348,9 @@ def perceive(source: FrameSource, detector: Detector, cfg: PerceptionConfig, out
         "stage_fps": {"detect": timer.fps("detect", n), "track": timer.fps("track", n),
                       "lanes": timer.fps("lanes", n), "total": round(n / total_s, 2) if total_s > 0 else 0.0},
         "detector": detector.name,
+        "truncated": source.truncated,  # decoding stopped before the container's frame count
+        "frames_expected": source.frame_count_hint,  # the container's frame count (0: unknown)
+        "unreadable_frames": source.unreadable,
     }
     summary = dict(result)
     summary.update({
