@@ -40,6 +40,7 @@ class SceneConfig(_Hashable):
     velocity_check_tol: float = 1.0
     #: steps, half-window of the central difference the annotated velocity is checked against
     velocity_check_half_window: int = 2
+    max_abs_position: float = 1.0e7  # m, |x| or |y| beyond this is off the Earth in any projection: corrupt
 
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.max_interp_gap_s < self.dt:
