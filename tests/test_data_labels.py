@@ -1,4 +1,4 @@
-"""Golden tests of the SPEC §3 labelling rule on hand-built 2.0 s futures, precedence, cap and split."""
+"""Golden tests of the docs/spec.md §3 labelling rule on hand-built 2.0 s futures, precedence, cap and split."""
 
 from __future__ import annotations
 

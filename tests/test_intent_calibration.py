@@ -1,4 +1,4 @@
-"""Calibration maths: reference values and invariances (SPEC §4)."""
+"""Calibration maths: reference values and invariances (docs/spec.md §4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Deterministic replay anchors (SPEC §8).
+"""Deterministic replay anchors (docs/spec.md §8).
 
 - t0: first frame after the interaction agent's trailing edge clears the ego plane (x = 0, the
   lateral plane through the ego reference point); for a merge, first frame after the merging
@@ -18,8 +18,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from .scenarios import Case
 
-DRIFT_THRESHOLD_M = 1.0  # m, SPEC §8
-DRIFT_FRAMES = 5  # frames of continued growth, SPEC §8
+DRIFT_THRESHOLD_M = 1.0  # m, docs/spec.md §8
+DRIFT_FRAMES = 5  # frames of continued growth, docs/spec.md §8
 
 
 def interaction_t0(case: Case) -> float | None:

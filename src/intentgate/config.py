@@ -1,4 +1,4 @@
-"""Frozen, versioned configurations with stable content hashes (SPEC §6).
+"""Frozen, versioned configurations with stable content hashes (docs/spec.md §6).
 
 Every experiment names a preset (``v1``, ``v2a``, ``v2b``) and writes the preset's content hash into
 every log row and result. Configs are ``frozen=True, slots=True`` dataclasses: nothing can change a
@@ -24,7 +24,7 @@ from .types import LABELS, MODES
 SCORE_VARIANTS: tuple[str, ...] = ("full", "d_only", "conf_only", "geometry_only", "fused")
 ELIGIBILITIES: tuple[str, ...] = ("deployed", "pure")
 
-#: The frozen v1 consistency table d(pi_pred, label), rows MODES, columns LABELS (SPEC §6).
+#: The frozen v1 consistency table d(pi_pred, label), rows MODES, columns LABELS (docs/spec.md §6).
 D_TABLE_V1: tuple[tuple[float, ...], ...] = (
     (0.0, 0.6, 0.6, 0.3, 0.5),  # opens_gap
     (0.6, 0.0, 0.4, 0.5, 0.5),  # closes_gap
@@ -64,7 +64,7 @@ class _Hashable:
 
 @dataclass(frozen=True, slots=True)
 class GateConfig(_Hashable):
-    """Divergence score, smoothing, thresholds and risk states (SPEC §6)."""
+    """Divergence score, smoothing, thresholds and risk states (docs/spec.md §6)."""
 
     version: str = "v1"  # preset name this gate belongs to
     lam: float = 1.0  # λ, weight of the consistency term d_t
@@ -108,7 +108,7 @@ class GateConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class SerializerConfig(_Hashable):
-    """Fixed-schema text record (SPEC §2)."""
+    """Fixed-schema text record (docs/spec.md §2)."""
 
     version: int = 1  # 1: paper's frozen serializer (prints everything); 2: marks noise
     max_abs_closing_speed: float = 60.0  # m/s, v2 plausibility bound
@@ -122,7 +122,7 @@ class SerializerConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class ForecastConfig(_Hashable):
-    """Geometric forecast π_pred (SPEC §5)."""
+    """Geometric forecast π_pred (docs/spec.md §5)."""
 
     version: int = 2  # 2: an agent's lateral conflict needs it to reach the ego lane within horizon_s
     lateral_rate_threshold: float = 0.6  # m/s, committed ego lateral rate → crosses_lane
@@ -135,7 +135,7 @@ class ForecastConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class PlannerConfig(_Hashable):
-    """Surrogate planner: pure pursuit + lateral-offset correction on a kinematic bicycle (SPEC §7)."""
+    """Surrogate planner: pure pursuit + lateral-offset correction on a kinematic bicycle (docs/spec.md §7)."""
 
     dt: float = 0.1  # s, planning cycle
     horizon_s: float = 1.0  # s, committed horizon
@@ -147,7 +147,7 @@ class PlannerConfig(_Hashable):
     max_lateral_accel: float = 14.0  # m/s², bound on v * yaw rate (aggressive: the incident ends in a rollover)
     heading_gain: float = 6.0  # 1/s, heading tracking gain of the low-level steering
     commit_window_s: float = 0.5  # s, window for the committed lateral rate
-    repair_rate: float = 0.5  # m/s, bounded lateral rate of plan repair (SPEC §7)
+    repair_rate: float = 0.5  # m/s, bounded lateral rate of plan repair (docs/spec.md §7)
 
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.step_s <= 0 or self.horizon_s < self.dt:
@@ -158,7 +158,7 @@ class PlannerConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class EnvelopeConfig(_Hashable):
-    """Corridor safety envelope (SPEC §7)."""
+    """Corridor safety envelope (docs/spec.md §7)."""
 
     half_width: float = 1.7  # m, corridor half-width around the trusted lane centre
     yellow_tightening: float = 0.2  # m, corridor shrink under Yellow

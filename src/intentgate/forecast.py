@@ -1,4 +1,4 @@
-"""Geometric forecast π_pred from current kinematics and the committed maneuver (SPEC §5).
+"""Geometric forecast π_pred from current kinematics and the committed maneuver (docs/spec.md §5).
 
 Rules, in precedence order:
 

@@ -1,4 +1,4 @@
-"""Surrogate planner, maneuver gating and plan repair on a kinematic bicycle (SPEC §7).
+"""Surrogate planner, maneuver gating and plan repair on a kinematic bicycle (docs/spec.md §7).
 
 The road is straight along x in the *trusted* frame (the digital twin's corridor, held from before
 any disturbance); y is lateral, + left, 0 at the trusted lane centre. The planner sees only the

@@ -88,7 +88,7 @@ class Case:
 
     @property
     def t0_s(self) -> float | None:
-        """t0 by the SPEC §8 rule, computed from the frames (see `anchors.interaction_t0`)."""
+        """t0 by the docs/spec.md §8 rule, computed from the frames (see `anchors.interaction_t0`)."""
         from .anchors import interaction_t0
 
         return interaction_t0(self)

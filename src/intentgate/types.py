@@ -12,9 +12,9 @@ from enum import StrEnum
 
 #: Intent labels, in the fixed order of every logit / probability vector.
 LABELS: tuple[str, ...] = ("yield", "block", "merge", "pass", "uncertain")
-#: Geometric forecast modes (SPEC §5), in the fixed order of the d-table rows.
+#: Geometric forecast modes (docs/spec.md §5), in the fixed order of the d-table rows.
 MODES: tuple[str, ...] = ("opens_gap", "closes_gap", "crosses_lane", "passes_clear", "ambiguous")
-#: Semantic mode of each label (SPEC §6); ``uncertain`` has none.
+#: Semantic mode of each label (docs/spec.md §6); ``uncertain`` has none.
 SEMANTIC_MODE: dict[str, str | None] = {
     "yield": "opens_gap",
     "block": "closes_gap",
@@ -45,7 +45,7 @@ def _finite(name: str, value: float) -> None:
 
 @dataclass(frozen=True, slots=True)
 class AgentDescriptor:
-    """What perception knows about one nearby vehicle at one cycle, in the ego frame (SPEC §2).
+    """What perception knows about one nearby vehicle at one cycle, in the ego frame (docs/spec.md §2).
 
     Construction validates: non-finite values and unknown categories raise `DescriptorError`.
     Implausible-but-finite values (e.g. a 300 m/s closing speed from monocular ranging) are kept;
@@ -83,7 +83,7 @@ class AgentDescriptor:
 
 @dataclass(frozen=True, slots=True)
 class EgoState:
-    """Ego fields of the serialized record (SPEC §2)."""
+    """Ego fields of the serialized record (docs/spec.md §2)."""
 
     speed: float  # m/s, ego longitudinal speed
     lane_offset: float  # m, perceived lateral offset from the perceived lane centre, + left
@@ -108,7 +108,7 @@ class CycleInput:
 
 @dataclass(frozen=True, slots=True)
 class IntentDistribution:
-    """Calibrated intent distribution of one agent at one cycle (SPEC §4)."""
+    """Calibrated intent distribution of one agent at one cycle (docs/spec.md §4)."""
 
     agent_id: str
     probs: tuple[float, ...]  # (5,) probabilities in LABELS order, sum 1

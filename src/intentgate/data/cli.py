@@ -65,11 +65,11 @@ def _bench(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     """Add ``corpus build`` and ``corpus stats`` to the top-level subparsers."""
-    p = sub.add_parser("corpus", help="build / inspect the rule-labelled interaction corpus (SPEC §3)")
+    p = sub.add_parser("corpus", help="build / inspect the rule-labelled interaction corpus (docs/spec.md §3)")
     csub = p.add_subparsers(dest="corpus_command", metavar="ACTION", required=True)
     b = csub.add_parser("build", help="read every dataset under DATA and write the corpus",
                         description="Read scenarionet / av2 / commonroad / kitti data under DATA, label "
-                                    "windows (SPEC §3), mine interactions and write Parquet + manifest.")
+                                    "windows (docs/spec.md §3), mine interactions and write Parquet + manifest.")
     b.add_argument("data", help="data folder (e.g. ../shared/data)")
     b.add_argument("--out", required=True, help="corpus folder to write")
     b.add_argument("--engine", choices=ENGINES, default="local", help="local process pool or Ray tasks")

@@ -28,7 +28,7 @@ class _Hashable:
 class SceneConfig(_Hashable):
     """Resampling of every source onto the planning-cycle grid."""
 
-    dt: float = 0.1  # s, cycle grid step (10 Hz, SPEC §1)
+    dt: float = 0.1  # s, cycle grid step (10 Hz, docs/spec.md §1)
     max_interp_gap_s: float = 0.55  # s, a source gap longer than this stays invalid after resampling
     velocity_half_window: int = 2  # steps, half-window of the central difference for derived velocity
     min_track_steps: int = 5  # steps, shorter tracks (after resampling) are dropped
@@ -42,7 +42,7 @@ class SceneConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class DescriptorConfig(_Hashable):
-    """Descriptor extraction (SPEC §2)."""
+    """Descriptor extraction (docs/spec.md §2)."""
 
     lane_heading_tol_deg: float = 60.0  # deg, a lane point matches a vehicle only within this heading
     offroad_margin: float = 1.0  # m, beyond half a lane width + margin from any lane centre → offroad
@@ -50,18 +50,18 @@ class DescriptorConfig(_Hashable):
     lane_search_k: int = 16  # nearest lane points examined per query
     band_offroad_lanes: float = 3.0  # no map: |y| beyond this many lane widths → offroad
     band_max_yaw_rate: float = 0.1  # rad/s, no map: while the ego turns faster, lanes are `unknown`
-    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (SPEC §2)
+    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (docs/spec.md §2)
     ego_length: float = 4.7  # m, ego length where the source gives none
     ego_width: float = 1.9  # m
     max_range: float = 80.0  # m, agents farther than this from the ego are not described
-    agent_kinds: tuple[str, ...] = ("vehicle",)  # kinds that get windows (SPEC: nearby vehicles)
+    agent_kinds: tuple[str, ...] = ("vehicle",)  # kinds that get windows (docs/spec.md §2: nearby vehicles)
     hold_s: float = 3.0  # s, an agent unseen for up to this long is described as occluded (held state)
     forecast: ForecastConfig = field(default_factory=ForecastConfig)
 
 
 @dataclass(frozen=True, slots=True)
 class LabelConfig(_Hashable):
-    """The deterministic labelling rule (SPEC §3) and windowing."""
+    """The deterministic labelling rule (docs/spec.md §3) and windowing."""
 
     horizon_s: float = 2.0  # s, future looked at
     window_step_s: float = 0.5  # s, windows are taken every this often
@@ -86,7 +86,7 @@ class LabelConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class MiningConfig(_Hashable):
-    """Interaction mining (SPEC §10.2)."""
+    """Interaction mining (docs/spec.md §10.2)."""
 
     max_lateral: float = 10.0  # m, |y| at the longitudinal crossing must be below this
     min_speed: float = 1.0  # m/s, the ego or the agent must move at least this fast at t0

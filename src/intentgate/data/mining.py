@@ -1,4 +1,4 @@
-"""Interaction mining (SPEC §10.2): every pass / oncoming / overtake / merge with its t0, and the
+"""Interaction mining (docs/spec.md §10.2): every pass / oncoming / overtake / merge with its t0, and the
 nominal scenes (no block / merge / yield window).
 
 - an overlap episode (the longitudinal extents of agent and ego overlap) that ends with the agent on

@@ -1,4 +1,4 @@
-"""Temperature calibration and calibration metrics (SPEC §4): τ, NLL, accuracy, ECE, reliability.
+"""Temperature calibration and calibration metrics (docs/spec.md §4): τ, NLL, accuracy, ECE, reliability.
 
 τ is fitted by bounded NLL minimisation on the validation split: the search runs over log τ inside
 `CalibrationConfig.tau_bounds`, and τ = 1 is kept whenever the optimum is not strictly better on the fit

@@ -1,4 +1,4 @@
-"""Kinematic intent heuristic: the SPEC §3 labelling rule applied causally, as logits.
+"""Kinematic intent heuristic: the docs/spec.md §3 labelling rule applied causally, as logits.
 
 The training labels look 2.0 s into the future; this model may only look at the present record
 (which encodes the recent past through the interaction phase and the closing speed). Each rule gets a

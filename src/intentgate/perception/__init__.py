@@ -2,7 +2,7 @@
 
 Stages, one module each: ``detect`` (detector registry) → ``track`` (ByteTrack) → ``lanes`` (colour
 lane-line fits) → ``ground`` (pinhole ground plane on the lane vanishing point) → ``descriptors``
-(SPEC §2 records) → ``twin`` (bird's-eye corridor) / ``viz`` (overlay figure, annotated MP4);
+(docs/spec.md §2 records) → ``twin`` (bird's-eye corridor) / ``viz`` (overlay figure, annotated MP4);
 ``pipeline`` runs them over a clip and ``cli`` wires ``intentgate perceive``.
 
 Optional dependencies (``onnxruntime``, ``supervision``, ``cv2``, ``ultralytics``) are imported inside

@@ -163,7 +163,7 @@ class DescriptorConfig(_Hashable):
     ego_speed_mps: float = 25.0  # m/s, nominal ego speed (monocular video has no odometry)
     rate_window_s: float = 0.6  # s, window of the least-squares range-rate (closing speed) fit
     min_rate_samples: int = 4  # observations needed before a rate is reported (else 0)
-    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (SPEC §2)
+    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (docs/spec.md §2)
     edge_margin_px: float = 4.0  # px, a box within this of the left/right/bottom border is leaving view
     during_range_m: float = 4.0  # m, a contact range below this counts as longitudinal overlap
     # m, a box on the left/right/bottom border is `during` only below this contact range (a distant car

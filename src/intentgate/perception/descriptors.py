@@ -1,4 +1,4 @@
-"""Per-frame, per-vehicle descriptors (SPEC §2) from tracks, lane fits and the ground plane.
+"""Per-frame, per-vehicle descriptors (docs/spec.md §2) from tracks, lane fits and the ground plane.
 
 For each confirmed track the box's bottom edge gives the contact range; the agent's centre is half a
 class length beyond it. The lateral position comes from one bottom corner of the box put on the

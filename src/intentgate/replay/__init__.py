@@ -1,4 +1,4 @@
-"""Deterministic replay of the decision layer with latency anchors (SPEC §8)."""
+"""Deterministic replay of the decision layer with latency anchors (docs/spec.md §8)."""
 
 from ..bench import cycle_compute_ms
 from .harness import (
