@@ -72,7 +72,8 @@ def register(sub: Any) -> None:
                                     "windows (docs/spec.md §3), mine interactions and write Parquet + manifest.")
     b.add_argument("data", help="data folder (e.g. ../shared/data)")
     b.add_argument("--out", required=True, help="corpus folder to write")
-    b.add_argument("--engine", choices=ENGINES, default="local", help="local process pool or Ray tasks")
+    b.add_argument("--engine", choices=ENGINES, default="local",
+                   help="local process pool or Ray tasks (default: %(default)s)")
     b.add_argument("--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores)")
     b.add_argument("--strict", action="store_true", help="fail (write nothing) on any bad file or track")
     b.add_argument("--readers", default=None, help="comma-separated reader names (default: all)")
@@ -81,7 +82,7 @@ def register(sub: Any) -> None:
     s = csub.add_parser("stats", help="print the label distribution of a corpus",
                         description="Print the label table of a corpus and optionally write its stats JSON.")
     s.add_argument("corpus", help="corpus folder")
-    s.add_argument("--json", default=None, help="write the stats JSON here")
+    s.add_argument("--json", default=None, help="write the stats JSON here (default: not written)")
     s.set_defaults(func=_stats)
 
 
@@ -90,8 +91,8 @@ def register_bench(sub: Any) -> None:
     p = sub.add_parser("corpus", help="corpus-build throughput (windows/s), local vs Ray",
                        description="Build the corpus with each engine into a temp dir and report windows/s.")
     p.add_argument("data", help="data folder (e.g. ../shared/data)")
-    p.add_argument("--workers", type=int, default=2, help="processes / Ray CPUs")
-    p.add_argument("--engines", default="local,ray", help="comma-separated engines to time")
-    p.add_argument("--limit", type=int, default=0, help="only the first N files (0: all)")
-    p.add_argument("--json", default=None, help="write results JSON here")
+    p.add_argument("--workers", type=int, default=2, help="processes / Ray CPUs (default: %(default)s)")
+    p.add_argument("--engines", default="local,ray", help="comma-separated engines to time (default: %(default)s)")
+    p.add_argument("--limit", type=int, default=0, help="only the first N files, 0 = all (default: %(default)s)")
+    p.add_argument("--json", default=None, help="write results JSON here (default: not written)")
     p.set_defaults(func=_bench)

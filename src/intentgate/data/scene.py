@@ -80,6 +80,7 @@ class Scene:
     lanes: tuple[Lane, ...] = ()
     lines: tuple[RoadLine, ...] = ()
     issues: tuple[str, ...] = field(default_factory=tuple)  # non-fatal problems met while reading
+    library_warnings: int = 0  # known, harmless notices of a reader's library, silenced and counted
 
     @property
     def has_map(self) -> bool:

@@ -14,63 +14,98 @@ import numpy as np
 
 from ..types import LABELS
 
+#: Seconds per optimizer step of `intent train` (batch 16, SmolLM2-135M) measured on the project's
+#: 2-core CPU: 300 steps took about 27 min.
+TRAIN_S_PER_STEP_2CORE = 5.4
+
 
 def register(subparsers: Any) -> None:
-    p = subparsers.add_parser("intent", help="train, calibrate and evaluate the intent model")
+    from .train import TrainConfig
+
+    tc = TrainConfig()
+    p = subparsers.add_parser("intent", help="train, calibrate and evaluate the intent model",
+                              description="Intent model: LoRA training, temperature calibration, evaluation "
+                                          "and the classical comparison model (docs/spec.md §4).")
     sub = p.add_subparsers(dest="intent_command", metavar="ACTION", required=True)
 
-    t = sub.add_parser("train", help="LoRA fine-tuning on the corpus train split")
+    minutes = tc.max_steps * TRAIN_S_PER_STEP_2CORE / 60
+    t = sub.add_parser("train", help="LoRA fine-tuning on the corpus train split",
+                       description=f"LoRA fine-tuning of the LM intent module on the corpus train split, then τ "
+                                   f"fitted on val. Default {tc.max_steps} steps of batch {tc.batch_size}: about "
+                                   f"{minutes:.0f} min on a 2-core CPU ({TRAIN_S_PER_STEP_2CORE} s/step); "
+                                   "`--max-steps 5` is a one-minute smoke run. Checkpoints every "
+                                   f"{tc.checkpoint_every} steps; a rerun resumes.")
     t.add_argument("--corpus", required=True, help="corpus directory (windows.parquet)")
     t.add_argument("--out", required=True, help="adapter output directory")
-    t.add_argument("--base", default=None, help="local base model directory (default: SmolLM2-135M)")
-    t.add_argument("--max-steps", type=int, default=None)
-    t.add_argument("--batch-size", type=int, default=None)
-    t.add_argument("--lr", type=float, default=None, help="peak learning rate")
-    t.add_argument("--max-train-windows", type=int, default=None, help="subsample the train split")
-    t.add_argument("--record-column", default=None, help="record_v1 (default) or record_v2")
-    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--base", default=None,
+                   help="local Hugging Face causal-LM directory (default: the embedded SmolLM2-135M)")
+    t.add_argument("--max-steps", type=int, default=None, help=f"optimizer steps (default: {tc.max_steps})")
+    t.add_argument("--batch-size", type=int, default=None, help=f"records per step (default: {tc.batch_size})")
+    t.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default: {tc.learning_rate})")
+    t.add_argument("--max-train-windows", type=int, default=None,
+                   help="subsample the train split to N windows (default: all)")
+    t.add_argument("--record-column", default=None,
+                   help=f"record_v1 or record_v2 (default: {tc.record_column})")
+    t.add_argument("--seed", type=int, default=None, help=f"data order, LoRA init, dropout (default: {tc.seed})")
     t.add_argument("--no-resume", action="store_true", help="ignore existing checkpoints")
     t.add_argument("--no-calibrate", action="store_true", help="skip τ fitting on val after training")
+    t.add_argument("--json", default=None, help="write the calibration metrics JSON here (default: not written)")
     t.set_defaults(func=cmd_train)
 
-    c = sub.add_parser("calibrate", help="fit τ on the val split, store it with the adapter")
-    c.add_argument("--adapter", required=True)
-    c.add_argument("--corpus", required=True)
-    c.add_argument("--base", default=None)
-    c.add_argument("--max-windows", type=int, default=0, help="subsample val (0: all)")
+    c = sub.add_parser("calibrate", help="fit τ on the val split, store it with the adapter",
+                       description="Fit the temperature τ by NLL on the val split, store it in the adapter and "
+                                   "write ADAPTER/reliability.png.")
+    c.add_argument("--adapter", required=True, help="adapter directory (from `intent train`)")
+    c.add_argument("--corpus", required=True, help="corpus directory")
+    c.add_argument("--base", default=None, help="base model directory (default: the one the adapter names)")
+    c.add_argument("--max-windows", type=int, default=0, help="subsample val, 0 = all (default: %(default)s)")
+    c.add_argument("--json", default=None, help="write the metrics JSON here (default: not written)")
     c.set_defaults(func=cmd_calibrate)
 
-    e = sub.add_parser("eval", help="accuracy, ECE, NLL, per-label accuracy and confusion on a split")
-    e.add_argument("--adapter", default=None, help="adapter dir (default: the shipped default)")
-    e.add_argument("--model", default="lm", help="registered intent model: lm (default), classical, heuristic")
-    e.add_argument("--corpus", required=True)
-    e.add_argument("--split", default="val", choices=("val", "train", "all"))
-    e.add_argument("--base", default=None)
-    e.add_argument("--max-windows", type=int, default=0, help="subsample the split (0: all)")
-    e.add_argument("--json", default=None, help="write the metrics JSON here")
-    e.add_argument("--png", default=None, help="write a reliability diagram here")
+    e = sub.add_parser("eval", help="accuracy, ECE, NLL, per-label accuracy and confusion on a split",
+                       description="Score a corpus split with a registered intent model; print accuracy, ECE, "
+                                   "NLL, per-label accuracy and the confusion matrix (rows true, columns "
+                                   "predicted).")
+    e.add_argument("--adapter", default=None,
+                   help="adapter dir for lm, model dir for classical (default: the shipped one)")
+    e.add_argument("--model", default="lm", help="registered intent model: lm, classical, heuristic "
+                                                 "(default: %(default)s)")
+    e.add_argument("--corpus", required=True, help="corpus directory")
+    e.add_argument("--split", default="val", choices=("val", "train", "all"), help="split (default: %(default)s)")
+    e.add_argument("--base", default=None, help="base model directory (default: the one the adapter names)")
+    e.add_argument("--max-windows", type=int, default=0, help="subsample the split, 0 = all (default: %(default)s)")
+    e.add_argument("--json", default=None, help="write the metrics JSON here (default: not written)")
+    e.add_argument("--png", default=None, help="write a reliability diagram here (default: not written)")
     e.set_defaults(func=cmd_eval)
 
-    k = sub.add_parser("classical", help="fit the classical comparison model (train split, τ on val)")
-    k.add_argument("--corpus", required=True)
-    k.add_argument("--out", required=True)
-    k.add_argument("--kind", default="logreg", choices=("logreg", "hgb"))
-    k.add_argument("--class-weight", default="none", choices=("none", "balanced"))
-    k.add_argument("--record-column", default="record_v1")
+    k = sub.add_parser("classical", help="fit the classical comparison model (train split, τ on val)",
+                       description="Fit the classical intent model on the record fields (train split), τ on "
+                                   "val; a few seconds on a 2-core CPU.")
+    k.add_argument("--corpus", required=True, help="corpus directory")
+    k.add_argument("--out", required=True, help="model output directory")
+    k.add_argument("--kind", default="logreg", choices=("logreg", "hgb"),
+                   help="logistic regression or histogram gradient boosting (default: %(default)s)")
+    k.add_argument("--class-weight", default="none", choices=("none", "balanced"),
+                   help="class weighting (default: %(default)s)")
+    k.add_argument("--record-column", default="record_v1", help="corpus record column (default: %(default)s)")
+    k.add_argument("--json", default=None, help="write the metrics JSON here (default: not written)")
     k.set_defaults(func=cmd_classical)
 
 
 def register_bench(bench_subparsers: Any) -> None:
-    b = bench_subparsers.add_parser("intent", help="intent forward latency: batched+cached vs naive")
-    b.add_argument("--adapter", default=None)
-    b.add_argument("--base", default=None)
-    b.add_argument("--calls", type=int, default=200)
-    b.add_argument("--agents", type=int, default=4, help="agents per call (one cycle)")
-    b.add_argument("--naive-calls", type=int, default=30, help="calls of the naive baseline")
+    b = bench_subparsers.add_parser("intent", help="intent forward latency: batched+cached vs naive",
+                                    description="LM intent forward latency per cycle: batched + KV-cached "
+                                                "prefix vs one naive forward per agent; medians and ratio.")
+    b.add_argument("--adapter", default=None, help="adapter directory (default: the shipped adapter)")
+    b.add_argument("--base", default=None, help="base model directory (default: the one the adapter names)")
+    b.add_argument("--calls", type=int, default=200, help="timed calls (default: %(default)s)")
+    b.add_argument("--agents", type=int, default=4, help="agents per call, one cycle (default: %(default)s)")
+    b.add_argument("--naive-calls", type=int, default=30, help="calls of the naive baseline (default: %(default)s)")
     b.add_argument("--corpus", default=None, help="draw records from this corpus (default: synthetic)")
-    b.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"))
-    b.add_argument("--int8", action="store_true")
-    b.add_argument("--json", default=None)
+    b.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"),
+                   help="weights dtype (default: %(default)s)")
+    b.add_argument("--int8", action="store_true", help="dynamic int8 quantisation of the linear layers")
+    b.add_argument("--json", default=None, help="write the result JSON here (default: not written)")
     b.set_defaults(func=cmd_bench)
 
 
@@ -95,11 +130,43 @@ def _subsample(split: Any, n: int, seed: int = 0) -> Any:
 
 
 def _dump(obj: dict[str, Any], path: str | None) -> None:
-    text = json.dumps(obj, indent=1)
+    """Write the full JSON to ``path`` (stdout gets the human summary instead)."""
+    if "confusion" in obj:
+        obj = obj | {"confusion_axes": {"rows": "true label", "columns": "predicted label", "order": list(LABELS)}}
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(text + "\n")
-    print(text)
+        Path(path).write_text(json.dumps(obj, indent=1) + "\n")
+        print(f"wrote {path}")
+
+
+def format_metrics(m: dict[str, Any]) -> str:
+    """Human summary of an evaluation: one headline, a per-label table, the labelled confusion matrix.
+
+    >>> z = {"model": "heuristic", "split": "val", "n": 3, "accuracy": 2 / 3, "ece": 0.1, "nll": 0.9, "tau": 1.0,
+    ...      "per_label": {k: {"n": 1 if k in ("pass", "block", "yield") else 0, "accuracy": 1.0} for k in LABELS},
+    ...      "confusion": [[1, 0, 0, 0, 0], [0, 1, 0, 0, 0], [0] * 5, [0, 0, 0, 0, 1], [0] * 5]}
+    >>> print(format_metrics(z).splitlines()[0])
+    heuristic on val (3 windows): accuracy 0.667  ECE 0.100  NLL 0.900  τ 1.000
+    """
+    head = (f"{m['model']} on {m.get('split', '?')} ({m['n']} windows): accuracy {m['accuracy']:.3f}  "
+            f"ECE {m['ece']:.3f}  NLL {m['nll']:.3f}  τ {m['tau']:.3f}")
+    lines = [head]
+    if "nll_at_tau1" in m:
+        lines.append(f"at τ = 1: NLL {m['nll_at_tau1']:.3f}" + (f"  ECE {m['ece_at_tau1']:.3f}"
+                                                                 if "ece_at_tau1" in m else ""))
+    conf = m.get("confusion")
+    if conf:
+        w = max(9, *(len(x) for x in LABELS)) + 1
+        lines.append("")
+        corner = "true / predicted"
+        lines.append(f"{corner:<{w + 8}}" + "".join(f"{x:>{w}}" for x in LABELS) + f"{'n':>7}{'acc':>7}")
+        for lab, row in zip(LABELS, conf, strict=True):
+            pl = m.get("per_label", {}).get(lab, {})
+            acc = pl.get("accuracy", float("nan"))
+            acc_s = "-" if acc != acc else f"{acc:.2f}"
+            lines.append(f"{lab:<{w + 8}}" + "".join(f"{v:>{w}}" for v in row) + f"{pl.get('n', sum(row)):>7}"
+                         f"{acc_s:>7}")
+    return "\n".join(lines)
 
 
 def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows: int) -> dict[str, Any]:
@@ -143,12 +210,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"intentgate: trained {res.steps} steps ({res.s_per_step:.2f} s/step, resumed from {res.resumed_from})"
           f", final loss {res.final_loss:.4f} → {res.out}")
     if res.steps >= cfg.max_steps and not args.no_calibrate:
-        _dump(_calibrate_adapter(Path(args.out), args.corpus, args.base, 0), None)
+        m = _calibrate_adapter(Path(args.out), args.corpus, args.base, 0)
+        print(format_metrics(m))
+        _dump(m, args.json)
     return 0
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    _dump(_calibrate_adapter(Path(args.adapter), args.corpus, args.base, args.max_windows), None)
+    m = _calibrate_adapter(Path(args.adapter), args.corpus, args.base, args.max_windows)
+    print(format_metrics(m))
+    print(f"τ stored in {args.adapter}; reliability diagram {Path(args.adapter) / 'reliability.png'}")
+    _dump(m, args.json)
     return 0
 
 
@@ -185,6 +257,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out = {"model": model.model_id, "adapter": adapter} | m.to_dict() | {"split": args.split}
     if args.png:
         reliability_diagram(z, split.labels, model.tau, args.png)
+    print(format_metrics(out))
     _dump(out, args.json)
     return 0
 
@@ -208,7 +281,10 @@ def cmd_classical(args: argparse.Namespace) -> int:
         "corpus_hash": corpus_hash(args.corpus), "train_windows": len(tr.records)}
     m.save(args.out, metrics)
     loaded = ClassicalIntentModel.load(args.out)
-    _dump({"model": loaded.model_id, "adapter": str(args.out)} | metrics, None)
+    out = {"model": loaded.model_id, "adapter": str(args.out)} | metrics
+    print(f"fitted {cfg.kind} on {len(tr.records)} train windows in {fit_s:.1f} s → {args.out}")
+    print(format_metrics(out))
+    _dump(out, args.json)
     return 0
 
 
@@ -273,8 +349,29 @@ def cmd_bench(args: argparse.Namespace) -> int:
            "naive_calls": len(naive), "load_s": round(load_s, 3), "dtype": str(model.dtype).replace("torch.", ""),
            "int8": args.int8, "threads": _threads(), "records": "corpus" if args.corpus else "synthetic",
            "cycle_note": note}
+    print(format_bench(out))
     _dump(out, args.json)
     return 0
+
+
+def format_bench(r: dict[str, Any]) -> str:
+    """Human summary of `bench intent`: medians, the ratio against the naive baseline, the cycle figure.
+
+    >>> print(format_bench({"model": "m", "calls": 2, "agents_per_call": 4, "median_ms": 10.0, "p90_ms": 12.0,
+    ...       "naive_median_ms": 30.0, "speedup_vs_naive": 3.0, "cycle_median_ms": 11.0, "naive_calls": 2,
+    ...       "load_s": 1.0, "dtype": "float32", "int8": False, "threads": 2, "records": "synthetic",
+    ...       "cycle_note": "n"}).splitlines()[2])
+      batched + KV cache   median   10.0 ms  p90   12.0 ms  (2 calls)
+    """
+    return "\n".join([
+        f"bench intent: {r['model']} ({r['dtype']}{', int8' if r['int8'] else ''}, {r['threads']} threads, "
+        f"load {r['load_s']:.1f} s)",
+        f"{r['agents_per_call']} agents per call, {r['records']} records",
+        f"  batched + KV cache   median {r['median_ms']:6.1f} ms  p90 {r['p90_ms']:6.1f} ms  ({r['calls']} calls)",
+        f"  naive, per agent     median {r['naive_median_ms']:6.1f} ms  ({r['naive_calls']} calls)",
+        f"  ratio naive / batched: {r['speedup_vs_naive']:.2f}x",
+        f"  cycle (intent + gate + repair) median {r['cycle_median_ms']:.1f} ms: {r['cycle_note']}",
+    ])
 
 
 def _threads() -> int:

@@ -162,12 +162,9 @@ class Renderer:
         self.video_path = out / "annotated.mp4"
         self.twin_view = TwinView(height_px=int(self.h * 0.7), width_px=int(self.h * 0.35))
         if video:
-            import cv2
+            from .video import VideoWriter
 
-            self.writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter.fourcc(*"mp4v"), source.fps,
-                                          (self.w, self.h))
-            if not self.writer.isOpened():
-                self.writer = None
+            self.writer = VideoWriter(self.video_path, source.fps, (self.w, self.h))
         g = geom.ground
         self.side = {
             "video": Path(str(source.path)).name,
@@ -203,8 +200,9 @@ class Renderer:
     def close(self) -> dict[str, Any]:
         pics: dict[str, Any] = {}
         if self.writer is not None:
-            self.writer.release()
+            self.writer.close()
             pics["video"] = str(self.video_path)
+            pics["video_codec"] = self.writer.codec
         figs = []
         for c in sorted(self.cands.values(), key=lambda c: c.frame):
             p = self.out / f"figure_frame_{c.frame:05d}.png"

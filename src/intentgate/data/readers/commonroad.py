@@ -6,6 +6,9 @@ lifetime."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +30,38 @@ TYPE_MAP: dict[str, str] = {
 MARKING: dict[str, str] = {"dashed": "broken", "broad_dashed": "broken", "solid": "solid",
                            "broad_solid": "solid", "no_marking": "none", "unknown": "unknown"}
 SOURCE = "commonroad-ngsim"
+#: Loggers of commonroad-io whose known notices are silenced at the reader and counted instead.
+QUIET_LOGGERS: tuple[str, ...] = ("commonroad.common.reader.file_reader_xml",)
+#: A silenced notice contains one of these (2020a-format intersections mapped to the new format).
+KNOWN_NOTICES: tuple[str, ...] = ("is of deprecated format",)
+
+
+class _CountNotices(logging.Filter):
+    """Swallow and count the known commonroad-io notices; let every other record through."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if any(k in record.getMessage() for k in KNOWN_NOTICES):
+            self.count += 1
+            return False
+        return True
+
+
+@contextlib.contextmanager
+def count_known_notices() -> Iterator[_CountNotices]:
+    """Silence `KNOWN_NOTICES` of `QUIET_LOGGERS` inside the block; ``.count`` says how many there were."""
+    f = _CountNotices()
+    loggers = [logging.getLogger(n) for n in QUIET_LOGGERS]
+    for lg in loggers:
+        lg.addFilter(f)
+    try:
+        yield f
+    finally:
+        for lg in loggers:
+            lg.removeFilter(f)
 
 
 def discover(root: Path) -> list[str]:
@@ -51,7 +86,8 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     """One XML file → ``cfg.commonroad_egos`` scenes (one per pseudo-ego)."""
     reader_mod = require("commonroad.common.file_reader", "commonroad-io", path)
     try:
-        scenario, _ = reader_mod.CommonRoadFileReader(path).open()
+        with count_known_notices() as notices:
+            scenario, _ = reader_mod.CommonRoadFileReader(path).open()
     except Exception as exc:  # noqa: BLE001 - XML/parse errors of every kind mean a damaged file
         raise SceneError(path, f"cannot parse CommonRoad XML ({type(exc).__name__}: {exc})") from None
     dt = float(scenario.dt)
@@ -109,7 +145,7 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
         ego = check_ego(path, ego, cfg.scene)
         sid = f"{SOURCE}/{stem}" if n == 0 else f"{SOURCE}/{stem}#ego{ego_raw[0]}"
         scenes.append(Scene(SOURCE, sid, path, t_grid, ego, tuple(agents), tuple(lanes), tuple(lines),
-                            tuple(sc_issues)))
+                            tuple(sc_issues), library_warnings=notices.count))
     return scenes
 
 
