@@ -21,6 +21,8 @@ from .config import PERCEPTION_V2, PRESETS, PerceptionConfig
 
 #: Default detector weights, relative to the working directory (the shared data beside the repo).
 DEFAULT_WEIGHTS = str(Path("..") / "shared" / "data" / "weights" / "yolox_nano.onnx")
+#: Default YOLOv8n weights of the optional ultralytics comparison in ``bench perception``.
+DEFAULT_ULTRALYTICS_WEIGHTS = str(Path("..") / "shared" / "data" / "weights" / "yolov8n_int8.tflite")
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -38,7 +40,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="camera height above the road, m (default: %(default)s)")
     p.add_argument("--hfov", type=float, default=PERCEPTION_V2.camera.hfov_deg,
                    help="horizontal field of view, deg (default: %(default)s); ignored with --fx")
-    p.add_argument("--fx", type=float, default=None, help="focal length, px (intrinsics instead of --hfov)")
+    p.add_argument("--fx", type=float, default=None,
+                   help="focal length, px, intrinsics instead of --hfov (default: from --hfov)")
     p.add_argument("--cx", type=float, default=None, help="principal-point column, px (default: image centre)")
     p.add_argument("--ego-speed", type=float, default=PERCEPTION_V2.descriptors.ego_speed_mps,
                    help="nominal ego speed written to the descriptors, m/s (default: %(default)s)")
@@ -46,8 +49,10 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="lane fit order: 1 straight, 2 second order (default: %(default)s)")
     p.add_argument("--threads", type=int, default=PERCEPTION_V2.detector.threads,
                    help="detector threads (default: %(default)s)")
-    p.add_argument("--fps", type=float, default=None, help="override the video frame rate, frames/s")
-    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--fps", type=float, default=None,
+                   help="override the video frame rate, frames/s (default: the file's rate)")
+    p.add_argument("--max-frames", type=int, default=None,
+                   help="stop after this many frames (default: all; 100 in bench perception)")
 
 
 def config_from_args(args: argparse.Namespace) -> PerceptionConfig:
@@ -94,21 +99,35 @@ def cmd_perceive(args: argparse.Namespace) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text + "\n")
     if not args.quiet:
-        print(text)
+        print(format_summary(result))
     return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import run_bench
+    from .bench import format_bench, run_bench
 
     if not Path(args.weights).is_file():
         raise FileNotFoundError(f"detector weights not found: {args.weights} (pass --weights PATH)")
     res = run_bench(args.video, args.weights, config_from_args(args), frames=args.max_frames or 100,
-                    repeats=args.repeats)
-    print(json.dumps(res, indent=2))
+                    repeats=args.repeats, compare_ultralytics=not args.no_ultralytics,
+                    ultralytics_weights=args.ultralytics_weights)
+    print(format_bench(res))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
     return 0
+
+
+def format_summary(r: dict[str, Any]) -> str:
+    """Human summary of `perceive`: frames, lanes, tracks, fps and where the outputs are."""
+    fps = r["stage_fps"]
+    lw = f"{r['lane_width_m']:.2f} m" if r.get("lane_width_m") is not None else "n/a"
+    out = Path(r["descriptors_path"]).parent
+    return (f"perceived {Path(r['video']).name}: {r['frames']} frames at {r['fps_video']:.1f} fps, lane fits "
+            f"{100 * r['lane_fit_rate']:.0f} %, lane width {lw}, horizon {r['horizon_px']:.0f} px, "
+            f"{r['tracks']} tracks, {r['detections']} detections ({r['detector']})\n"
+            f"speed: {fps['total']:.1f} fps end to end (detect {fps['detect']:.1f}, track {fps['track']:.1f}, "
+            f"lanes {fps['lanes']:.1f} fps)\n"
+            f"wrote {r['descriptors_path']}, {out / 'summary.json'} and the pictures in {out}/")
 
 
 def register(subparsers: Any) -> None:
@@ -119,11 +138,11 @@ def register(subparsers: Any) -> None:
                     "descriptors (JSON Lines) and pictures to --out, a summary to --json.")
     _add_common(p)
     p.add_argument("--out", required=True, help="output folder (descriptors.jsonl, figures, annotated.mp4)")
-    p.add_argument("--json", default=None, help="write the summary JSON here")
+    p.add_argument("--json", default=None, help="write the summary JSON here (default: not written)")
     p.add_argument("--figure-frames", default=None,
                    help="comma-separated frame indices for the overlay figure (default: one per third)")
     p.add_argument("--no-figures", action="store_true", help="skip the overlay figures")
-    p.add_argument("--no-video", action="store_true", help="skip the annotated MP4")
+    p.add_argument("--no-video", action="store_true", help="skip the annotated MP4 (H.264)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary on stdout")
     p.set_defaults(func=cmd_perceive)
 
@@ -135,5 +154,9 @@ def register_bench(bench_subparsers: Any) -> None:
         description="Time lanes, detect, track and descriptors per frame on a clip; print medians.")
     _add_common(p)
     p.add_argument("--repeats", type=int, default=3, help="passes over the frames (default: %(default)s)")
-    p.add_argument("--json", default=None, help="write the result JSON here")
+    p.add_argument("--ultralytics-weights", default=DEFAULT_ULTRALYTICS_WEIGHTS,
+                   help="YOLOv8n weights for the ultralytics track() comparison, run when the optional extra is "
+                        "installed (default: %(default)s)")
+    p.add_argument("--no-ultralytics", action="store_true", help="skip the ultralytics comparison")
+    p.add_argument("--json", default=None, help="write the result JSON here (default: not written)")
     p.set_defaults(func=cmd_bench, max_frames=100)

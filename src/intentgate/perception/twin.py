@@ -42,8 +42,9 @@ class TwinView:
         return int(round(self.width_px / 2 - y_rel * sx)), int(round(self.height_px - (x + self.behind_m) * sy))
 
 
-def render_twin(rec: FrameRecord, lane_width_m: float | None, view: TwinView = TwinView()) -> np.ndarray:
-    """Bird's-eye corridor image of one frame.
+def render_twin(rec: FrameRecord, lane_width_m: float | None, view: TwinView = TwinView(),
+                caption: bool = True) -> np.ndarray:
+    """Bird's-eye corridor image of one frame (``caption``: write "bird's-eye corridor" in a bottom strip).
 
     Returns:
         (view.height_px, view.width_px, 3) uint8 BGR.
@@ -68,7 +69,8 @@ def render_twin(rec: FrameRecord, lane_width_m: float | None, view: TwinView = T
                 cv2.line(img, (col, r), (col, r + 12), (255, 255, 255), 2)
     for xm in range(10, int(view.ahead_m) + 1, 10):
         _, row = view.to_px(xm, 0)
-        cv2.putText(img, f"{xm}m", (2, row + 4), cv2.FONT_HERSHEY_PLAIN, 0.8, (30, 30, 30), 1)
+        if row >= 10:  # a label cut by the top edge is left out
+            cv2.putText(img, f"{xm}m", (2, row + 4), cv2.FONT_HERSHEY_PLAIN, 0.8, (30, 30, 30), 1)
     lane_c = -(rec.ego_lane_offset or 0.0)  # lane-centre lateral position relative to the ego, m
     ego_len, ego_w = 4.6, 1.85
     e0 = view.to_px(0.0, ego_w / 2 - lane_c)
@@ -82,5 +84,8 @@ def render_twin(rec: FrameRecord, lane_width_m: float | None, view: TwinView = T
         colour = (150, 150, 150) if a.range_noise else LANE_COLOURS.get(d.lane, (160, 160, 160))
         cv2.rectangle(img, p0, p1, colour, 1 if d.occluded else -1)
         cv2.putText(img, d.agent_id, (p1[0] + 2, p0[1] - 2), cv2.FONT_HERSHEY_PLAIN, 0.9, (255, 255, 255), 1)
-    cv2.putText(img, "bird's-eye corridor", (4, view.height_px - 6), cv2.FONT_HERSHEY_PLAIN, 0.9, (20, 20, 20), 1)
+    if caption:
+        cv2.rectangle(img, (0, view.height_px - 16), (view.width_px, view.height_px), (235, 235, 235), -1)
+        cv2.putText(img, "bird's-eye corridor", (4, view.height_px - 4), cv2.FONT_HERSHEY_PLAIN, 0.9,
+                    (20, 20, 20), 1)
     return img

@@ -83,10 +83,18 @@ def records_text(rec: FrameRecord, max_agents: int = 6) -> list[str]:
     out = []
     for a in agents:
         s = serialize(a.descriptor, ego, forecast(a.descriptor, ego, fcfg), scfg)
-        out.append(f"agent {a.descriptor.agent_id}" + (" [range noise]" if a.range_noise else "") + ":")
+        out.append(f"agent {a.descriptor.agent_id}" + (" [range noise]" if a.range_noise else "")
+                   + (f" [no box: {no_box_reason(a)}]" if a.box is None else "") + ":")
         for part in s.split("|"):
             out.extend("  " + chunk for chunk in _wrap(part.strip(), 64))
     return out
+
+
+def no_box_reason(a: Any) -> str:
+    """Why an agent listed in a frame's records has no box in the image."""
+    if a.descriptor.occluded:
+        return "left the view, carried (occluded) at constant rates"
+    return "not detected this frame, held estimate"
 
 
 def _wrap(text: str, width: int) -> list[str]:
@@ -102,7 +110,11 @@ def _wrap(text: str, width: int) -> list[str]:
 
 def save_figure(path: Path, frame: np.ndarray, lane: LaneFrame, rec: FrameRecord, horizon_v: float,
                 roi_rows: tuple[float, float], side: dict[str, str], lane_width_m: float | None) -> Path:
-    """Fig.-2-style PNG: overlay left, serialized records + clip geometry + bird's-eye twin right."""
+    """Fig.-2-style PNG: overlay left, bird's-eye twin in the middle, serialized records + geometry right.
+
+    Every panel is sized to its content (the text column to its longest line), so there is no empty
+    gap; an agent in the records without a box in the image says why.
+    """
     import cv2
     import matplotlib
 
@@ -110,29 +122,36 @@ def save_figure(path: Path, frame: np.ndarray, lane: LaneFrame, rec: FrameRecord
     import matplotlib.pyplot as plt
 
     over = draw_overlay(frame, lane, rec, horizon_v, roi_rows)
-    twin = render_twin(rec, lane_width_m)
+    twin = render_twin(rec, lane_width_m, TwinView(width_px=280, height_px=560), caption=False)
     h, w = frame.shape[:2]
-    fig_h = 5.6
-    img_w = fig_h * 0.9 * w / h
-    fig = plt.figure(figsize=(img_w + 5.4 + 1.6, fig_h), dpi=120)
-    gs = fig.add_gridspec(1, 3, width_ratios=[img_w, 5.4, 1.6], wspace=0.02, left=0.01, right=0.99,
-                          top=0.93, bottom=0.02)
-    ax = fig.add_subplot(gs[0, 0])
-    ax.imshow(cv2.cvtColor(over, cv2.COLOR_BGR2RGB))
-    ax.set_axis_off()
-    ax.set_title(f"perception stack, frame {rec.frame}: detection + ByteTrack ids, lane fits, horizon, "
-                 "ground-plane range", fontsize=9)
-    tx = fig.add_subplot(gs[0, 1])
-    tx.set_axis_off()
     lines = [f"{k}: {v}" for k, v in side.items()]
     fw = f"{rec.lane_width_m:.2f} m" if rec.lane_width_m is not None else "no fit"
     lines += [f"lane width (this frame): {fw}", f"lane valid: {rec.lane_valid}", "", "serialized records:"]
     lines += records_text(rec) or ["  (no agents)"]
-    tx.text(0.02, 1.0, "\n".join(lines[:60]), va="top", ha="left", family="monospace", fontsize=6.8,
-            transform=tx.transAxes)
-    bx = fig.add_subplot(gs[0, 2])
+    lines = lines[:60]
+    font_pt = 7.0
+    fig_h = 5.6
+    img_w = (fig_h - 0.5) * w / h
+    twin_w = (fig_h - 0.7) * twin.shape[1] / twin.shape[0]
+    text_w = 0.62 * font_pt / 72 * max(len(s) for s in lines) + 0.2  # monospace advance ≈ 0.6 em
+    total = img_w + twin_w + text_w + 0.5
+    fig = plt.figure(figsize=(total, fig_h), dpi=120)
+    gs = fig.add_gridspec(1, 3, width_ratios=[img_w, twin_w, text_w], wspace=0.04, left=0.005, right=0.995,
+                          top=0.92, bottom=0.03)
+    ax = fig.add_subplot(gs[0, 0])
+    ax.imshow(cv2.cvtColor(over, cv2.COLOR_BGR2RGB))
+    ax.set_axis_off()
+    ax.set_title(f"frame {rec.frame}: detection + ByteTrack ids, lane fits, horizon, ground-plane range",
+                 fontsize=9)
+    bx = fig.add_subplot(gs[0, 1])
     bx.imshow(cv2.cvtColor(twin, cv2.COLOR_BGR2RGB))
-    bx.set_axis_off()
+    bx.set_xticks([])
+    bx.set_yticks([])
+    bx.set_title("bird's-eye corridor\n(ego at the bottom)", fontsize=8)
+    tx = fig.add_subplot(gs[0, 2])
+    tx.set_axis_off()
+    tx.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", family="monospace", fontsize=font_pt,
+            transform=tx.transAxes)
     fig.savefig(path)
     plt.close(fig)
     return path
