@@ -92,7 +92,14 @@ def test_replay_progress_on_stderr(tmp_path: Path, monkeypatch: pytest.MonkeyPat
 def test_h264_writer_and_gate_overlay(tmp_path: Path) -> None:
     pytest.importorskip("av", reason="the H.264 writer needs PyAV (perception extra)")
     pytest.importorskip("cv2", reason="the overlay needs OpenCV (perception extra)")
-    from intentgate.perception.video import RISK_STYLE, VideoWriter, overlay_gate_state, probe_codec, read_frames
+    from intentgate.perception.video import (
+        RISK_STYLE,
+        VideoWriter,
+        banner_height,
+        overlay_gate_state,
+        probe_codec,
+        read_frames,
+    )
 
     src = tmp_path / "src.mp4"
     with VideoWriter(src, 10.0, (161, 121)) as w:  # odd sizes are cropped to even for yuv420p
@@ -106,11 +113,13 @@ def test_h264_writer_and_gate_overlay(tmp_path: Path) -> None:
                               theta=(0.35, 0.25), label="v2b full")
     assert probe_codec(dest) == "h264"
     out = list(read_frames(dest))
-    assert len(out) == 12
-    for k, state in ((1, "green"), (10, "red")):
-        banner = out[k][2:6, 100:110].reshape(-1, 3).mean(0)  # a patch of the banner left of the s̄ bar
-        want = np.array(RISK_STYLE[state][0], float)
-        assert np.abs(banner - (0.35 * 20 * k + 0.65 * want)).max() < 30, (state, banner)
+    bh = banner_height(120)
+    assert len(out) == 12 and out[0].shape == (120 + bh, 160, 3)
+    for k, state in ((1, "green"), (5, "yellow"), (10, "red")):
+        banner = out[k][1:3, 90:100].reshape(-1, 3).mean(0)  # a patch of the banner left of the s̄ bar
+        assert np.abs(banner - np.array(RISK_STYLE[state][0], float)).max() < 25, (state, banner)
+        body = out[k][bh + 10:, :].mean()  # the frame below the banner is untouched (grey level 20 k)
+        assert abs(body - 20 * k) < 12, (k, body)  # lossy x264 at crf 23
     with pytest.raises(ValueError):
         overlay_gate_state(src, tmp_path / "x.mp4", [], [], 0.1, theta=(0.35, 0.25))
 

@@ -151,14 +151,17 @@ def _fps(path: str | Path) -> float:
 
 def draw_gate_banner(img: np.ndarray, risk: str, s_bar: float, theta: tuple[float, float], label: str,
                      t: float) -> np.ndarray:
-    """Draw the G/Y/R banner and an s̄ bar (with θ_on / θ_off ticks) across the top of a BGR frame, in place."""
+    """The frame with a G/Y/R banner strip on top: state, s̄, label, t and an s̄ bar with θ_on / θ_off ticks.
+
+    Returns a new ``(H + banner, W, 3) uint8`` BGR image (the frame itself is not covered).
+    """
     import cv2
 
     h, w = img.shape[:2]
     colour, letter = RISK_STYLE.get(risk, RISK_STYLE["off"])
-    bh = max(28, h // 14)
-    band = img[:bh]
-    band[:] = (0.35 * band + 0.65 * np.array(colour, np.float64)).astype(np.uint8)
+    bh = banner_height(h)
+    img = np.concatenate([np.empty((bh, w, 3), np.uint8), img], axis=0)
+    img[:bh] = colour
     font = cv2.FONT_HERSHEY_SIMPLEX
     scale = bh / 40
     cv2.putText(img, letter, (8, int(bh * 0.8)), font, scale * 1.3, (255, 255, 255), 3, cv2.LINE_AA)
@@ -169,16 +172,21 @@ def draw_gate_banner(img: np.ndarray, risk: str, s_bar: float, theta: tuple[floa
     cv2.rectangle(img, (x0, y0), (x1, y1), (255, 255, 255), 1)
     fill = x0 + int((x1 - x0) * min(max(s_bar, 0.0), 1.0))
     cv2.rectangle(img, (x0, y0), (fill, y1), (255, 255, 255), -1)
-    for th, col in zip(theta, ((40, 40, 198), (37, 168, 249)), strict=True):
+    for th, width in zip(theta, (3, 1), strict=True):  # θ_on thick, θ_off thin, dark on every banner colour
         xt = x0 + int((x1 - x0) * th)
-        cv2.line(img, (xt, y0 - 4), (xt, y1 + 4), col, 2)
+        cv2.line(img, (xt, y0 - 4), (xt, y1 + 4), (20, 20, 20), width)
     return img
+
+
+def banner_height(frame_height: int) -> int:
+    """Px height of the gate banner strip for a frame ``frame_height`` px tall (even, for yuv420p)."""
+    return 2 * max(14, frame_height // 28)
 
 
 def overlay_gate_state(video: str | Path, dest: str | Path, risk: Sequence[str], s_bar: Sequence[float],
                        dt: float, theta: tuple[float, float], label: str = "", t_offset: float = 0.0,
                        n_frames: int | None = None) -> Path:
-    """Re-encode ``video`` as H.264 with the per-cycle gate state drawn on every frame.
+    """Re-encode ``video`` as H.264 with the per-cycle gate state in a banner above every frame.
 
     Args:
         video: the replayed clip (``annotated.mp4`` from ``perceive`` or the source clip).
@@ -201,9 +209,10 @@ def overlay_gate_state(video: str | Path, dest: str | Path, risk: Sequence[str],
                 break
             t = i / fps - t_offset
             k = min(max(int(math.floor(t / dt + 1e-9)), 0), len(risk) - 1)
+            out = draw_gate_banner(im, risk[k], float(s_bar[k]), theta, label, t)
             if writer is None:
-                writer = VideoWriter(dest, fps, (im.shape[1], im.shape[0]))
-            writer.write(draw_gate_banner(im.copy(), risk[k], float(s_bar[k]), theta, label, t))
+                writer = VideoWriter(dest, fps, (out.shape[1], out.shape[0]))
+            writer.write(out)
     finally:
         if writer is not None:
             writer.close()
