@@ -1,4 +1,4 @@
-"""Deterministic replay of the cycle step with latency anchors (SPEC §8).
+"""Deterministic replay of the cycle step with latency anchors (docs/spec.md §8).
 
 The cycle itself is `intentgate.cycle`; this package is the closed loop around it (`harness`), the
 per-cycle logs (`log`), the outcome table (`summary`) and descriptor-file cases (`descriptors`).
