@@ -110,14 +110,14 @@ class GateConfig(_Hashable):
 class SerializerConfig(_Hashable):
     """Fixed-schema text record (SPEC §2)."""
 
-    version: int = 1  # 1: paper's frozen serializer (prints everything); 2: marks noise
+    version: int = 1  # 1: paper's frozen serializer (prints everything); 2: marks noise; 3: v2, compact layout
     max_abs_closing_speed: float = 60.0  # m/s, v2 plausibility bound
     max_range: float = 80.0  # m, v2 plausibility bound on |x|, |y| (monocular)
     max_abs_lateral: float = 30.0  # m, v2 plausibility bound on |y|
 
     def __post_init__(self) -> None:
-        if self.version not in (1, 2):
-            raise ValueError(f"serializer version must be 1 or 2, got {self.version}")
+        if self.version not in (1, 2, 3):
+            raise ValueError(f"serializer version must be 1, 2 or 3, got {self.version}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,3 +232,6 @@ register_config(ExperimentConfig(name="v2b", gate=GATE_V2B, serializer=Serialize
 # Ours, the "next freeze" the paper announces: v2b gate + serializer v2 (implausible values → noise).
 register_config(ExperimentConfig(name="v2c", gate=dataclasses.replace(GATE_V2B, version="v2c"),
                                  serializer=SerializerConfig(version=2)))
+# Ours: v2c with serializer v3 (v2's noise marking, compact layout: ~33 instead of 85 tokens for the LM).
+register_config(ExperimentConfig(name="v2d", gate=dataclasses.replace(GATE_V2B, version="v2d"),
+                                 serializer=SerializerConfig(version=3)))

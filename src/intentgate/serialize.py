@@ -2,7 +2,13 @@ r"""The fixed-schema text record: the only thing the intent model sees (SPEC §2
 
 Same field order, units and number formatting every time. Version 1 prints every value (the paper's
 frozen serializer: a 299.7 m/s closing speed reaches the model); version 2 writes ``noise`` for values
-outside the plausibility bounds of `SerializerConfig`.
+outside the plausibility bounds of `SerializerConfig`. Version 3 (ours) is version 2's content in a
+compact layout: the same fields in the same order, positional, without keys, units or ``+`` signs,
+every number a signed integer in the unit of its printed precision (speed dm/s, offset cm, lateral
+rate cm/s, lon/lat dm, closing dm/s, heading deg), the forecast mode by its first word. A v1 record is
+85 SmolLM2 tokens, the same content in v3 about 33 (`tests/test_serialize_v3.py` measures it). The
+digits of a v3 number are the digits of the v1/v2 number without its decimal point, so `reencode`
+turns a v1/v2 record into v3 (and back) losslessly: ``serialize(.., v3) == reencode(serialize(.., v2), 3)``.
 
 >>> from intentgate.types import AgentDescriptor, EgoState
 >>> a = AgentDescriptor("7", 12.0, 3.5, 39.8, 180.0, "oncoming", False, "pre")
@@ -11,6 +17,8 @@ outside the plausibility bounds of `SerializerConfig`.
 ego speed=+20.0m/s offset=-0.10m lat_rate=+0.00m/s
 agent lon=+12.0m lat=+3.5m closing=+39.8m/s heading=+180deg lane=oncoming occluded=0 phase=pre
 pi_pred=passes_clear
+>>> serialize(a, e, "passes_clear", SerializerConfig(version=3))
+'200 -10 0 | 120 35 398 180 oncoming 0 pre passes'
 """
 
 from __future__ import annotations
@@ -26,40 +34,65 @@ NOISE = "noise"
 SCHEMA = "ego speed={speed} offset={offset} lat_rate={lat_rate} | agent lon={lon} lat={lat} " \
          "closing={closing} heading={heading} lane={lane} occluded={occluded} phase={phase} " \
          "| pi_pred={pi_pred}"
+#: v3 layout: ego block, ``|``, agent block and the forecast word (positional, space separated).
+SCHEMA_V3 = "{speed} {offset} {lat_rate} | {lon} {lat} {closing} {heading} {lane} {occluded} {phase} {pi_pred}"
+#: v3 word of each forecast mode (its first word; a bijection with MODES).
+MODE_WORD_V3: dict[str, str] = {m: m.split("_")[0] for m in MODES}
+_WORD_MODE_V3 = {w: m for m, w in MODE_WORD_V3.items()}
+#: Printed decimals of each numeric field in v1/v2 (v3 prints the same digits as an integer).
+DECIMALS: dict[str, int] = {"speed": 1, "offset": 2, "lat_rate": 2, "lon": 1, "lat": 1, "closing": 1, "heading": 0}
+#: Unit of each numeric field: v1/v2 (SI) and v3 (the printed precision).
+UNITS_V1: dict[str, str] = {"speed": "m/s", "offset": "m", "lat_rate": "m/s", "lon": "m", "lat": "m",
+                            "closing": "m/s", "heading": "deg"}
+UNITS_V3: dict[str, str] = {"speed": "dm/s", "offset": "cm", "lat_rate": "cm/s", "lon": "dm", "lat": "dm",
+                            "closing": "dm/s", "heading": "deg"}
+_FIELDS = ("speed", "offset", "lat_rate", "lon", "lat", "closing", "heading")
+assert len(set(MODE_WORD_V3.values())) == len(MODES)
 
 
 def _num(v: float, fmt: str, unit: str) -> str:
     return f"{v:{fmt}}{unit}"
 
 
+def _int_digits(v: float, decimals: int) -> str:
+    """The v1/v2 digits of ``v`` at ``decimals`` without the point, as an integer (``-0`` → ``0``).
+
+    >>> _int_digits(-0.004, 2), _int_digits(12.04, 1), _int_digits(-3.25, 2)
+    ('0', '120', '-325')
+    """
+    return str(int(f"{v:.{decimals}f}".replace(".", "")))
+
+
+def _values(agent: AgentDescriptor, ego: EgoState) -> dict[str, float]:
+    return {"speed": ego.speed, "offset": ego.lane_offset, "lat_rate": ego.committed_lateral_rate,
+            "lon": agent.x, "lat": agent.y, "closing": agent.closing_speed, "heading": agent.heading_offset}
+
+
 def serialize(agent: AgentDescriptor, ego: EgoState, pi_pred: str, cfg: SerializerConfig) -> str:
     """One agent's record as fixed-schema text (no trailing newline)."""
     if pi_pred not in MODES:
         raise ValueError(f"pi_pred must be one of {MODES}, got {pi_pred!r}")
+    vals = _values(agent, ego)
+    bounds = {"lon": cfg.max_range, "lat": cfg.max_abs_lateral, "closing": cfg.max_abs_closing_speed}
 
-    def bounded(v: float, bound: float, fmt: str, unit: str) -> str:
-        if cfg.version >= 2 and abs(v) > bound:
+    def field(name: str) -> str:
+        v = vals[name]
+        if cfg.version >= 2 and name in bounds and abs(v) > bounds[name]:
             return NOISE
-        return _num(v, fmt, unit)
+        if cfg.version == 3:
+            return _int_digits(v, DECIMALS[name])
+        return _num(v, f"+.{DECIMALS[name]}f", UNITS_V1[name])
 
-    return SCHEMA.format(
-        speed=_num(ego.speed, "+.1f", "m/s"),
-        offset=_num(ego.lane_offset, "+.2f", "m"),
-        lat_rate=_num(ego.committed_lateral_rate, "+.2f", "m/s"),
-        lon=bounded(agent.x, cfg.max_range, "+.1f", "m"),
-        lat=bounded(agent.y, cfg.max_abs_lateral, "+.1f", "m"),
-        closing=bounded(agent.closing_speed, cfg.max_abs_closing_speed, "+.1f", "m/s"),
-        heading=_num(agent.heading_offset, "+.0f", "deg"),
-        lane=agent.lane,
-        occluded=int(agent.occluded),
-        phase=agent.phase,
-        pi_pred=pi_pred,
-    )
+    if cfg.version == 3:
+        return SCHEMA_V3.format(**{k: field(k) for k in _FIELDS}, lane=agent.lane, occluded=int(agent.occluded),
+                                phase=agent.phase, pi_pred=MODE_WORD_V3[pi_pred])
+    return SCHEMA.format(**{k: field(k) for k in _FIELDS}, lane=agent.lane, occluded=int(agent.occluded),
+                         phase=agent.phase, pi_pred=pi_pred)
 
 
 @dataclass(frozen=True, slots=True)
 class ParsedRecord:
-    """A record read back from its text; ``None`` marks a ``noise`` field."""
+    """A record read back from its text, in SI units; ``None`` marks a ``noise`` field."""
 
     ego_speed: float  # m/s
     ego_offset: float  # m
@@ -72,6 +105,7 @@ class ParsedRecord:
     occluded: bool
     phase: str
     pi_pred: str
+    layout: int = 1  # 1: the v1/v2 keyed layout; 3: the v3 positional layout
 
 
 _RE = re.compile(
@@ -79,6 +113,11 @@ _RE = re.compile(
     r"agent lon=(?P<lon>noise|\S+?m) lat=(?P<lat>noise|\S+?m) closing=(?P<closing>noise|\S+?m/s) "
     r"heading=(?P<heading>\S+?)deg lane=(?P<lane>\w+) occluded=(?P<occ>[01]) phase=(?P<phase>\w+) "
     r"\| pi_pred=(?P<pi>\w+)$"
+)
+_INT = r"-?\d+"
+_RE_V3 = re.compile(
+    rf"(?P<speed>{_INT}) (?P<offset>{_INT}) (?P<lat_rate>{_INT}) \| (?P<lon>noise|{_INT}) (?P<lat>noise|{_INT}) "
+    rf"(?P<closing>noise|{_INT}) (?P<heading>{_INT}) (?P<lane>\w+) (?P<occ>[01]) (?P<phase>\w+) (?P<pi>\w+)$"
 )
 
 
@@ -91,15 +130,93 @@ def _f(tok: str, unit: str) -> float | None:
     return v
 
 
+def record_layout(text: str) -> int:
+    """1 for the keyed v1/v2 layout (``ego speed=…``), 3 for the v3 positional one; raises if neither."""
+    s = text.strip()
+    if s.startswith("ego speed="):
+        return 1
+    if re.match(r"-?\d", s):
+        return 3
+    raise ValueError(f"record is in no known serializer layout: {text[:120]!r}")
+
+
 def parse_record(text: str) -> ParsedRecord:
-    """Inverse of `serialize` (to the printed precision); raises `ValueError` on malformed text."""
-    m = _RE.match(text.strip())
+    """Inverse of `serialize` (to the printed precision), either layout; raises `ValueError` on malformed text."""
+    s = text.strip()
+    m = _RE.match(s)
+    layout = 1
+    if m is None:
+        m = _RE_V3.match(s)
+        layout = 3
     if m is None:
         raise ValueError(f"record does not match the fixed schema: {text[:120]!r}")
     g = m.groupdict()
     lane, phase, pi = g["lane"], g["phase"], g["pi"]
+    if layout == 3:
+        pi = _WORD_MODE_V3.get(pi, "?")
     if lane not in LANES or phase not in PHASES or pi not in MODES:
         raise ValueError(f"record has an unknown category: {text[:120]!r}")
-    speed, offset, lat_rate, heading = (float(g[k]) for k in ("speed", "offset", "lat_rate", "heading"))
-    return ParsedRecord(speed, offset, lat_rate, _f(g["lon"], "m"), _f(g["lat"], "m"),
-                        _f(g["closing"], "m/s"), heading, lane, g["occ"] == "1", phase, pi)
+    if layout == 3:
+        num = {k: (None if g[k] == NOISE else int(g[k]) / 10 ** DECIMALS[k]) for k in _FIELDS}
+    else:
+        num = {k: _f(g[k], UNITS_V1[k]) if k in ("lon", "lat", "closing")
+               else float(g[k]) for k in _FIELDS}
+    for k in ("speed", "offset", "lat_rate", "heading"):
+        if not math.isfinite(num[k]):  # type: ignore[arg-type]
+            raise ValueError(f"non-finite value in record: {text[:120]!r}")
+    return ParsedRecord(num["speed"], num["offset"], num["lat_rate"], num["lon"],  # type: ignore[arg-type]
+                        num["lat"], num["closing"], num["heading"], lane, g["occ"] == "1",  # type: ignore[arg-type]
+                        phase, pi, layout)
+
+
+def _digits(g: dict[str, str], k: str, layout: int) -> str:
+    """One numeric field's text in the other layout (digits unchanged, only the point and unit move)."""
+    tok = g[k]
+    if tok == NOISE:
+        return NOISE
+    d = DECIMALS[k]
+    if layout == 1:  # → v3
+        body = tok[: -len(UNITS_V1[k])] if tok.endswith(UNITS_V1[k]) else tok
+        return str(int(body.replace(".", "")))
+    n = int(tok)  # → v1/v2
+    sign = "-" if n < 0 else "+"
+    a = str(abs(n)).rjust(d + 1, "0")
+    body = f"{a[:-d]}.{a[-d:]}" if d else a
+    return f"{sign}{body}{UNITS_V1[k]}"
+
+
+def reencode(text: str, layout: int) -> str:
+    """The same record in ``layout`` (1: keyed v1/v2, 3: compact v3), digit for digit; ``noise`` stays.
+
+    Only the layout changes, never the content (up to the sign of a printed zero: v1's ``-0.00m`` comes back
+    as ``+0.00m``): a v1 record's implausible value stays a number.
+
+    >>> r = "ego speed=+20.0m/s offset=-0.10m lat_rate=+0.00m/s | agent lon=+12.0m lat=noise " \\
+    ...     "closing=+39.8m/s heading=-5deg lane=left occluded=1 phase=post | pi_pred=closes_gap"
+    >>> reencode(r, 3)
+    '200 -10 0 | 120 noise 398 -5 left 1 post closes'
+    >>> reencode(reencode(r, 3), 1) == r
+    True
+    """
+    if layout not in (1, 3):
+        raise ValueError(f"layout must be 1 (v1/v2) or 3 (v3), got {layout}")
+    s = text.strip()
+    m = _RE.match(s)
+    src = 1
+    if m is None:
+        m = _RE_V3.match(s)
+        src = 3
+    if m is None:
+        raise ValueError(f"record does not match the fixed schema: {text[:120]!r}")
+    if src == layout:
+        return s
+    g = m.groupdict()
+    num = {k: _digits(g, k, src) for k in _FIELDS}
+    if layout == 3:
+        if g["pi"] not in MODE_WORD_V3:
+            raise ValueError(f"record has an unknown forecast mode: {text[:120]!r}")
+        return SCHEMA_V3.format(**num, lane=g["lane"], occluded=g["occ"], phase=g["phase"],
+                                pi_pred=MODE_WORD_V3[g["pi"]])
+    if g["pi"] not in _WORD_MODE_V3:
+        raise ValueError(f"record has an unknown forecast word: {text[:120]!r}")
+    return SCHEMA.format(**num, lane=g["lane"], occluded=g["occ"], phase=g["phase"], pi_pred=_WORD_MODE_V3[g["pi"]])

@@ -27,11 +27,24 @@ def register(subparsers: Any) -> None:
     t.add_argument("--batch-size", type=int, default=None)
     t.add_argument("--lr", type=float, default=None, help="peak learning rate")
     t.add_argument("--max-train-windows", type=int, default=None, help="subsample the train split")
-    t.add_argument("--record-column", default=None, help="record_v1 (default) or record_v2")
+    t.add_argument("--preset", default="v1", choices=("v1", "v3"),
+                   help="v1: record_v1 + the v1 prompt (default); v3: compact record_v3 + its prompt (TRAIN_V3)")
+    t.add_argument("--record-column", default=None, help="record_v1, record_v2 or record_v3")
     t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--warmup-steps", type=int, default=None)
+    t.add_argument("--checkpoint-every", type=int, default=None, help="steps between resumable checkpoints")
+    t.add_argument("--eval-every", type=int, default=0, help="steps between val-loss lines in train_log.jsonl")
+    t.add_argument("--eval-windows", type=int, default=0, help="val windows per evaluation (0: all)")
     t.add_argument("--no-resume", action="store_true", help="ignore existing checkpoints")
     t.add_argument("--no-calibrate", action="store_true", help="skip τ fitting on val after training")
     t.set_defaults(func=cmd_train)
+
+    x = sub.add_parser("export", help="write an adapter from a training checkpoint (e.g. out/checkpoints/best)")
+    x.add_argument("--checkpoint", required=True, help="checkpoint dir, or a training --out dir (its best/latest)")
+    x.add_argument("--out", required=True, help="adapter output directory")
+    x.add_argument("--corpus", default=None, help="the corpus it was trained on (checked against its hash)")
+    x.add_argument("--base", default=None)
+    x.set_defaults(func=cmd_export)
 
     c = sub.add_parser("calibrate", help="fit τ on the val split, store it with the adapter")
     c.add_argument("--adapter", required=True)
@@ -86,12 +99,10 @@ def score(model: Any, records: Sequence[str], batch_size: int = 32, progress: bo
 
 
 def _subsample(split: Any, n: int, seed: int = 0) -> Any:
-    from .train import Split
-
     if not n or len(split.records) <= n:
         return split
     idx = np.sort(np.random.default_rng(seed).choice(len(split.records), n, replace=False))
-    return Split(tuple(split.records[i] for i in idx), split.labels[idx], tuple(split.sources[i] for i in idx))
+    return split.subset(idx)
 
 
 def _dump(obj: dict[str, Any], path: str | None) -> None:
@@ -127,23 +138,38 @@ def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows
 
 # -- commands ----------------------------------------------------------------------------------
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import TrainConfig, train
+    from .train import TRAIN_V3, TrainConfig, train
 
     changes: dict[str, Any] = {}
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
-                      ("seed", "seed")):
+                      ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v
     if args.base is not None:
         changes["base"] = Path(args.base).name if Path(args.base).is_dir() else args.base
-    cfg = dataclasses.replace(TrainConfig(), **changes)
-    res = train(cfg, args.corpus, args.out, base=args.base, resume=not args.no_resume)
+    cfg = dataclasses.replace(TRAIN_V3 if args.preset == "v3" else TrainConfig(), **changes)
+    res = train(cfg, args.corpus, args.out, base=args.base, resume=not args.no_resume, eval_every=args.eval_every,
+                eval_windows=args.eval_windows)
     print(f"intentgate: trained {res.steps} steps ({res.s_per_step:.2f} s/step, resumed from {res.resumed_from})"
           f", final loss {res.final_loss:.4f} → {res.out}")
     if res.steps >= cfg.max_steps and not args.no_calibrate:
         _dump(_calibrate_adapter(Path(args.out), args.corpus, args.base, 0), None)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .train import best_checkpoint, export_checkpoint
+
+    ck = Path(args.checkpoint)
+    if not (ck / "state.json").is_file():
+        found = best_checkpoint(ck)
+        if found is None:
+            raise FileNotFoundError(f"{ck}: not a checkpoint and holds no checkpoints/")
+        ck = found
+    out = export_checkpoint(ck, args.out, args.corpus, base=args.base)
+    print(f"intentgate: exported {ck} → {out}")
     return 0
 
 

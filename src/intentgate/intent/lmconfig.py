@@ -1,0 +1,128 @@
+"""Frozen configurations shared by the LM intent module, its training and its export (no torch needed).
+
+`PromptConfig` (the text around a record) and `TrainConfig` (everything that determines an adapter)
+live here so that `intentgate.intent.lm` and `intentgate.intent.train` both import them without
+importing each other. `RECORD_COLUMNS` maps a corpus record column to the serializer that wrote it.
+
+>>> column_serializer("record_v3").version
+3
+>>> TRAIN_V3.record_column, TRAIN_V3.prompt.cue
+('record_v3', ' intent:')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..config import SerializerConfig, content_hash
+from ..types import LABELS
+
+#: Registered name of the embedded default base model.
+DEFAULT_BASE = "smollm2-135m-instruct"
+#: Corpus record column → serializer version that wrote it (v3 is derived from v2 at read time).
+RECORD_COLUMNS: dict[str, int] = {"record_v1": 1, "record_v2": 2, "record_v3": 3}
+
+
+def column_serializer(column: str) -> SerializerConfig:
+    """The `SerializerConfig` of a corpus record column; unknown columns raise `ValueError`."""
+    try:
+        return SerializerConfig(version=RECORD_COLUMNS[column])
+    except KeyError:
+        raise ValueError(f"unknown record column {column!r}; known: {sorted(RECORD_COLUMNS)}") from None
+
+
+@dataclass(frozen=True, slots=True)
+class PromptConfig:
+    """The fixed prompt around one record; part of the adapter's configuration hash."""
+
+    prefix: str = "Classify the other vehicle's intent as yield, block, merge, pass or uncertain.\n"
+    cue: str = "\nIntent:"  # appended to the record; label logits are read at its last token
+    label_words: tuple[str, ...] = LABELS  # words scored, in LABELS order
+    label_lead: str = " "  # leading text of every label word (a space keeps them single tokens)
+    max_record_tokens: int = 192  # tokens, record + cue; a longer record raises ContextLengthError
+
+    def __post_init__(self) -> None:
+        if len(self.label_words) != len(LABELS):
+            raise ValueError(f"label_words must have {len(LABELS)} entries")
+        if self.max_record_tokens < 8:
+            raise ValueError("max_record_tokens must be >= 8")
+
+    def content_hash(self) -> str:
+        return content_hash(self)
+
+
+def prompt_from_dict(d: dict[str, Any]) -> PromptConfig:
+    """Inverse of ``dataclasses.asdict`` for `PromptConfig` (lists back to tuples)."""
+    d = dict(d)
+    d["label_words"] = tuple(d.get("label_words", LABELS))
+    return PromptConfig(**d)
+
+
+#: Prompt of the v3 (compact) records: a 2-token answer cue instead of 4; 64 tokens is 2x a v3 record.
+PROMPT_V3 = PromptConfig(cue=" intent:", max_record_tokens=64)
+
+
+@dataclass(frozen=True, slots=True)
+class TrainConfig:
+    """Everything that determines an adapter; its content hash names the adapter."""
+
+    base: str = DEFAULT_BASE  # base model id (DEFAULT_BASE or a local directory's name)
+    record_column: str = "record_v1"  # corpus column the model reads (serializer version, RECORD_COLUMNS)
+    lora_r: int = 16  # LoRA rank (paper: 16)
+    lora_alpha: int = 32  # LoRA alpha (paper: 32)
+    lora_dropout: float = 0.05  # dropout on the LoRA input
+    target_modules: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj")  # paper: q/k/v/o
+    loss: str = "label"  # "label": CE over the 5 label logits; "vocab": CE over the vocabulary
+    learning_rate: float = 5e-4  # peak AdamW learning rate
+    weight_decay: float = 0.0  # AdamW weight decay
+    warmup_steps: int = 20  # steps of linear warm-up, then cosine decay to 10 %
+    batch_size: int = 16  # records per optimizer step
+    max_steps: int = 300  # optimizer steps
+    max_grad_norm: float = 1.0  # gradient clipping
+    class_weighting: str = "sqrt_inv"  # "none" or "sqrt_inv" (weight ∝ 1/sqrt(class frequency))
+    max_train_windows: int = 0  # subsample the train split to this many windows (0: all)
+    seed: int = 0  # data order, LoRA init, dropout
+    checkpoint_every: int = 25  # steps between checkpoints
+    autocast_bf16: bool = True  # bf16 autocast where supported (fp32 master weights)
+    prompt: PromptConfig = field(default_factory=PromptConfig)
+
+    def __post_init__(self) -> None:
+        if self.loss not in ("label", "vocab"):
+            raise ValueError(f"loss must be 'label' or 'vocab', got {self.loss!r}")
+        if self.class_weighting not in ("none", "sqrt_inv"):
+            raise ValueError(f"class_weighting must be 'none' or 'sqrt_inv', got {self.class_weighting!r}")
+        if self.lora_r <= 0 or self.batch_size <= 0 or self.max_steps <= 0 or self.checkpoint_every <= 0:
+            raise ValueError("lora_r, batch_size, max_steps and checkpoint_every must be positive")
+        if not self.target_modules:
+            raise ValueError("target_modules must name at least one projection")
+        column_serializer(self.record_column)
+
+    @property
+    def serializer(self) -> SerializerConfig:
+        """The serializer that wrote the records this adapter reads."""
+        return column_serializer(self.record_column)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["target_modules"] = list(self.target_modules)
+        d["prompt"]["label_words"] = list(self.prompt.label_words)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        names = {f.name for f in dataclasses.fields(TrainConfig)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields {sorted(unknown)}")
+        if "target_modules" in d:
+            d["target_modules"] = tuple(d["target_modules"])
+        if "prompt" in d:
+            d["prompt"] = prompt_from_dict(d["prompt"])
+        return TrainConfig(**d)
+
+
+#: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
+TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")
