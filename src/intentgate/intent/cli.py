@@ -44,13 +44,31 @@ def register(subparsers: Any) -> None:
     t.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default: {tc.learning_rate})")
     t.add_argument("--max-train-windows", type=int, default=None,
                    help="subsample the train split to N windows (default: all)")
+    t.add_argument("--preset", default="v1", choices=("v1", "v3"),
+                   help="v1: record_v1 + the v1 prompt; v3: compact record_v3 + its prompt (default: %(default)s)")
     t.add_argument("--record-column", default=None,
-                   help=f"record_v1 or record_v2 (default: {tc.record_column})")
+                   help=f"record_v1, record_v2 or record_v3 (default: the preset's, {tc.record_column} for v1)")
     t.add_argument("--seed", type=int, default=None, help=f"data order, LoRA init, dropout (default: {tc.seed})")
+    t.add_argument("--warmup-steps", type=int, default=None, help=f"LR warm-up steps (default: {tc.warmup_steps})")
+    t.add_argument("--checkpoint-every", type=int, default=None,
+                   help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
+    t.add_argument("--eval-every", type=int, default=0,
+                   help="steps between val-loss lines in train_log.jsonl, 0 = none (default: %(default)s)")
+    t.add_argument("--eval-windows", type=int, default=0,
+                   help="val windows per evaluation, 0 = all (default: %(default)s)")
     t.add_argument("--no-resume", action="store_true", help="ignore existing checkpoints")
     t.add_argument("--no-calibrate", action="store_true", help="skip τ fitting on val after training")
     t.add_argument("--json", default=None, help="write the calibration metrics JSON here (default: not written)")
     t.set_defaults(func=cmd_train)
+
+    x = sub.add_parser("export", help="write an adapter from a training checkpoint (e.g. out/checkpoints/best)",
+                       description="Write a loadable adapter from a training checkpoint (its best or latest).")
+    x.add_argument("--checkpoint", required=True, help="checkpoint dir, or a training --out dir (its best/latest)")
+    x.add_argument("--out", required=True, help="adapter output directory")
+    x.add_argument("--corpus", default=None,
+                   help="the corpus it was trained on, checked against its hash (default: not checked)")
+    x.add_argument("--base", default=None, help="base model directory (default: the one the checkpoint names)")
+    x.set_defaults(func=cmd_export)
 
     c = sub.add_parser("calibrate", help="fit τ on the val split, store it with the adapter",
                        description="Fit the temperature τ by NLL on the val split, store it in the adapter and "
@@ -121,14 +139,12 @@ def score(model: Any, records: Sequence[str], batch_size: int = 32, progress: bo
 
 
 def _subsample(split: Any, n: int, seed: int = 0) -> Any:
-    from .train import Split
-
     if n < 0:
         raise ValueError(f"--max-windows must be >= 0 (0: all), got {n}")
     if not n or len(split.records) <= n:
         return split
     idx = np.sort(np.random.default_rng(seed).choice(len(split.records), n, replace=False))
-    return Split(tuple(split.records[i] for i in idx), split.labels[idx], tuple(split.sources[i] for i in idx))
+    return split.subset(idx)
 
 
 def _dump(obj: dict[str, Any], path: str | None) -> None:
@@ -196,25 +212,40 @@ def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows
 
 # -- commands ----------------------------------------------------------------------------------
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import TrainConfig, train
+    from .train import TRAIN_V3, TrainConfig, train
 
     changes: dict[str, Any] = {}
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
-                      ("seed", "seed")):
+                      ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v
     if args.base is not None:
         changes["base"] = Path(args.base).name if Path(args.base).is_dir() else args.base
-    cfg = dataclasses.replace(TrainConfig(), **changes)
-    res = train(cfg, args.corpus, args.out, base=args.base, resume=not args.no_resume)
+    cfg = dataclasses.replace(TRAIN_V3 if args.preset == "v3" else TrainConfig(), **changes)
+    res = train(cfg, args.corpus, args.out, base=args.base, resume=not args.no_resume, eval_every=args.eval_every,
+                eval_windows=args.eval_windows)
     print(f"intentgate: trained {res.steps} steps ({res.s_per_step:.2f} s/step, resumed from {res.resumed_from})"
           f", final loss {res.final_loss:.4f} → {res.out}")
     if res.steps >= cfg.max_steps and not args.no_calibrate:
         m = _calibrate_adapter(Path(args.out), args.corpus, args.base, 0)
         print(format_metrics(m))
         _dump(m, args.json)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .train import best_checkpoint, export_checkpoint
+
+    ck = Path(args.checkpoint)
+    if not (ck / "state.json").is_file():
+        found = best_checkpoint(ck)
+        if found is None:
+            raise FileNotFoundError(f"{ck}: not a checkpoint and holds no checkpoints/")
+        ck = found
+    out = export_checkpoint(ck, args.out, args.corpus, base=args.base)
+    print(f"intentgate: exported {ck} → {out}")
     return 0
 
 
