@@ -36,10 +36,10 @@ from intentgate.types import LABELS, LANES, PHASES
 from .config import SCHEMA_VERSION, CorpusConfig
 from .descriptors import SceneFeatures, describe, held_state, scene_features
 from .labels import FutureKinematics, cap_majority, find_duplicates, label_future, scene_fingerprint, split_scenes
-from .lanepath import EgoLanePaths
+from .lanepath import EgoLanePaths, agent_lane_track
 from .mining import Interaction, mine_interactions, nominal_scenes
 from .readers import discover_all, get_reader
-from .scene import Scene, SceneError, wrap_angle
+from .scene import Scene, SceneError
 from .store import check_out, commit_corpus, verified_file
 
 #: windows.parquet columns, in order, with their Arrow types.
@@ -103,22 +103,6 @@ def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, lane: 
         lat, half, hoff = lane[0][sl], lane[1][sl], lane[2][sl]
     return FutureKinematics(f.x[i, sl], lat, half, hoff, f.rng[i, sl], f.speed[i, sl], obs, cfg.scene.dt,
                             lane is not None)
-
-
-def agent_lane_track(paths: EgoLanePaths, k: int, xy: np.ndarray, heading: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(T,) lat (m), half width (m), |heading offset| (deg) of one agent against the ego lane of cycle ``k``
-    at every cycle (None where that ego lane is unknown); NaN positions give NaN."""
-    path = paths.path(k)
-    if path is None:
-        return None
-    ok = np.isfinite(xy).all(1) & np.isfinite(heading)
-    lat, half, hoff = np.full(len(xy), np.nan), np.full(len(xy), np.nan), np.full(len(xy), np.nan)
-    if ok.any():
-        _, d, hw, tangent = path.frenet(xy[ok])
-        lat[ok], half[ok] = d, hw
-        hoff[ok] = np.abs(np.degrees(wrap_angle(heading[ok] - tangent)))
-    return lat, half, hoff
 
 
 def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import CorpusConfig
-from .scene import Scene, resample_polyline
+from .scene import Scene, resample_polyline, wrap_angle
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,4 +215,20 @@ class EgoLanePaths:
         return LanePath.from_polyline(pts[keep], wid[keep], lc.lane_path_extension)
 
 
-__all__ = ["EgoLanePaths", "LanePath"]
+def agent_lane_track(paths: EgoLanePaths, k: int, xy: np.ndarray, heading: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(T,) lat (m), half width (m), |heading offset| (deg) of one agent against the ego lane of cycle ``k``
+    at every cycle (None where that ego lane is unknown); NaN positions give NaN."""
+    path = paths.path(k)
+    if path is None:
+        return None
+    ok = np.isfinite(xy).all(1) & np.isfinite(heading)
+    lat, half, hoff = np.full(len(xy), np.nan), np.full(len(xy), np.nan), np.full(len(xy), np.nan)
+    if ok.any():
+        _, d, hw, tangent = path.frenet(xy[ok])
+        lat[ok], half[ok] = d, hw
+        hoff[ok] = np.abs(np.degrees(wrap_angle(heading[ok] - tangent)))
+    return lat, half, hoff
+
+
+__all__ = ["EgoLanePaths", "LanePath", "agent_lane_track"]

@@ -6,7 +6,9 @@ nominal scenes (no block / merge / yield window).
   ``oncoming`` if the agent drives the other way, ``overtake`` if it came from behind and ends ahead
   (it overtakes the ego), ``pass`` if it came from ahead and ends behind (the ego passes it);
 - an agent that enters the ego lane and stays ``LabelConfig.merge_dwell_s`` is a ``merge`` at t0 = the
-  first cycle in the ego lane.
+  first cycle in the ego lane, with the labelling rule's lane-relative definition (docs/spec.md §3): the
+  ego lane of the cycle before (`lanepath.EgoLanePaths`), closing laterally, heading within
+  ``LabelConfig.merge_max_heading_deg`` of the lane and speed at least ``LabelConfig.merge_min_speed``.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import CorpusConfig
-from .descriptors import LANE_EGO, LANE_LEFT, LANE_RIGHT, SceneFeatures
+from .descriptors import SceneFeatures, held_state
+from .lanepath import EgoLanePaths, agent_lane_track
 from .scene import Scene
 
 KINDS: tuple[str, ...] = ("pass", "oncoming", "overtake", "merge")
@@ -36,7 +39,9 @@ class Interaction:
 
 def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[Interaction]:
     """All interactions of one scene, ordered by agent then t0."""
-    mc, dc = cfg.mining, cfg.descriptors
+    mc, dc, lc = cfg.mining, cfg.descriptors, cfg.label
+    paths = EgoLanePaths(scene, cfg)
+    tracks = {a.track_id: a for a in scene.agents if a.kind in dc.agent_kinds}
     dwell = max(1, int(round(cfg.label.merge_dwell_s / cfg.scene.dt)))
     out: list[Interaction] = []
     T = len(scene.t)
@@ -65,12 +70,22 @@ def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list
             else:
                 kind = "overtake" if after > 0 else "pass"
             out.append(Interaction(scene.source, scene.scene_id, aid, kind, float(scene.t[end])))
-        lane = f.lane[i]
+        tr = tracks[aid]
+        xy, heading, _, _ = held_state(tr, cfg.scene.dt, dc.hold_s)
+        per_lane: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray] | None] = {}
         for k in range(1, T - dwell + 1):
-            if (lane[k - 1] in (LANE_LEFT, LANE_RIGHT) and pres[k - 1]
-                    and (lane[k:k + dwell] == LANE_EGO).all()
-                    and abs(f.road_lat[i, k - 1]) > abs(f.road_lat[i, k])
-                    and f.rng[i, k] <= dc.max_range
+            if not (pres[k - 1] and pres[k:k + dwell].all()) or f.rng[i, k] > dc.max_range:
+                continue
+            key = paths.key(k - 1)
+            if key not in per_lane:
+                per_lane[key] = agent_lane_track(paths, k - 1, xy, heading)
+            lane = per_lane[key]
+            if lane is None:
+                continue
+            lat, half, hoff = lane
+            inside = np.abs(lat[k - 1:k + dwell]) <= half[k - 1:k + dwell]
+            if (not inside[0] and inside[1:].all() and abs(lat[k - 1]) > abs(lat[k])
+                    and hoff[k] <= lc.merge_max_heading_deg and f.speed[i, k] >= lc.merge_min_speed
                     and max(f.ego_speed[k], f.speed[i, k]) >= mc.min_speed):
                 out.append(Interaction(scene.source, scene.scene_id, aid, "merge", float(scene.t[k])))
     return sorted(out, key=lambda r: (r.agent_id, r.t0, r.kind))
