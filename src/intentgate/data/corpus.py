@@ -107,7 +107,7 @@ def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, lane: 
 
 def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
                                                                                  dict[str, int]]:
-    """Labelled windows of one scene (SPEC §3): every ``window_step_s`` for every described agent.
+    """Labelled windows of one scene (docs/spec.md §3): every ``window_step_s`` for every described agent.
 
     Returns the rows and diagnostics: ``truncated`` (windows skipped because the agent's track ends inside
     the horizon), ``velocities_repaired`` (track steps of the scene whose annotated velocity the positions

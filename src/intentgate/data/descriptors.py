@@ -1,5 +1,5 @@
-"""Descriptor extraction from a `Scene` (SPEC §2): ego-frame kinematics, lane assignment from the map,
-interaction phase and t0, occlusion from validity, and π_pred from the core forecast (SPEC §5).
+"""Descriptor extraction from a `Scene` (docs/spec.md §2): ego-frame kinematics, lane assignment from the map,
+interaction phase and t0, occlusion from validity, and π_pred from the core forecast (docs/spec.md §5).
 
 `scene_features` computes every per-agent, per-cycle quantity once, vectorised; `describe` turns one
 (agent, cycle) into the core `AgentDescriptor` / `EgoState` pair.
@@ -218,7 +218,7 @@ def scene_features(scene: Scene, cfg: CorpusConfig) -> SceneFeatures:
 
 
 def describe(f: SceneFeatures, i: int, k: int, cfg: CorpusConfig) -> tuple[AgentDescriptor, EgoState, str]:
-    """Core records for agent ``i`` at cycle ``k`` plus its π_pred (SPEC §5)."""
+    """Core records for agent ``i`` at cycle ``k`` plus its π_pred (docs/spec.md §5)."""
     from intentgate.types import PHASES
 
     agent = AgentDescriptor(

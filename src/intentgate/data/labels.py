@@ -1,4 +1,4 @@
-"""The deterministic labelling rule (SPEC §3), windowing, majority cap and the by-scene split.
+"""The deterministic labelling rule (docs/spec.md §3), windowing, majority cap and the by-scene split.
 
 For an agent at time t, over its future kinematics on [t, t + 2.0 s]. Lateral positions are measured
 against the ego lane at t (`lanepath.LanePath`: map lanes / lanelets chained along the ego's route, or
@@ -115,7 +115,7 @@ def _is_block(fk: FutureKinematics, cfg: LabelConfig) -> bool:
 
 
 def label_future(fk: FutureKinematics, cfg: LabelConfig) -> str:
-    """The SPEC §3 label of one window; steps 0 and -1 must be valid (the caller checks coverage)."""
+    """The docs/spec.md §3 label of one window; steps 0 and -1 must be valid (the caller checks coverage)."""
     if not (fk.valid[0] and fk.valid[-1]):
         raise ValueError("the first and last step of a labelling window must be observed")
     if _is_merge(fk, cfg):
