@@ -9,6 +9,7 @@ from intentgate.data.config import CorpusConfig, LabelConfig, SceneConfig
 from intentgate.data.corpus import label_windows
 from intentgate.data.descriptors import scene_features
 from intentgate.data.labels import find_duplicates, scene_fingerprint, split_scenes
+from intentgate.data.mining import mine_interactions
 from intentgate.data.scene import Scene, Track, grid, resample_track
 from test_data_helpers import make_scene, straight_track
 
@@ -30,13 +31,17 @@ def path_track(tid: str, s: np.ndarray, path, length: float = 4.5) -> Track:
 
 def test_a_real_merge_is_merge():
     merger = straight_track("mrg", 15, 3.5, 10, T, vy=-0.7, heading=-0.07)
-    assert "merge" in labels_of(make_scene([merger], T), "mrg").values()
+    sc = make_scene([merger], T)
+    assert "merge" in labels_of(sc, "mrg").values()
+    assert [i.kind for i in mine_interactions(sc, scene_features(sc, CFG), CFG)] == ["merge"]
 
 
 def test_parked_car_beside_the_road_never_merges():
     # parked at the lane line, its position jitters inward (0.3 m/s) while it stands still
     parked = straight_track("prk", 60, 2.4, 0.0, T, vy=-0.3)
-    assert "merge" not in labels_of(make_scene([parked], T), "prk").values()
+    sc = make_scene([parked], T)
+    assert "merge" not in labels_of(sc, "prk").values()
+    assert not [i for i in mine_interactions(sc, scene_features(sc, CFG), CFG) if i.kind == "merge"]
 
 
 def test_crossing_car_through_or_leaving_the_corridor_never_merges():
@@ -78,6 +83,7 @@ def test_ego_lane_change_is_not_a_merge():
     sc = Scene(sc.source, sc.scene_id, sc.path, T, ego, sc.agents, sc.lanes)
     labels = labels_of(sc, "lead")
     assert labels and "merge" not in labels.values()
+    assert not [i for i in mine_interactions(sc, scene_features(sc, CFG), CFG) if i.kind == "merge"]
 
 
 def test_truncated_future_is_skipped_and_counted():
