@@ -36,7 +36,7 @@ from intentgate.types import LABELS, LANES, PHASES
 from .config import SCHEMA_VERSION, CorpusConfig
 from .descriptors import SceneFeatures, describe, held_state, scene_features
 from .labels import FutureKinematics, cap_majority, find_duplicates, label_future, scene_fingerprint, split_scenes
-from .lanepath import EgoLanePaths, agent_lane_track
+from .lanepath import EgoLanePaths
 from .mining import Interaction, mine_interactions, nominal_scenes
 from .readers import discover_all, get_reader
 from .scene import Scene, SceneError
@@ -89,20 +89,16 @@ class ItemResult:
     seconds: float = 0.0  # s, wall-clock of this item (reported, never written)
 
 
-def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, lane: tuple[np.ndarray, ...] | None,
+def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, paths: EgoLanePaths, xy: np.ndarray,
                        cfg: CorpusConfig) -> FutureKinematics:
-    """The labelling future of agent ``i`` from cycle ``k``: lane-relative lateral offsets against the ego
-    lane at ``k`` (``lane``: the agent's (T,) lat, half width, heading offset against that lane, or None
-    where it is unknown), ego-relative longitudinal position and gap at each step."""
+    """The labelling future of agent ``i`` from cycle ``k``: lateral offsets against the ego lane at ``k``
+    (world-anchored for the whole window) of its world positions ``xy`` (T, 2), heading offsets to the ego
+    and the ego-relative longitudinal position and gap at each step."""
     H = int(round(cfg.label.horizon_s / cfg.scene.dt))
     sl = slice(k, k + H + 1)
-    n = H + 1
-    if lane is None:
-        lat, half, hoff = np.full(n, np.inf), np.zeros(n), np.zeros(n)
-    else:
-        lat, half, hoff = lane[0][sl], lane[1][sl], lane[2][sl]
-    return FutureKinematics(f.x[i, sl], lat, half, hoff, f.rng[i, sl], f.speed[i, sl], obs, cfg.scene.dt,
-                            lane is not None)
+    lat, half = paths.offsets(k, xy[sl])
+    return FutureKinematics(f.x[i, sl], lat, half, np.abs(f.heading_offset[i, sl]), f.rng[i, sl], f.speed[i, sl],
+                            obs, cfg.scene.dt)
 
 
 def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
@@ -125,8 +121,7 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
         tr = tracks[aid]
         seen = np.flatnonzero(tr.valid)
         last = int(seen[-1]) if seen.size else -1
-        xy, heading, _, _ = held_state(tr, dt, dc.hold_s)
-        per_lane: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray] | None] = {}
+        xy, _, _, _ = held_state(tr, dt, dc.hold_s)
         for k in range(0, T - H, step):
             if not (f.present[i, k] and f.ego_valid[k:k + H + 1].all()) or f.rng[i, k] > dc.max_range:
                 continue
@@ -141,10 +136,7 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
             if obs.mean() < lc.min_future_valid:
                 continue
             obs[0] = True  # the held (occluded) estimate is the current state
-            key = paths.key(k)
-            if key not in per_lane:
-                per_lane[key] = agent_lane_track(paths, k, xy, heading)
-            fk = _window_kinematics(f, i, k, obs, per_lane[key], cfg)
+            fk = _window_kinematics(f, i, k, obs, paths, xy, cfg)
             label = label_future(fk, lc)
             agent, ego, pi = describe(f, i, k, cfg)
             rows.append((scene.source, scene.scene_id, aid, float(scene.t[k]), "", label,

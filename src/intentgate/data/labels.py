@@ -2,20 +2,21 @@
 
 For an agent at time t, over its future kinematics on [t, t + 2.0 s]. Lateral positions are measured
 against the ego lane at t (`lanepath.LanePath`: map lanes / lanelets chained along the ego's route, or
-the ego's recorded path without a map), never in the ego frame; longitudinal positions and the gap are
-relative to the ego at each step. An agent is *in the ego lane* at a step where its lateral offset from
-the lane centre is at most half the lane width there.
+the ego's recorded path without a map or off the map's lanes), never in the ego frame; longitudinal
+positions and the gap are relative to the ego at each step. An agent is *in the ego lane* at a step
+where its lateral offset from the lane centre is at most half the lane width there.
 
 - ``merge``: it is outside the ego lane at t and enters it (stays ``merge_dwell_s``), closing laterally at
-  ``merge_lateral_rate`` or faster on average from t to the entry step; at the entry step its heading is
-  within ``merge_max_heading_deg`` of the lane direction and its speed at least ``merge_min_speed``;
+  ``merge_lateral_rate`` or faster on average from t to the entry step; its heading is within
+  ``merge_max_heading_deg`` of the ego's at t and at the entry step, and its speed at the entry step is at
+  least ``merge_min_speed``;
 - ``pass``: its longitudinal position changes sign while it stays out of the ego lane;
 - ``yield``: its speed drops by ``yield_decel`` or more while the gap does not shrink (by more than
   ``gap_tolerance``);
 - ``block``: it stays in the ego lane ahead of the ego at constant speed (|v − v(t)| < ``block_dv``
   throughout) with the gap not growing (by more than ``gap_tolerance``);
-- ``uncertain`` otherwise. Precedence: merge, pass, yield, block. Where the ego lane is unknown (a map,
-  but the ego is on no lane) merge, pass and block cannot hold.
+- ``uncertain`` otherwise. Precedence: merge, pass, yield, block. Where a caller marks the ego lane
+  unknown (``lane_known=False``) merge, pass and block cannot hold; the corpus always has one.
 
 >>> fk = FutureKinematics.build(x=[10, 5, -1], lat=[3.5, 3.5, 3.5], rng=[10.6, 6.1, 3.6],
 ...                             speed=[20, 20, 20], dt=1.0)
@@ -45,7 +46,7 @@ class FutureKinematics:
     x: np.ndarray  # m, longitudinal position in the ego frame of each step, + ahead
     lat: np.ndarray  # m, lateral offset from the ego-lane centre (lane at t, world-anchored), + left
     half_width: np.ndarray  # m, half the ego lane's width at the agent's foot point
-    heading_off: np.ndarray  # deg, |agent heading − ego-lane direction at its foot point|, in [0, 180]
+    heading_off: np.ndarray  # deg, |agent heading − ego heading| at each step, in [0, 180]
     rng: np.ndarray  # m, centre distance to the ego (the gap)
     speed: np.ndarray  # m/s, agent speed
     valid: np.ndarray  # bool, observed at this step
@@ -89,7 +90,8 @@ def _is_merge(fk: FutureKinematics, cfg: LabelConfig) -> bool:
     if j is None:
         return False
     rate = (abs(fk.lat[0]) - abs(fk.lat[j])) / (j * fk.dt)
-    return bool(rate >= cfg.merge_lateral_rate and fk.heading_off[j] <= cfg.merge_max_heading_deg
+    heading = max(float(fk.heading_off[0]), float(fk.heading_off[j]))
+    return bool(rate >= cfg.merge_lateral_rate and heading <= cfg.merge_max_heading_deg
                 and fk.speed[j] >= cfg.merge_min_speed)
 
 
@@ -135,7 +137,8 @@ def label_window_explain(fk: FutureKinematics, cfg: LabelConfig) -> dict[str, An
     Keys: ``label``; ``lane_known``; ``lat0`` / ``lat_end`` (m, lane-relative lateral offset at t and t + H);
     ``half_width0`` (m); ``in_lane0`` / ``in_lane_steps`` (observed steps in the ego lane);
     ``entry_step`` (merge entry step or None), ``lateral_rate`` (m/s, mean lateral closing rate to the entry),
-    ``heading_off_entry`` (deg) and ``speed_entry`` (m/s); ``x0`` / ``x_end`` (m, longitudinal);
+    ``heading_off_entry`` (deg, the larger heading offset to the ego at t and at entry) and
+    ``speed_entry`` (m/s); ``x0`` / ``x_end`` (m, longitudinal);
     ``speed0`` / ``speed_end`` / ``dv`` (m/s, end − start) / ``dv_max`` (m/s, max |v − v0|);
     ``gap0`` / ``gap_end`` / ``dgap`` (m); and the booleans ``merge``, ``pass``, ``yield``, ``block``.
 
@@ -165,7 +168,7 @@ def label_window_explain(fk: FutureKinematics, cfg: LabelConfig) -> dict[str, An
     }
     if j is not None:
         out["lateral_rate"] = round(float((abs(fk.lat[0]) - abs(fk.lat[j])) / (j * fk.dt)), 3)
-        out["heading_off_entry"] = round(float(fk.heading_off[j]), 2)
+        out["heading_off_entry"] = round(max(float(fk.heading_off[0]), float(fk.heading_off[j])), 2)
         out["speed_entry"] = round(float(fk.speed[j]), 3)
     return out
 

@@ -8,8 +8,10 @@ agent's lateral offset from it changes only through the agent's own motion.
   ego's heading-compatible nearest centre point, chained with its geometric successors and predecessors
   (`LabelConfig.lane_chain_gap`, `lane_chain_heading_deg`) up to `LabelConfig.lane_path_reach` metres;
   where a lane has several, the one the ego's recorded trajectory runs along is taken (else the
-  straightest). Where the ego is on no lane at k, the ego lane is unknown.
-- Without a map (KITTI) the ego lane is the ego's whole recorded path with the default lane width.
+  straightest).
+- Without a map (KITTI), or where the ego is on no lane at k, the ego lane is the ego's recorded path
+  (positions, standstill repeats dropped) within `LabelConfig.lane_path_reach` metres along it of the
+  ego's position at k, with the default lane width.
 
 Both ends are extended by straight lines (`LabelConfig.lane_path_extension`) so every point has a
 lateral offset.
@@ -28,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import CorpusConfig
-from .scene import Scene, resample_polyline, wrap_angle
+from .scene import Scene
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,7 +101,7 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 
 
 class EgoLanePaths:
-    """The ego-lane reference path of every cycle of one scene (cached per ego lane)."""
+    """The ego-lane reference path of every cycle of one scene (cached per ego lane / cycle)."""
 
     def __init__(self, scene: Scene, cfg: CorpusConfig) -> None:
         from .descriptors import LaneIndex
@@ -110,42 +112,63 @@ class EgoLanePaths:
         ok = ego.valid & np.isfinite(ego.xy).all(1) & np.isfinite(ego.heading)
         self._ego_xy = ego.xy[ok]
         self.index = LaneIndex.build(scene)
-        self.lane_at = np.full(len(scene.t), -1, int)  # (T,) index into scene.lanes, -1: no ego lane
+        self.lane_at = np.full(len(scene.t), -1, int)  # (T,) index into scene.lanes, -1: on no lane
         if self.index is not None and ok.any():
             dc = cfg.descriptors
             idx, dist = self.index.match(ego.xy[ok], ego.heading[ok], dc)
             on = dist <= self.index.widths[idx] / 2 + dc.offroad_margin
             self.lane_at[np.flatnonzero(ok)] = np.where(on, self.index.lane_of[idx], -1)
-        self._no_map: LanePath | None = None
+        # the ego's recorded path: valid positions, standstill repeats (< 5 cm) dropped, arc length per cycle
+        pts: list[np.ndarray] = []
+        self._arc_at = np.zeros(len(scene.t))  # (T,) m, arc length of the ego's last path point up to k
+        arc = 0.0
+        for k in range(len(scene.t)):
+            if ok[k] and (not pts or float(np.hypot(*(ego.xy[k] - pts[-1]))) > 0.05):
+                if pts:
+                    arc += float(np.hypot(*(ego.xy[k] - pts[-1])))
+                pts.append(np.asarray(ego.xy[k], float))
+            self._arc_at[k] = arc
+        self._path_xy = np.array(pts) if pts else np.zeros((0, 2))
+        self._path_s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(self._path_xy, axis=0).T))] if pts else np.zeros(0)
 
     def key(self, k: int) -> int:
-        """Identity of the ego lane at cycle ``k``: its index in ``Scene.lanes``, -1 unknown, -2 no map."""
-        return -2 if self.index is None else int(self.lane_at[k])
-
-    def path(self, k: int) -> LanePath | None:
-        """The ego lane at cycle ``k``; None where it is unknown (a map, but the ego is on no lane)."""
-        if self.index is None:
-            if self._no_map is None:
-                self._no_map = self._ego_path()
-            return self._no_map
+        """Identity of the ego lane at cycle ``k``: its index in ``Scene.lanes``, or -1 - k for the ego's
+        recorded path around cycle k (no map, or the ego on no lane)."""
         lane = int(self.lane_at[k])
-        if lane < 0:
-            return None
-        if lane not in self._cache:
-            self._cache[lane] = self._chain(lane)
-        return self._cache[lane]
+        return lane if lane >= 0 else -1 - k
 
-    def _ego_path(self) -> LanePath:
+    def path(self, k: int) -> LanePath:
+        """The ego lane at cycle ``k``: the chained map lane under the ego, else the ego's recorded path
+        within ``lane_path_reach`` m (along it) of its position at k."""
+        key = self.key(k)
+        if key not in self._cache:
+            self._cache[key] = self._chain(key) if key >= 0 else self._ego_path(k)
+        return self._cache[key]
+
+    def offsets(self, k: int, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M,) lateral offsets (m, + left) and half widths (m) of world points ``xy`` (M, 2) from the ego
+        lane of cycle ``k``; NaN where a point is not finite."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        ok = np.isfinite(xy).all(1)
+        lat, half = np.full(len(xy), np.nan), np.full(len(xy), np.nan)
+        if ok.any():
+            _, lat[ok], half[ok], _ = self.path(k).frenet(xy[ok])
+        return lat, half
+
+    def _ego_path(self, k: int) -> LanePath:
         sc, lc = self.cfg.scene, self.cfg.label
-        p = resample_polyline(self._ego_xy, sc.lane_point_spacing) if len(self._ego_xy) else self._ego_xy
-        if len(p) < 2 or float(np.hypot(*(p[-1] - p[0]))) < sc.lane_point_spacing:
+        p = self._path_xy
+        if len(p) >= 2:
+            p = p[np.abs(self._path_s - self._arc_at[k]) <= lc.lane_path_reach]
+        if len(p) < 2 or float(np.hypot(*(p[-1] - p[0]))) < 1.0:
             # a standing ego: its lane is the line through it along its heading
             ego = self.scene.ego
-            k = int(np.flatnonzero(ego.valid)[0])
-            h = float(ego.heading[k])
-            c = ego.xy[k]
+            j = k if ego.valid[k] else int(np.flatnonzero(ego.valid)[0])
+            h = float(ego.heading[j])
+            c = ego.xy[j]
             p = np.vstack([c, c + np.array([math.cos(h), math.sin(h)])])
-        return LanePath.from_polyline(p, np.full(len(p), sc.default_lane_width), lc.lane_path_extension)
+        return LanePath.from_polyline(p, np.full(len(p), sc.default_lane_width), lc.lane_path_extension,
+                                      sc.lane_point_spacing)
 
     def _on_lane(self, lane: int) -> int:
         """How many ego trajectory points lie within half a lane width of lane ``lane``'s centre."""
@@ -215,20 +238,4 @@ class EgoLanePaths:
         return LanePath.from_polyline(pts[keep], wid[keep], lc.lane_path_extension)
 
 
-def agent_lane_track(paths: EgoLanePaths, k: int, xy: np.ndarray, heading: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(T,) lat (m), half width (m), |heading offset| (deg) of one agent against the ego lane of cycle ``k``
-    at every cycle (None where that ego lane is unknown); NaN positions give NaN."""
-    path = paths.path(k)
-    if path is None:
-        return None
-    ok = np.isfinite(xy).all(1) & np.isfinite(heading)
-    lat, half, hoff = np.full(len(xy), np.nan), np.full(len(xy), np.nan), np.full(len(xy), np.nan)
-    if ok.any():
-        _, d, hw, tangent = path.frenet(xy[ok])
-        lat[ok], half[ok] = d, hw
-        hoff[ok] = np.abs(np.degrees(wrap_angle(heading[ok] - tangent)))
-    return lat, half, hoff
-
-
-__all__ = ["EgoLanePaths", "LanePath", "agent_lane_track"]
+__all__ = ["EgoLanePaths", "LanePath"]

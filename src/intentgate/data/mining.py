@@ -8,7 +8,8 @@ nominal scenes (no block / merge / yield window).
 - an agent that enters the ego lane and stays ``LabelConfig.merge_dwell_s`` is a ``merge`` at t0 = the
   first cycle in the ego lane, with the labelling rule's lane-relative definition (docs/spec.md §3): the
   ego lane of the cycle before (`lanepath.EgoLanePaths`), closing laterally, heading within
-  ``LabelConfig.merge_max_heading_deg`` of the lane and speed at least ``LabelConfig.merge_min_speed``.
+  ``LabelConfig.merge_max_heading_deg`` of the ego's at both cycles and speed at least
+  ``LabelConfig.merge_min_speed``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 
 from .config import CorpusConfig
 from .descriptors import SceneFeatures, held_state
-from .lanepath import EgoLanePaths, agent_lane_track
+from .lanepath import EgoLanePaths
 from .scene import Scene
 
 KINDS: tuple[str, ...] = ("pass", "oncoming", "overtake", "merge")
@@ -70,22 +71,16 @@ def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list
             else:
                 kind = "overtake" if after > 0 else "pass"
             out.append(Interaction(scene.source, scene.scene_id, aid, kind, float(scene.t[end])))
-        tr = tracks[aid]
-        xy, heading, _, _ = held_state(tr, cfg.scene.dt, dc.hold_s)
-        per_lane: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray] | None] = {}
+        xy, _, _, _ = held_state(tracks[aid], cfg.scene.dt, dc.hold_s)
+        hoff = np.abs(f.heading_offset[i])
         for k in range(1, T - dwell + 1):
             if not (pres[k - 1] and pres[k:k + dwell].all()) or f.rng[i, k] > dc.max_range:
                 continue
-            key = paths.key(k - 1)
-            if key not in per_lane:
-                per_lane[key] = agent_lane_track(paths, k - 1, xy, heading)
-            lane = per_lane[key]
-            if lane is None:
+            if max(hoff[k - 1], hoff[k]) > lc.merge_max_heading_deg or f.speed[i, k] < lc.merge_min_speed:
                 continue
-            lat, half, hoff = lane
-            inside = np.abs(lat[k - 1:k + dwell]) <= half[k - 1:k + dwell]
-            if (not inside[0] and inside[1:].all() and abs(lat[k - 1]) > abs(lat[k])
-                    and hoff[k] <= lc.merge_max_heading_deg and f.speed[i, k] >= lc.merge_min_speed
+            lat, half = paths.offsets(k - 1, xy[k - 1:k + dwell])
+            inside = np.abs(lat) <= half
+            if (not inside[0] and inside[1:].all() and abs(lat[0]) > abs(lat[1])
                     and max(f.ego_speed[k], f.speed[i, k]) >= mc.min_speed):
                 out.append(Interaction(scene.source, scene.scene_id, aid, "merge", float(scene.t[k])))
     return sorted(out, key=lambda r: (r.agent_id, r.t0, r.kind))
