@@ -39,7 +39,7 @@ from .labels import FutureKinematics, cap_majority, find_duplicates, label_futur
 from .lanepath import EgoLanePaths
 from .mining import Interaction, mine_interactions, nominal_scenes
 from .readers import discover_all, get_reader
-from .scene import Scene, SceneError
+from .scene import Scene, SceneError, position_speed
 from .store import check_out, commit_corpus, verified_file
 
 #: windows.parquet columns, in order, with their Arrow types.
@@ -90,15 +90,17 @@ class ItemResult:
 
 
 def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, paths: EgoLanePaths, xy: np.ndarray,
-                       cfg: CorpusConfig) -> FutureKinematics:
+                       speed: np.ndarray, cfg: CorpusConfig) -> FutureKinematics:
     """The labelling future of agent ``i`` from cycle ``k``: lateral offsets against the ego lane at ``k``
-    (world-anchored for the whole window) of its world positions ``xy`` (T, 2), heading offsets to the ego
-    and the ego-relative longitudinal position and gap at each step."""
+    (world-anchored for the whole window) of its world positions ``xy`` (T, 2), heading offsets to the ego,
+    the ego-relative longitudinal position and gap, and its speed ``speed`` (T,) from positions
+    (`scene.position_speed`; the descriptor speed where that is undefined) at each step."""
     H = int(round(cfg.label.horizon_s / cfg.scene.dt))
     sl = slice(k, k + H + 1)
     lat, half = paths.offsets(k, xy[sl])
-    return FutureKinematics(f.x[i, sl], lat, half, np.abs(f.heading_offset[i, sl]), f.rng[i, sl], f.speed[i, sl],
-                            obs, cfg.scene.dt)
+    sp = np.where(np.isfinite(speed[sl]), speed[sl], f.speed[i, sl])
+    return FutureKinematics(f.x[i, sl], lat, half, np.abs(f.heading_offset[i, sl]), f.rng[i, sl], sp, obs,
+                            cfg.scene.dt)
 
 
 def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
@@ -122,6 +124,7 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
         seen = np.flatnonzero(tr.valid)
         last = int(seen[-1]) if seen.size else -1
         xy, _, _, _ = held_state(tr, dt, dc.hold_s)
+        speed = position_speed(tr, cfg.scene)
         for k in range(0, T - H, step):
             if not (f.present[i, k] and f.ego_valid[k:k + H + 1].all()) or f.rng[i, k] > dc.max_range:
                 continue
@@ -136,7 +139,7 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
             if obs.mean() < lc.min_future_valid:
                 continue
             obs[0] = True  # the held (occluded) estimate is the current state
-            fk = _window_kinematics(f, i, k, obs, paths, xy, cfg)
+            fk = _window_kinematics(f, i, k, obs, paths, xy, speed, cfg)
             label = label_future(fk, lc)
             agent, ego, pi = describe(f, i, k, cfg)
             rows.append((scene.source, scene.scene_id, aid, float(scene.t[k]), "", label,

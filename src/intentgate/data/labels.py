@@ -3,8 +3,10 @@
 For an agent at time t, over its future kinematics on [t, t + 2.0 s]. Lateral positions are measured
 against the ego lane at t (`lanepath.LanePath`: map lanes / lanelets chained along the ego's route, or
 the ego's recorded path without a map or off the map's lanes), never in the ego frame; longitudinal
-positions and the gap are relative to the ego at each step. An agent is *in the ego lane* at a step
-where its lateral offset from the lane centre is at most half the lane width there.
+positions and the gap are relative to the ego at each step; speeds come from the agent's positions
+(`scene.position_speed`: an annotated velocity is no better than the positions it should agree with, and
+a 0.5 m/s annotation artefact would flip labels at the 1.0 / 1.5 m/s thresholds). An agent is *in the ego
+lane* at a step where its lateral offset from the lane centre is at most half the lane width there.
 
 - ``merge``: it is outside the ego lane at t and enters it (stays ``merge_dwell_s``), closing laterally at
   ``merge_lateral_rate`` or faster on average from t to the entry step; its heading is within
@@ -48,7 +50,7 @@ class FutureKinematics:
     half_width: np.ndarray  # m, half the ego lane's width at the agent's foot point
     heading_off: np.ndarray  # deg, |agent heading − ego heading| at each step, in [0, 180]
     rng: np.ndarray  # m, centre distance to the ego (the gap)
-    speed: np.ndarray  # m/s, agent speed
+    speed: np.ndarray  # m/s, agent speed (from positions in the corpus)
     valid: np.ndarray  # bool, observed at this step
     dt: float  # s, step
     lane_known: bool = True  # False: the ego lane at t is unknown (no merge / pass / block)

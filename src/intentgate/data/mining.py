@@ -22,7 +22,7 @@ import numpy as np
 from .config import CorpusConfig
 from .descriptors import SceneFeatures, held_state
 from .lanepath import EgoLanePaths
-from .scene import Scene
+from .scene import Scene, position_speed
 
 KINDS: tuple[str, ...] = ("pass", "oncoming", "overtake", "merge")
 
@@ -73,10 +73,12 @@ def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list
             out.append(Interaction(scene.source, scene.scene_id, aid, kind, float(scene.t[end])))
         xy, _, _, _ = held_state(tracks[aid], cfg.scene.dt, dc.hold_s)
         hoff = np.abs(f.heading_offset[i])
+        speed = position_speed(tracks[aid], cfg.scene)
+        speed = np.where(np.isfinite(speed), speed, f.speed[i])
         for k in range(1, T - dwell + 1):
             if not (pres[k - 1] and pres[k:k + dwell].all()) or f.rng[i, k] > dc.max_range:
                 continue
-            if max(hoff[k - 1], hoff[k]) > lc.merge_max_heading_deg or f.speed[i, k] < lc.merge_min_speed:
+            if max(hoff[k - 1], hoff[k]) > lc.merge_max_heading_deg or speed[k] < lc.merge_min_speed:
                 continue
             lat, half = paths.offsets(k - 1, xy[k - 1:k + dwell])
             inside = np.abs(lat) <= half

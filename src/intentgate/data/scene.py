@@ -121,6 +121,14 @@ def derive_velocity(xy: np.ndarray, valid: np.ndarray, dt: float, half: int,
     return v
 
 
+def position_speed(tr: Track, cfg: SceneConfig) -> np.ndarray:
+    """(T,) m/s speed of a track from its positions: the central difference over
+    ±``cfg.velocity_check_half_window`` steps inside runs of valid steps (one-sided at run ends, 0 for a
+    single valid step, NaN where invalid). The labelling rule reads speeds from here (docs/spec.md §3)."""
+    v = derive_velocity(tr.xy, tr.valid, cfg.dt, cfg.velocity_check_half_window)
+    return np.where(tr.valid, np.hypot(v[:, 0], v[:, 1]), np.nan)
+
+
 def validate_velocity(xy: np.ndarray, velocity: np.ndarray, valid: np.ndarray,
                       cfg: SceneConfig) -> tuple[np.ndarray, int]:
     """Replace annotated velocities the positions contradict.
