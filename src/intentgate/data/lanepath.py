@@ -4,11 +4,12 @@ A `LanePath` is a centre polyline with a width per point. Lateral positions meas
 (`LanePath.frenet`) do not swing with road curvature or ego yaw the way an ego-frame band does, and an
 agent's lateral offset from it changes only through the agent's own motion.
 
-- With a map (ScenarioNet, Argoverse 2, CommonRoad lanelets) the ego lane at cycle k is the lane of the
-  ego's heading-compatible nearest centre point, chained with its geometric successors and predecessors
-  (`LabelConfig.lane_chain_gap`, `lane_chain_heading_deg`) up to `LabelConfig.lane_path_reach` metres;
-  where a lane has several, the one the ego's recorded trajectory runs along is taken (else the
-  straightest).
+- With a map (ScenarioNet, Argoverse 2, CommonRoad lanelets) the ego lane at cycle k is the
+  heading-compatible lane whose centre line is nearest to the ego (`EgoLanePaths._match_ego`), chained
+  with its geometric successors and predecessors (`LabelConfig.lane_chain_gap`,
+  `lane_chain_heading_deg`) up to `LabelConfig.lane_path_reach` metres;
+  where a lane has several, the one the ego's recorded path runs along most is taken (else the
+  smallest turn at the joint).
 - Without a map (KITTI), or where the ego is on no lane at k, the ego lane is the ego's recorded path
   (positions, standstill repeats dropped) within `LabelConfig.lane_path_reach` metres along it of the
   ego's position at k, with the default lane width.
@@ -94,6 +95,33 @@ class LanePath:
         return self.s[j] + aj, d, half, np.arctan2(uj[:, 1], uj[:, 0])
 
 
+def project(centre: np.ndarray, half: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                         np.ndarray]:
+    """Exact nearest-segment projection of points onto one polyline.
+
+    Args:
+        centre: (N, 2) m, N ≥ 2; half: (N,) m half widths; q: (M, 2) m.
+    Returns:
+        distance (M,) m, signed lateral offset (M,) m (+ left), half width at the foot (M,) m, unit
+        direction of the segment (M, 2).
+    """
+    a, b = centre[:-1], centre[1:]
+    ab = b - a
+    l2 = (ab * ab).sum(1)
+    live = l2 > 1e-12
+    a, ab, l2, ha, hb = a[live], ab[live], l2[live], half[:-1][live], half[1:][live]
+    u = np.clip(((q[:, None, :] - a[None]) * ab[None]).sum(-1) / l2[None], 0.0, 1.0)  # (M, S)
+    rel = q[:, None, :] - (a[None] + u[..., None] * ab[None])
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    j = dist.argmin(1)
+    rows = np.arange(len(q))
+    dirn = ab[j] / np.sqrt(l2[j])[:, None]
+    r = rel[rows, j]
+    side = dirn[:, 0] * r[:, 1] - dirn[:, 1] * r[:, 0]
+    uj = u[rows, j]
+    return dist[rows, j], np.copysign(dist[rows, j], side), (1 - uj) * ha[j] + uj * hb[j], dirn
+
+
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
     """Angle (deg) between two direction vectors."""
     c = float(np.dot(a, b) / max(float(np.hypot(*a) * np.hypot(*b)), 1e-12))
@@ -104,20 +132,14 @@ class EgoLanePaths:
     """The ego-lane reference path of every cycle of one scene (cached per ego lane / cycle)."""
 
     def __init__(self, scene: Scene, cfg: CorpusConfig) -> None:
-        from .descriptors import LaneIndex
-
         self.scene, self.cfg = scene, cfg
         self._cache: dict[int, LanePath] = {}
         ego = scene.ego
         ok = ego.valid & np.isfinite(ego.xy).all(1) & np.isfinite(ego.heading)
         self._ego_xy = ego.xy[ok]
-        self.index = LaneIndex.build(scene)
-        self.lane_at = np.full(len(scene.t), -1, int)  # (T,) index into scene.lanes, -1: on no lane
-        if self.index is not None and ok.any():
-            dc = cfg.descriptors
-            idx, dist = self.index.match(ego.xy[ok], ego.heading[ok], dc)
-            on = dist <= self.index.widths[idx] / 2 + dc.offroad_margin
-            self.lane_at[np.flatnonzero(ok)] = np.where(on, self.index.lane_of[idx], -1)
+        self._hits: dict[int, int] = {}
+        # (T,) index into scene.lanes of the ego's lane, -1: on no lane (or no map)
+        self.lane_at = self._match_ego(ok) if scene.lanes else np.full(len(scene.t), -1, int)
         # the ego's recorded path: valid positions, standstill repeats (< 5 cm) dropped, arc length per cycle
         pts: list[np.ndarray] = []
         self._arc_at = np.zeros(len(scene.t))  # (T,) m, arc length of the ego's last path point up to k
@@ -171,16 +193,22 @@ class EgoLanePaths:
                                       sc.lane_point_spacing)
 
     def _on_lane(self, lane: int) -> int:
-        """How many ego trajectory points lie within half a lane width of lane ``lane``'s centre."""
-        ln = self.scene.lanes[lane]
-        if not len(self._ego_xy):
-            return 0
-        from scipy.spatial import cKDTree
-
-        d, _ = cKDTree(ln.centre).query(self._ego_xy)
-        return int((d <= float(np.median(ln.width)) / 2).sum())
+        """How many of the ego's recorded path points lie inside lane ``lane`` (|offset| ≤ half width)."""
+        if lane not in self._hits:
+            ln = self.scene.lanes[lane]
+            p = self._path_xy
+            near = p[((p >= ln.centre.min(0) - 5.0) & (p <= ln.centre.max(0) + 5.0)).all(1)] if len(p) else p
+            if len(near) == 0:
+                self._hits[lane] = 0
+            else:
+                _, d, half, _ = project(ln.centre, ln.width / 2, near)
+                self._hits[lane] = int((np.abs(d) <= half).sum())
+        return self._hits[lane]
 
     def _next(self, lane: int, forward: bool, visited: set[int]) -> int | None:
+        """The lane that continues ``lane`` forward (successor) or backward (predecessor): its end point
+        within ``lane_chain_gap``, turn at the joint within ``lane_chain_heading_deg``; at a fork the one
+        the ego's recorded path runs along most, then the smallest turn, then the lowest index."""
         lc = self.cfg.label
         lanes = self.scene.lanes
         c = lanes[lane].centre
@@ -199,9 +227,33 @@ class EgoLanePaths:
             turn = _angle(dirn, odir)
             if turn > lc.lane_chain_heading_deg:
                 continue
-            whole = (oc[-1] - oc[0]) if len(oc) > 1 else odir
-            cands.append((-self._on_lane(m), _angle(dirn, whole), m))
+            cands.append((-self._on_lane(m), turn, m))
         return min(cands)[2] if cands else None
+
+    def _match_ego(self, ok: np.ndarray) -> np.ndarray:
+        """(T,) index of the ego's lane per cycle (-1: none): the lane whose centre line is nearest to the
+        ego among those whose direction there is within ``DescriptorConfig.lane_heading_tol_deg`` of the
+        ego heading, if that distance is at most half the lane width + ``DescriptorConfig.offroad_margin``."""
+        dc = self.cfg.descriptors
+        ego, lanes = self.scene.ego, self.scene.lanes
+        out = np.full(len(self.scene.t), -1, int)
+        lo = np.array([ln.centre.min(0) for ln in lanes])
+        hi = np.array([ln.centre.max(0) for ln in lanes])
+        reach = np.array([float(ln.width.max()) / 2 + dc.offroad_margin for ln in lanes])
+        cos_tol = math.cos(math.radians(dc.lane_heading_tol_deg))
+        for k in np.flatnonzero(ok):
+            q = ego.xy[k]
+            hv = np.array([math.cos(ego.heading[k]), math.sin(ego.heading[k])])
+            cand = np.flatnonzero(((q >= lo - reach[:, None]) & (q <= hi + reach[:, None])).all(1))
+            best, best_d = -1, math.inf
+            for m in cand:
+                dist, _, half, u = project(lanes[m].centre, lanes[m].width / 2, q[None])
+                if dist[0] > half[0] + dc.offroad_margin or float(u[0] @ hv) < cos_tol:
+                    continue
+                if dist[0] < best_d:
+                    best, best_d = int(m), float(dist[0])
+            out[k] = best
+        return out
 
     def _chain(self, lane: int) -> LanePath:
         lc = self.cfg.label
@@ -238,4 +290,4 @@ class EgoLanePaths:
         return LanePath.from_polyline(pts[keep], wid[keep], lc.lane_path_extension)
 
 
-__all__ = ["EgoLanePaths", "LanePath"]
+__all__ = ["EgoLanePaths", "LanePath", "project"]
