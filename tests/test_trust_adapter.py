@@ -55,10 +55,10 @@ CASES: dict[str, tuple[Callable[[Path], None] | None, str, str]] = {
     "weights-truncated": (_truncate("adapter_model.safetensors"), "error", r"could not be loaded onto the base"),
     "weights-nan": (_nan_weights, "error", r"failed its load check: logits of shape \(\d+, 5\) with non-finite"),
     "base-id-names-another-model": (_edit_json(ADAPTER_META, lambda m: m.__setitem__("base_id", "gpt2")), "error",
-                                    r"its base_id names base model 'gpt2', but the base loaded is 'tiny-llama'"),
+                                    r"was trained on base 'gpt2' \(its base_id\), but the base loaded is 'tiny-llama'"),
     "peft-base-names-another-model": (
         _edit_json("adapter_config.json", lambda m: m.__setitem__("base_model_name_or_path", "meta-llama/Llama-2-7b")),
-        "error", r"its base_model_name_or_path names base model 'Llama-2-7b', but the base loaded is 'tiny-llama'"),
+        "error", r"trained on base 'Llama-2-7b' \(its base_model_name_or_path\), but the base loaded is 'tiny-llama'"),
     "peft-config-not-json": (lambda d: (d / "adapter_config.json").write_text("{"), "error",
                              r"unreadable adapter_config\.json"),
     "tau-negative": (_edit_json(ADAPTER_META, lambda m: m.__setitem__("tau", -1.0)), "error",
@@ -92,5 +92,5 @@ def test_base_mismatch_is_refused_by_the_model_itself(adapter: Path, tiny_dir: P
     d = tmp_path / "tiny"
     shutil.copytree(adapter, d)
     _edit_json(ADAPTER_META, lambda m: m.__setitem__("base_id", "smollm2-135m-instruct"))(d)
-    with pytest.raises(AdapterError, match="names base model 'smollm2-135m-instruct'"):
+    with pytest.raises(AdapterError, match="trained on base 'smollm2-135m-instruct' \\(its base_id\\)"):
         LMIntentModel(adapter=d, base=tiny_dir, options=FP32)

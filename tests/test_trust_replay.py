@@ -261,3 +261,12 @@ def test_cli_argument_errors(case: str, tmp_path: Path, capsys) -> None:
     assert rc == 2, err
     assert err.count("\n") == 0 and __import__("re").search(msg, err), err
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no temp file left
+
+
+def test_frame_count_is_bounded(tmp_path: Path) -> None:
+    from intentgate.replay.descriptors import DescriptorLimits
+
+    p = _write(tmp_path / "d.jsonl")
+    with pytest.raises(DescriptorFileError, match=r"more than 10 frames \(line 12\)"):
+        load_descriptor_case_report(p, limits=DescriptorLimits(max_frames=10))
+    assert load_descriptor_case_report(p)[1].frames == N

@@ -326,7 +326,7 @@ def check_adapter_base(adapter: Path, meta: dict[str, Any], base_id: str) -> Non
             named.append(("base_model_name_or_path", Path(str(acfg["base_model_name_or_path"])).name))
     for key, name in named:
         if name != base_id:
-            raise AdapterError(f"adapter {adapter.name!r}: its {key} names base model {name!r}, but the base "
+            raise AdapterError(f"adapter {adapter.name!r} was trained on base {name!r} (its {key}), but the base "
                                f"loaded is {base_id!r}; refusing to mix them")
 
 

@@ -11,9 +11,9 @@ silence), with the plausibility limits of `DescriptorLimits`:
 - an agent with a missing, non-finite, boolean or string numeric field, an unknown lane / phase, a bad
   id or size: the agent is dropped; ``agents`` that is not a list: the frame keeps no agents;
 - a ``lane_center_offset`` that is not a finite number or lies beyond ``max_lane_offset``: the frame's
-  lane estimate is invalid; a bad per-frame ``ego_speed`` is ignored;
+  lane estimate is invalid; a bad per-frame ``ego_speed`` or header ``lane_width_m`` is ignored;
 - refused with `DescriptorFileError`: a header that is not an object, a header ``fps`` /
-  ``ego_speed_mps`` / ``lane_width_m`` outside its limits, no readable frame, or an implausible
+  ``ego_speed_mps`` outside its limits, no readable frame, more than ``max_frames`` frames, or an implausible
   timeline (longer than ``max_duration_s``, which bounds the replay's cycle count, or a gap between
   consecutive frames beyond ``max_gap_s``).
 
@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..perception.config import MAX_EGO_SPEED_MPS
 from ..scenarios import Case, PerceptionFrame
 from ..types import AgentDescriptor, DescriptorError
 
@@ -43,11 +44,12 @@ class DescriptorLimits:
     """Plausibility limits of a descriptors file."""
 
     max_fps: float = 1000.0  # frames/s, header fps above this (or <= 0) is refused
-    max_ego_speed: float = 100.0  # m/s (360 km/h), ego speed outside [0, this] is refused / ignored
+    max_ego_speed: float = MAX_EGO_SPEED_MPS  # m/s (360 km/h, as perceive), outside [0, this]: refused / ignored
     max_lane_offset: float = 20.0  # m, |lane_center_offset| beyond this (about 5 lanes) is not a lane estimate
     lane_width_range: tuple[float, float] = (2.0, 6.0)  # m, plausible header lane_width_m
     max_duration_s: float = 1800.0  # s, longest clip (bounds the replay: 18 000 cycles at 10 Hz)
     max_gap_s: float = 5.0  # s, largest gap between consecutive frames of one clip
+    max_frames: int = 200_000  # frames, longest file read (about 1.9 h at 30 frames/s)
     max_reasons: int = 50  # example reasons kept (every reason is counted)
 
 
@@ -221,6 +223,9 @@ def load_descriptor_case_report(path: Path, lane_half_width: float | None = None
                     ignored += 1
                     note(ln, f"ego_speed ignored: not a number in [0, {limits.max_ego_speed:g}] m/s",
                          f" (got {es!r})"[:60])
+            if len(rows) >= limits.max_frames:
+                raise DescriptorFileError(f"{path}: more than {limits.max_frames} frames (line {ln}); not a clip "
+                                          "this loader replays")
             off = float(lco) if valid and lco is not None else 0.0
             rows.append((ln, PerceptionFrame(fr_i, float(t), off, valid, tuple(agents))))  # type: ignore[arg-type]
     if not rows:
