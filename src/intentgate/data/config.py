@@ -28,12 +28,18 @@ class _Hashable:
 class SceneConfig(_Hashable):
     """Resampling of every source onto the planning-cycle grid."""
 
-    dt: float = 0.1  # s, cycle grid step (10 Hz, SPEC §1)
+    dt: float = 0.1  # s, cycle grid step (10 Hz, docs/spec.md §1)
     max_interp_gap_s: float = 0.55  # s, a source gap longer than this stays invalid after resampling
     velocity_half_window: int = 2  # steps, half-window of the central difference for derived velocity
     min_track_steps: int = 5  # steps, shorter tracks (after resampling) are dropped
     default_lane_width: float = 3.6  # m, lane width where the map gives none
     lane_point_spacing: float = 1.0  # m, lane centre lines are resampled to this spacing
+    #: m/s, an annotated velocity that differs from the position-derived one by more than this (vector
+    #: norm) is contradicted by the positions and replaced by the position-derived velocity (e.g. the zero
+    #: velocity on a ScenarioNet nuScenes track's last sample, NGSIM speed bumps the positions lack).
+    velocity_check_tol: float = 1.0
+    #: steps, half-window of the central difference the annotated velocity is checked against
+    velocity_check_half_window: int = 2
     max_abs_position: float = 1.0e7  # m, |x| or |y| beyond this is off the Earth in any projection: corrupt
 
     def __post_init__(self) -> None:
@@ -43,7 +49,7 @@ class SceneConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class DescriptorConfig(_Hashable):
-    """Descriptor extraction (SPEC §2)."""
+    """Descriptor extraction (docs/spec.md §2)."""
 
     lane_heading_tol_deg: float = 60.0  # deg, a lane point matches a vehicle only within this heading
     offroad_margin: float = 1.0  # m, beyond half a lane width + margin from any lane centre → offroad
@@ -51,18 +57,18 @@ class DescriptorConfig(_Hashable):
     lane_search_k: int = 16  # nearest lane points examined per query
     band_offroad_lanes: float = 3.0  # no map: |y| beyond this many lane widths → offroad
     band_max_yaw_rate: float = 0.1  # rad/s, no map: while the ego turns faster, lanes are `unknown`
-    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (SPEC §2)
+    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (docs/spec.md §2)
     ego_length: float = 4.7  # m, ego length where the source gives none
     ego_width: float = 1.9  # m
     max_range: float = 80.0  # m, agents farther than this from the ego are not described
-    agent_kinds: tuple[str, ...] = ("vehicle",)  # kinds that get windows (SPEC: nearby vehicles)
+    agent_kinds: tuple[str, ...] = ("vehicle",)  # kinds that get windows (docs/spec.md §2: nearby vehicles)
     hold_s: float = 3.0  # s, an agent unseen for up to this long is described as occluded (held state)
     forecast: ForecastConfig = field(default_factory=ForecastConfig)
 
 
 @dataclass(frozen=True, slots=True)
 class LabelConfig(_Hashable):
-    """The deterministic labelling rule (SPEC §3) and windowing."""
+    """The deterministic labelling rule (docs/spec.md §3) and windowing."""
 
     horizon_s: float = 2.0  # s, future looked at
     window_step_s: float = 0.5  # s, windows are taken every this often
@@ -72,6 +78,25 @@ class LabelConfig(_Hashable):
     merge_lateral_rate: float = 0.2  # m/s, mean lateral closing rate required for a merge
     merge_dwell_s: float = 0.3  # s, time in the ego lane that counts as having entered it
     min_future_valid: float = 0.8  # fraction of future steps the agent must be observed
+    #: deg, a merge needs the agent's heading within this of the ego lane's direction at the entry step
+    #: (crossing traffic is not a merge)
+    merge_max_heading_deg: float = 45.0
+    #: m/s, a merge needs the agent's own speed at the entry step at least this (a parked car is not one)
+    merge_min_speed: float = 1.0
+    #: m, the ego-lane reference path reaches this far ahead of and behind the ego's lane (lanes chained)
+    lane_path_reach: float = 100.0
+    #: m, a lane continues another (successor) when its first centre point lies within this of the
+    #: other's last one
+    lane_chain_gap: float = 1.5
+    #: deg, ... and its first direction is within this of the other's last direction
+    lane_chain_heading_deg: float = 45.0
+    #: m, the reference path is extended by straight lines of this length beyond both of its ends
+    lane_path_extension: float = 100.0
+    #: m, scene fingerprints round positions to this grid (content de-duplication before the split)
+    dedup_round: float = 0.1
+    #: two scenes of one source are duplicates when both their ego states and all their states (rounded
+    #: world positions, times ignored) overlap by at least this Jaccard index
+    dedup_min_overlap: float = 0.9
     majority_cap: float = 2.0  # majority class capped at this multiple of the second class (paper: 2×)
     val_fraction: float = 0.2  # scenes per source in the validation split
     seed: int = 20240611  # split and cap seed
@@ -81,13 +106,15 @@ class LabelConfig(_Hashable):
             raise ValueError("horizon_s and window_step_s must be positive")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError("val_fraction must lie in (0, 1)")
+        if not 0.0 < self.dedup_min_overlap <= 1.0 or self.dedup_round <= 0:
+            raise ValueError("dedup_min_overlap must lie in (0, 1] and dedup_round be positive")
         if self.majority_cap < 1.0:
             raise ValueError("majority_cap must be >= 1 (use a large value to disable)")
 
 
 @dataclass(frozen=True, slots=True)
 class MiningConfig(_Hashable):
-    """Interaction mining (SPEC §10.2)."""
+    """Interaction mining (docs/spec.md §10.2)."""
 
     max_lateral: float = 10.0  # m, |y| at the longitudinal crossing must be below this
     min_speed: float = 1.0  # m/s, the ego or the agent must move at least this fast at t0
