@@ -283,12 +283,12 @@ class ReplayProgress:
 
 
 def describe_anchors(table: str, exp: Experiment) -> str:
-    """The outcome table with its anchors line spelled out when the case has no detected interaction.
+    r"""The outcome table with its anchors line spelled out when the case has no detected interaction.
 
     >>> from intentgate.replay.harness import Anchors, Experiment
     >>> exp = Experiment("clip", "heuristic", Anchors(None, None, None), (), {})
     >>> describe_anchors("scenario clip\nanchors: t0 None s | x", exp).splitlines()[1][:60]
-    'anchors: no interaction detected (no vehicle passed the ego pl'
+    'anchors: no interaction detected (no vehicle passed the ego '
     """
     a = exp.anchors
     if a.t0_s is not None:
