@@ -1,12 +1,21 @@
 import itertools
+import zlib
 
 import numpy as np
 import pytest
 
+from intentgate import variants
 from intentgate.bench import gate_loop, synthetic_log
-from intentgate.config import SCORE_VARIANTS, get_config
+from intentgate.config import get_config
 from intentgate.gate import GateInput, gate_batch, gate_step, score
 from intentgate.types import LABELS, GateState, RiskState
+from intentgate.variants import (
+    ScoreVariant,
+    eligibility_names,
+    get_score,
+    register_score,
+    score_names,
+)
 
 V1, V2A, V2B = (get_config(n).gate for n in ("v1", "v2a", "v2b"))
 
@@ -101,12 +110,39 @@ def _fields(cfg):
     return {f: getattr(cfg, f) for f in cfg.__slots__}
 
 
+def test_fused_reference_values():
+    """fused = (1 − c) + λ d + w · geo, by hand: c = 0.6, pass vs crosses_lane (d = 0.8), w = 0.5."""
+    fused = V2B.__class__(**{**_fields(V2B), "score": "fused"})
+    s, d = score(GateInput(0.6, "pass", "crosses_lane"), fused)
+    assert d == 0.8 and s == pytest.approx(0.4 + 0.8 + 0.5)
+    s, d = score(GateInput(0.6, "pass", "passes_clear"), fused)  # geo = 0, d = 0
+    assert d == 0.0 and s == pytest.approx(0.4)
+    heavy = V2B.__class__(**{**_fields(V2B), "score": "fused", "fused_weight": 2.0, "lam": 0.5})
+    assert score(GateInput(0.9, "merge", "crosses_lane"), heavy)[0] == pytest.approx(0.1 + 0.0 + 2.0)
+    assert score(GateInput(0.9, "block", "crosses_lane"), heavy)[0] == pytest.approx(0.1 + 0.25 + 2.0)
+
+
+def test_unknown_variant_is_a_clear_error():
+    with pytest.raises(ValueError, match="score must be one of"):
+        V2B.__class__(**{**_fields(V2B), "score": "vibes"})
+    with pytest.raises(ValueError, match="known"):
+        get_score("vibes")
+    with pytest.raises(ValueError, match="already registered"):
+        register_score(get_score("full"))
+
+
+def _seed(*parts: str) -> int:
+    """A seed stable across processes (``hash`` of a str is salted per process)."""
+    return zlib.crc32("/".join(parts).encode()) % 1000
+
+
 @pytest.mark.parametrize("name", ["v1", "v2a", "v2b"])
-@pytest.mark.parametrize("variant", SCORE_VARIANTS)
-@pytest.mark.parametrize("elig", ["deployed", "pure"])
+@pytest.mark.parametrize("variant", score_names())
+@pytest.mark.parametrize("elig", eligibility_names())
 def test_batch_identical_to_loop(name, variant, elig):
+    """Every registered (scalar, vectorized) pair: iterating `gate_step` equals `gate_batch` bit for bit."""
     cfg = get_config(name).with_gate(score=variant, eligibility=elig).gate
-    conf, labels, modes = synthetic_log(4000, seed=hash((name, variant, elig)) % 1000)
+    conf, labels, modes = synthetic_log(4000, seed=_seed(name, variant, elig))
     s_bar, raised, risk = gate_loop(conf, labels, modes, cfg)
     b = gate_batch(conf, labels, modes, cfg)
     assert np.array_equal(s_bar, b.s_bar)
@@ -119,3 +155,16 @@ def test_batch_empty_and_bad_mode():
     assert b.s_bar.shape == (0,)
     with pytest.raises(ValueError):
         gate_step(GateState(), GateInput(0.5, "pass", "sideways"), V2B)
+
+
+def test_a_registered_variant_reaches_both_paths(monkeypatch):
+    """Registering a variant once makes it usable by the scalar and the vectorized gate alike."""
+    name = "test_squared_conf"
+    monkeypatch.setattr(variants, "_SCORES", dict(variants._SCORES))  # the registration is undone afterwards
+    register_score(ScoreVariant(name, lambda c, d, g, lam, w: c * c, lambda c, d, g, lam, w: c * c))
+    cfg = get_config("v2b").with_gate(score=name).gate
+    assert score(GateInput(0.4, "pass", "passes_clear"), cfg)[0] == pytest.approx(0.36)
+    conf, labels, modes = synthetic_log(500, seed=_seed(name))
+    s_bar, raised, risk = gate_loop(conf, labels, modes, cfg)
+    b = gate_batch(conf, labels, modes, cfg)
+    assert np.array_equal(s_bar, b.s_bar) and np.array_equal(risk, b.risk)

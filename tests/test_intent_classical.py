@@ -9,11 +9,13 @@ import pytest
 
 pytest.importorskip("sklearn")
 
-from intentgate.intent import create_model, model_names  # noqa: E402
-from intentgate.intent.calibration import evaluate_logits  # noqa: E402
-from intentgate.intent.classical import FEATURE_NAMES, ClassicalConfig, ClassicalIntentModel, features  # noqa: E402
-from intentgate.intent.train import load_split  # noqa: E402
-from test_intent_synth import make_corpus  # noqa: E402
+from intentgate.checks import check_probabilities
+from intentgate.cli import main
+from intentgate.intent import create_model, model_names
+from intentgate.intent.calibration import evaluate_logits
+from intentgate.intent.classical import FEATURE_NAMES, ClassicalConfig, ClassicalIntentModel, features
+from intentgate.intent.train import load_split
+from test_intent_synth import make_corpus
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +54,26 @@ def test_registered_and_loadable_by_name(tmp_path, corpus) -> None:
     tr = load_split(corpus, "train")
     ClassicalIntentModel.fit(tr.records, tr.labels).save(tmp_path / "c")
     m = create_model("classical", path=tmp_path / "c")
-    assert m.logits(tr.records[:2]).shape == (2, 5)
+    check_probabilities(m, tr.records[:40])
+    assert create_model("classical", adapter=tmp_path / "c").model_id == m.model_id
     (tmp_path / "c" / "classical.json").write_text("{broken")
     with pytest.raises(ValueError, match="corrupt"):
         ClassicalIntentModel.load(tmp_path / "c")
+
+
+def test_cli_eval_goes_through_the_registry(tmp_path, corpus) -> None:
+    """`intent eval --model classical --adapter DIR` loads via `create_model` and reports the same numbers."""
+    import json
+
+    tr, val = load_split(corpus, "train"), load_split(corpus, "val")
+    m = ClassicalIntentModel.fit(tr.records, tr.labels)
+    m.save(tmp_path / "c")
+    out = tmp_path / "eval.json"
+    assert main(["intent", "eval", "--model", "classical", "--adapter", str(tmp_path / "c"), "--corpus",
+                 str(corpus), "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    ref = evaluate_logits(m.logits(val.records), val.labels, m.tau)
+    assert got["model"] == ClassicalIntentModel.load(tmp_path / "c").model_id and got["adapter"] == str(tmp_path / "c")
+    assert got["accuracy"] == pytest.approx(ref.accuracy) and got["split"] == "val"
+    assert main(["intent", "eval", "--model", "heuristic", "--adapter", str(tmp_path / "c"), "--corpus",
+                 str(corpus)]) != 0  # a model that takes no adapter: a clear error, not a traceback

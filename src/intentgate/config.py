@@ -20,9 +20,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .types import LABELS, MODES
+from .variants import eligibility_names, score_names
 
-SCORE_VARIANTS: tuple[str, ...] = ("full", "d_only", "conf_only", "geometry_only", "fused")
-ELIGIBILITIES: tuple[str, ...] = ("deployed", "pure")
+#: The built-in score variants and eligibility rules (the registry is `intentgate.variants`).
+SCORE_VARIANTS: tuple[str, ...] = score_names()
+ELIGIBILITIES: tuple[str, ...] = eligibility_names()
 
 #: The frozen v1 consistency table d(pi_pred, label), rows MODES, columns LABELS (SPEC §6).
 D_TABLE_V1: tuple[tuple[float, ...], ...] = (
@@ -57,13 +59,20 @@ def content_hash(obj: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-class _Hashable:
+class Hashable:
+    """Mixin: ``content_hash()`` of a frozen config. Declares no slots of its own, so a ``slots=True``
+    dataclass that inherits it carries no ``__dict__``."""
+
+    __slots__ = ()
+
     def content_hash(self) -> str:
         return content_hash(self)
 
 
+
+
 @dataclass(frozen=True, slots=True)
-class GateConfig(_Hashable):
+class GateConfig(Hashable):
     """Divergence score, smoothing, thresholds and risk states (SPEC §6)."""
 
     version: str = "v1"  # preset name this gate belongs to
@@ -74,8 +83,8 @@ class GateConfig(_Hashable):
     abstention: bool = False  # v2: an `uncertain` MAP cycle cannot raise Red
     hysteresis: bool = False  # v2b: clear only when s̄ < θ_off
     d_table: tuple[tuple[float, ...], ...] = D_TABLE_V1  # (5 modes, 5 labels)
-    score: str = "full"  # one of SCORE_VARIANTS
-    eligibility: str = "deployed"  # "deployed" (config's veto applies) or "pure" (no veto)
+    score: str = "full"  # a registered score variant (`intentgate.variants`), e.g. SCORE_VARIANTS
+    eligibility: str = "deployed"  # a registered eligibility rule: "deployed" (config's veto) or "pure" (none)
     fused_weight: float = 0.5  # weight of the geometry cue in the `fused` score
 
     def __post_init__(self) -> None:
@@ -85,10 +94,10 @@ class GateConfig(_Hashable):
             raise ValueError(f"lam must be >= 0, got {self.lam}")
         if not 0.0 < self.yellow_offset < self.theta_on:
             raise ValueError("yellow_offset must be in (0, theta_on)")
-        if self.score not in SCORE_VARIANTS:
-            raise ValueError(f"score must be one of {SCORE_VARIANTS}, got {self.score!r}")
-        if self.eligibility not in ELIGIBILITIES:
-            raise ValueError(f"eligibility must be one of {ELIGIBILITIES}, got {self.eligibility!r}")
+        if self.score not in score_names():
+            raise ValueError(f"score must be one of {score_names()}, got {self.score!r}")
+        if self.eligibility not in eligibility_names():
+            raise ValueError(f"eligibility must be one of {eligibility_names()}, got {self.eligibility!r}")
         if len(self.d_table) != len(MODES) or any(len(r) != len(LABELS) for r in self.d_table):
             raise ValueError("d_table must be 5 x 5 (MODES x LABELS)")
         if any(not 0.0 <= v <= 1.0 for r in self.d_table for v in r):
@@ -107,7 +116,7 @@ class GateConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class SerializerConfig(_Hashable):
+class SerializerConfig(Hashable):
     """Fixed-schema text record (SPEC §2)."""
 
     version: int = 1  # 1: paper's frozen serializer (prints everything); 2: marks noise
@@ -121,7 +130,7 @@ class SerializerConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class ForecastConfig(_Hashable):
+class ForecastConfig(Hashable):
     """Geometric forecast π_pred (SPEC §5)."""
 
     version: int = 2  # 2: an agent's lateral conflict needs it to reach the ego lane within horizon_s
@@ -134,7 +143,7 @@ class ForecastConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class PlannerConfig(_Hashable):
+class PlannerConfig(Hashable):
     """Surrogate planner: pure pursuit + lateral-offset correction on a kinematic bicycle (SPEC §7)."""
 
     dt: float = 0.1  # s, planning cycle
@@ -157,7 +166,7 @@ class PlannerConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class EnvelopeConfig(_Hashable):
+class EnvelopeConfig(Hashable):
     """Corridor safety envelope (SPEC §7)."""
 
     half_width: float = 1.7  # m, corridor half-width around the trusted lane centre
@@ -166,7 +175,7 @@ class EnvelopeConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class RuntimeConfig(_Hashable):
+class RuntimeConfig(Hashable):
     """Cycle-loop runtime rules."""
 
     intent_budget_ms: float = 60.0  # ms, per-cycle intent budget (deadline wrapper)
@@ -175,7 +184,7 @@ class RuntimeConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class ExperimentConfig(_Hashable):
+class ExperimentConfig(Hashable):
     """Everything that determines a replay's decisions."""
 
     name: str

@@ -19,7 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import GateConfig
-from .types import LABELS, MODES, GateDecision, GateState, RiskState
+from .types import LABELS, MODES, ForecastMode, GateDecision, GateState, RiskState
+from .variants import get_eligibility, get_score
+
+_CROSSES = ForecastMode.CROSSES_LANE.value
+_UNCERTAIN = "uncertain"
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,32 +37,31 @@ class GateInput:
 
 
 def score(inp: GateInput, cfg: GateConfig) -> tuple[float, float]:
-    """Raw divergence ``(s_t, d_t)`` for the configured score variant.
+    """Raw divergence ``(s_t, d_t)`` for the configured score variant (`intentgate.variants`).
 
     A cycle without model output (``label is None``: no agents, deadline miss, invalid records) is
     scored by the geometry-only rule whatever the variant.
     """
-    geo = 1.0 if inp.pi_pred == "crosses_lane" else 0.0
-    if inp.label is None or cfg.score == "geometry_only":
+    geo = 1.0 if inp.pi_pred == _CROSSES else 0.0
+    variant = get_score(cfg.score)
+    if inp.label is None or not variant.uses_model:
         return geo, 0.0
     d = cfg.d(inp.pi_pred, inp.label)
-    conf_term = 1.0 - inp.confidence
-    if cfg.score == "full":
-        return conf_term + cfg.lam * d, d
-    if cfg.score == "d_only":
-        return cfg.lam * d, d
-    if cfg.score == "conf_only":
-        return conf_term, d
-    if cfg.score == "fused":  # ours: model score plus a weighted geometric cue
-        return conf_term + cfg.lam * d + cfg.fused_weight * geo, d
-    raise ValueError(f"unknown score variant {cfg.score!r}")
+    return variant.scalar(1.0 - inp.confidence, d, geo, cfg.lam, cfg.fused_weight), d
 
 
 def is_eligible(inp: GateInput, cfg: GateConfig) -> bool:
     """May this cycle raise Red? Under abstention (v2, deployed) an `uncertain` MAP cycle may not."""
-    if cfg.eligibility == "pure" or not cfg.abstention:
-        return True
-    return inp.label != "uncertain"
+    return bool(get_eligibility(cfg.eligibility).scalar(inp.label == _UNCERTAIN, cfg.abstention))
+
+
+def _risk(raised: bool, eligible: bool, s_bar: float, cfg: GateConfig) -> RiskState:
+    """Red when raised; Yellow in the band [θ_off, θ_on) or above θ_on while vetoed; else Green."""
+    if raised:
+        return RiskState.RED
+    if s_bar >= cfg.theta_off or (not eligible and s_bar >= cfg.theta_on):
+        return RiskState.YELLOW
+    return RiskState.GREEN
 
 
 def gate_step(state: GateState, inp: GateInput, cfg: GateConfig) -> tuple[GateState, GateDecision]:
@@ -75,12 +78,7 @@ def gate_step(state: GateState, inp: GateInput, cfg: GateConfig) -> tuple[GateSt
         raised = True if on else (state.raised and s_bar >= cfg.theta_off)
     else:
         raised = on
-    if raised:
-        risk = RiskState.RED
-    elif s_bar >= cfg.theta_off or (not eligible and s_bar >= cfg.theta_on):
-        risk = RiskState.YELLOW
-    else:
-        risk = RiskState.GREEN
+    risk = _risk(raised, eligible, s_bar, cfg)
     new = dataclasses.replace(state, s_bar=s_bar, raised=raised, cycles=state.cycles + 1)
     conf = inp.confidence if inp.label is not None else 0.0
     return new, GateDecision(s, s_bar, conf, d, inp.label, inp.pi_pred, eligible, raised, risk,
@@ -96,9 +94,6 @@ class GateBatch:
     eligible: np.ndarray  # bool
     raised: np.ndarray  # bool
     risk: np.ndarray  # int8: 0 green, 1 yellow, 2 red
-
-
-RISK_CODES: tuple[RiskState, ...] = (RiskState.GREEN, RiskState.YELLOW, RiskState.RED)
 
 
 def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarray, cfg: GateConfig,
@@ -118,31 +113,20 @@ def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarr
     li = np.asarray(label_idx, dtype=np.int64)
     mi = np.asarray(mode_idx, dtype=np.int64)
     n = c.shape[0]
-    geo = (mi == MODES.index("crosses_lane")).astype(np.float64)
+    geo = (mi == MODES.index(_CROSSES)).astype(np.float64)
     table = np.asarray(cfg.d_table, dtype=np.float64)
     has = li >= 0
     d = np.where(has, table[mi, np.where(has, li, 0)], 0.0)
-    conf_term = 1.0 - c
-    if cfg.score == "full":
-        s = conf_term + cfg.lam * d
-    elif cfg.score == "d_only":
-        s = cfg.lam * d
-    elif cfg.score == "conf_only":
-        s = conf_term
-    elif cfg.score == "fused":
-        s = conf_term + cfg.lam * d + cfg.fused_weight * geo
-    else:
-        s = geo.copy()
-    s = np.where(has, s, geo)
+    variant = get_score(cfg.score)
+    s_model = variant.vector(1.0 - c, d, geo, cfg.lam, cfg.fused_weight) if variant.uses_model else geo
+    s = np.where(has, np.broadcast_to(s_model, c.shape), geo)
     a = cfg.alpha
     if n:
         s_bar, _ = lfilter([1.0 - a], [1.0, -a], s, zi=[a * s_bar0])
     else:
         s_bar = np.empty(0)
-    if cfg.eligibility == "pure" or not cfg.abstention:
-        eligible = np.ones(n, dtype=bool)
-    else:
-        eligible = li != LABELS.index("uncertain")
+    eligible = np.asarray(get_eligibility(cfg.eligibility).vector(li == LABELS.index(_UNCERTAIN), cfg.abstention),
+                          dtype=bool)
     on = (s_bar >= cfg.theta_on) & eligible
     if cfg.hysteresis:
         off = s_bar < cfg.theta_off

@@ -13,19 +13,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from intentgate.config import ForecastConfig, content_hash
+from intentgate.config import ForecastConfig, Hashable
 
 #: Version of the windows.parquet schema; bump when a column changes meaning.
 SCHEMA_VERSION = "1.0"
 
 
-class _Hashable:
-    def content_hash(self) -> str:
-        return content_hash(self)
-
-
 @dataclass(frozen=True, slots=True)
-class SceneConfig(_Hashable):
+class SceneConfig(Hashable):
     """Resampling of every source onto the planning-cycle grid."""
 
     dt: float = 0.1  # s, cycle grid step (10 Hz, SPEC §1)
@@ -41,7 +36,7 @@ class SceneConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class DescriptorConfig(_Hashable):
+class DescriptorConfig(Hashable):
     """Descriptor extraction (SPEC §2)."""
 
     lane_heading_tol_deg: float = 60.0  # deg, a lane point matches a vehicle only within this heading
@@ -60,7 +55,7 @@ class DescriptorConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class LabelConfig(_Hashable):
+class LabelConfig(Hashable):
     """The deterministic labelling rule (SPEC §3) and windowing."""
 
     horizon_s: float = 2.0  # s, future looked at
@@ -85,7 +80,7 @@ class LabelConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class MiningConfig(_Hashable):
+class MiningConfig(Hashable):
     """Interaction mining (SPEC §10.2)."""
 
     max_lateral: float = 10.0  # m, |y| at the longitudinal crossing must be below this
@@ -94,7 +89,7 @@ class MiningConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class CorpusConfig(_Hashable):
+class CorpusConfig(Hashable):
     """Everything that determines the corpus bytes."""
 
     scene: SceneConfig = field(default_factory=SceneConfig)

@@ -96,6 +96,7 @@ class ClassicalIntentModel:
         self.estimator = estimator  # fitted sklearn estimator for hgb
         self.tau = float(tau)
         self.name = name
+        self.source: Path | None = None  # directory it was loaded from (None: fitted in memory)
         self.model_id = f"classical-{config.kind}+{name}@{content_hash(config)}"
 
     @staticmethod
@@ -181,8 +182,15 @@ class ClassicalIntentModel:
                 est = pickle.load(fh)
         coef = None if blob["coef"] is None else np.asarray(blob["coef"])
         icpt = None if blob["intercept"] is None else np.asarray(blob["intercept"])
-        return ClassicalIntentModel(cfg, np.asarray(blob["mean"]), np.asarray(blob["scale"]), coef, icpt, est,
-                                    tau=blob.get("tau", 1.0), name=d.resolve().name)
+        m = ClassicalIntentModel(cfg, np.asarray(blob["mean"]), np.asarray(blob["scale"]), coef, icpt, est,
+                                 tau=blob.get("tau", 1.0), name=d.resolve().name)
+        m.source = d
+        return m
+
+    @property
+    def record_column(self) -> str:
+        """Corpus column (serializer version) the model reads."""
+        return self.config.record_column
 
 
 def default_classical_path() -> Path | None:
@@ -191,7 +199,10 @@ def default_classical_path() -> Path | None:
     return p if (p / MODEL_JSON).is_file() else None
 
 
-def _factory(path: str | os.PathLike[str] | None = None) -> ClassicalIntentModel:
+def _factory(adapter: str | os.PathLike[str] | None = None, path: str | os.PathLike[str] | None = None
+             ) -> ClassicalIntentModel:
+    """``adapter`` (the CLI's name) or ``path``: a directory written by `save`; default: the shipped model."""
+    path = adapter if adapter is not None else path
     path = path if path is not None else default_classical_path()
     if path is None:
         raise FileNotFoundError("no classical model shipped; fit one with `intentgate intent classical`")

@@ -152,26 +152,28 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def record_column(model: Any) -> str:
+    """The corpus column (serializer version) a model reads: its own, its adapter's, else ``record_v1``."""
+    col = getattr(model, "record_column", None)
+    if isinstance(col, str):
+        return col
+    meta = getattr(model, "meta", None)
+    if isinstance(meta, dict):
+        return str(meta["config"]["record_column"])
+    return "record_v1"
+
+
 def _make_model(name: str, adapter: str | None, base: str | None) -> tuple[Any, str, str]:
+    """A registered model (through `create_model`), the adapter it runs, and the corpus column it reads."""
     from . import create_model
 
-    if name == "lm":
-        from .lm import default_adapter_path, read_adapter_meta
-
-        path = Path(adapter) if adapter else (default_adapter_path() if base is None else None)
-        if path is None and base is None:
-            raise FileNotFoundError("no adapter given and no default adapter shipped; pass --adapter")
-        col = read_adapter_meta(path)["config"]["record_column"] if path else "record_v1"
-        return create_model("lm", adapter=path, base=base), str(path) if path else "none", col
-    if name == "classical":
-        from .classical import ClassicalIntentModel, default_classical_path
-
-        path = Path(adapter) if adapter else default_classical_path()
-        if path is None:
-            raise FileNotFoundError("no classical model given or shipped; fit one with `intent classical`")
-        m = ClassicalIntentModel.load(path)
-        return m, str(path), m.config.record_column
-    return create_model(name), "none", "record_v1"
+    kwargs = {k: v for k, v in (("adapter", adapter), ("base", base)) if v is not None}
+    try:
+        model = create_model(name, **kwargs)
+    except TypeError as exc:  # e.g. --adapter for a model that takes none
+        raise ValueError(f"intent model {name!r} does not take {sorted(kwargs)}: {exc}") from None
+    source = adapter or getattr(model, "source", None) or getattr(model, "adapter_name", None) or "none"
+    return model, str(source), record_column(model)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -284,14 +286,12 @@ def _threads() -> int:
 
 
 def _cycle_ms(model: Any, calls: int, intent_median: float) -> tuple[float, str]:
-    try:
-        from ..replay import cycle_compute_ms  # type: ignore[attr-defined]
-    except ImportError:
-        return intent_median, "intentgate.replay.cycle_compute_ms unavailable: intent forward only"
+    from ..bench import cycle_compute_ms
+
     try:
         arr = np.asarray(cycle_compute_ms(model, config="v2b", cycles=min(calls, 200)))
     except Exception as exc:  # the replay is another module's; report, do not fail the bench
         return intent_median, f"replay cycle timing failed ({type(exc).__name__}: {exc}); intent forward only"
-    return float(np.median(arr)), "intent + gate + repair (intentgate.replay.cycle_compute_ms, v2b)"
+    return float(np.median(arr)), "intent + gate + repair (intentgate.bench.cycle_compute_ms, v2b)"
 
 

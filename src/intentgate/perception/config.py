@@ -20,22 +20,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from intentgate.config import content_hash
+from intentgate.config import Hashable
 
 #: Vehicle classes the decision layer consumes (COCO names).
 VEHICLE_CLASSES: tuple[str, ...] = ("car", "truck", "bus", "motorcycle")
 
 
-class _Hashable:
-    __slots__ = ()
-
-    def content_hash(self) -> str:
-        """Stable 12-hex-digit hash of this config (see `intentgate.config.content_hash`)."""
-        return content_hash(self)
-
-
 @dataclass(frozen=True, slots=True)
-class DetectorConfig(_Hashable):
+class DetectorConfig(Hashable):
     """Object detector (``detect.py``)."""
 
     backend: str = "yolox-onnx"  # registry name, see `detect.detector_names()`
@@ -59,7 +51,7 @@ class DetectorConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class TrackerConfig(_Hashable):
+class TrackerConfig(Hashable):
     """ByteTrack parameters (``track.py``); ``version`` names the frozen parameter set."""
 
     version: str = "bytetrack-v1"
@@ -76,7 +68,7 @@ class TrackerConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class LaneConfig(_Hashable):
+class LaneConfig(Hashable):
     """Colour + edge lane-line estimator (``lanes.py``). Image fractions are of width / height."""
 
     order: int = 2  # polynomial order of the reported fits x(y): 1 straight, 2 second order
@@ -119,7 +111,7 @@ class LaneConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class CameraConfig(_Hashable):
+class CameraConfig(Hashable):
     """Pinhole camera over a flat ground plane (``ground.py``)."""
 
     height_m: float = 1.2  # m, camera height above the road (assumed: monocular has no scale)
@@ -157,7 +149,7 @@ RATE_ESTIMATORS: tuple[str, ...] = ("theil-sen", "least-squares")
 
 
 @dataclass(frozen=True, slots=True)
-class DescriptorConfig(_Hashable):
+class DescriptorConfig(Hashable):
     """Per-frame descriptors from tracks, lanes and the ground plane (``descriptors.py``)."""
 
     ego_speed_mps: float = 25.0  # m/s, nominal ego speed (monocular video has no odometry)
@@ -219,7 +211,7 @@ class DescriptorConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class PerceptionConfig(_Hashable):
+class PerceptionConfig(Hashable):
     """The whole perception stack, frozen; ``version`` names the preset."""
 
     version: str = "perception-v2"
