@@ -29,7 +29,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-README = REPO / "README.md"
+#: The README under test; INTENTGATE_README points the test at a draft instead.
+README = Path(os.environ.get("INTENTGATE_README", REPO / "README.md"))
 
 #: A few files of every source (the same subset as the corpus tests), plus the clip and the weights.
 DATA_FILES: tuple[str, ...] = (
@@ -136,7 +137,8 @@ def test_doc_commands_run(shared_data: Path, tmp_path: Path) -> None:
                     skipped_outs.add(o)
                 log.append(f"skip ({why}): {cmd}")
                 continue
-            run = cmd.replace(".venv/bin/intentgate", f"{exe} -m intentgate.cli").replace(".venv/bin/python", exe)
+            run = re.sub(r"\.venv/bin/(intentgate|python)\b",
+                         lambda m: f"{exe} -m intentgate.cli" if m.group(1) == "intentgate" else exe, cmd)
             r = subprocess.run(["bash", "-c", run], cwd=work, env=env, capture_output=True, text=True, timeout=900)
             assert r.returncode == 0, f"README command failed (rc {r.returncode}): {cmd}\n{r.stderr[-3000:]}"
             log.append(f"ran: {cmd}")
