@@ -9,8 +9,9 @@ Layout of a corpus folder (other stages depend on it):
 - ``manifest.json``: schema version, config hash, sources, counts, split, skipped files with reasons.
 
 The build reads every item first (``--engine local``: a process pool; ``--engine ray``: Ray tasks),
-then splits, caps and writes; each file goes to a temporary name and is moved in place with
-`os.replace`, the manifest last, so an interrupted or failed build never leaves a partial corpus.
+then splits, caps and writes; `store.commit_corpus` writes every file into a new folder and swaps it in
+as one unit, so an interrupted or failed build never leaves a partial corpus or a mix of two builds,
+and every reader checks the files against the content hashes in the manifest.
 Nothing engine- or time-dependent is written, so both engines give byte-identical files.
 """
 
@@ -19,7 +20,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 import time
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
@@ -34,11 +34,13 @@ from intentgate.serialize import serialize
 from intentgate.types import LABELS, LANES, PHASES
 
 from .config import SCHEMA_VERSION, CorpusConfig
-from .descriptors import SceneFeatures, describe, scene_features
-from .labels import FutureKinematics, cap_majority, label_future, split_scenes
+from .descriptors import SceneFeatures, describe, held_state, scene_features
+from .labels import FutureKinematics, cap_majority, find_duplicates, label_future, scene_fingerprint, split_scenes
+from .lanepath import EgoLanePaths
 from .mining import Interaction, mine_interactions, nominal_scenes
 from .readers import discover_all, get_reader
-from .scene import Scene, SceneError
+from .scene import Scene, SceneError, wrap_angle
+from .store import check_out, commit_corpus, verified_file
 
 #: windows.parquet columns, in order, with their Arrow types.
 WINDOW_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -71,6 +73,8 @@ class SceneResult:
     rows: list[tuple[Any, ...]]
     interactions: list[Interaction]
     issues: tuple[str, ...]
+    diagnostics: dict[str, int] = field(default_factory=dict)  # `label_windows` diagnostics
+    fingerprint: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,26 +89,59 @@ class ItemResult:
     seconds: float = 0.0  # s, wall-clock of this item (reported, never written)
 
 
-def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tuple[Any, ...]]:
-    """Labelled windows of one scene (SPEC §3): every ``window_step_s`` for every described agent."""
+def _window_kinematics(scene: Scene, f: SceneFeatures, paths: EgoLanePaths, i: int, xy: np.ndarray,
+                       heading: np.ndarray, k: int, obs: np.ndarray, cfg: CorpusConfig) -> FutureKinematics:
+    """The labelling future of agent ``i`` from cycle ``k``: lane-relative lateral offsets against the ego
+    lane at ``k``, ego-relative longitudinal position and gap at each step."""
+    H = int(round(cfg.label.horizon_s / cfg.scene.dt))
+    sl = slice(k, k + H + 1)
+    path = paths.path(k)
+    n = H + 1
+    if path is None:
+        lat, half, hoff = np.full(n, np.inf), np.zeros(n), np.zeros(n)
+    else:
+        _, lat, half, tangent = path.frenet(xy[sl])
+        hoff = np.abs(np.degrees(wrap_angle(heading[sl] - tangent)))
+    return FutureKinematics(f.x[i, sl], lat, half, hoff, f.rng[i, sl], f.speed[i, sl], obs, cfg.scene.dt,
+                            path is not None)
+
+
+def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
+                                                                                 dict[str, int]]:
+    """Labelled windows of one scene (SPEC §3): every ``window_step_s`` for every described agent.
+
+    Returns the rows and diagnostics: ``truncated`` (windows skipped because the agent's track ends inside
+    the horizon), ``velocities_repaired`` (track steps of the scene whose annotated velocity the positions
+    contradicted).
+    """
     lc, dc, dt = cfg.label, cfg.descriptors, cfg.scene.dt
     H = int(round(lc.horizon_s / dt))
     step = int(round(lc.window_step_s / dt))
     T = len(scene.t)
     rows: list[tuple[Any, ...]] = []
+    tracks = {a.track_id: a for a in scene.agents if a.kind in dc.agent_kinds}
+    paths = EgoLanePaths(scene, cfg)
+    truncated = 0
     for i, aid in enumerate(f.agent_ids):
+        tr = tracks[aid]
+        seen = np.flatnonzero(tr.valid)
+        last = int(seen[-1]) if seen.size else -1
+        xy, heading, _, _ = held_state(tr, dt, dc.hold_s)
         for k in range(0, T - H, step):
-            if not (f.present[i, k] and f.observed[i, k + H] and f.ego_valid[k:k + H + 1].all()):
+            if not (f.present[i, k] and f.ego_valid[k:k + H + 1].all()) or f.rng[i, k] > dc.max_range:
                 continue
-            if f.rng[i, k] > dc.max_range:
+            if last < k:  # the track ended before t (a held estimate with no future at all)
+                continue
+            if last < k + H:  # the track ends inside the horizon: a truncated future, never labelled
+                truncated += 1
+                continue
+            if not f.observed[i, k + H]:
                 continue
             obs = f.observed[i, k:k + H + 1].copy()
             if obs.mean() < lc.min_future_valid:
                 continue
             obs[0] = True  # the held (occluded) estimate is the current state
-            sl = slice(k, k + H + 1)
-            fk = FutureKinematics(f.x[i, sl], f.road_lat[i, sl], f.lane[i, sl], f.rng[i, sl], f.speed[i, sl],
-                                  obs, dt)
+            fk = _window_kinematics(scene, f, paths, i, xy, heading, k, obs, cfg)
             label = label_future(fk, lc)
             agent, ego, pi = describe(f, i, k, cfg)
             rows.append((scene.source, scene.scene_id, aid, float(scene.t[k]), "", label,
@@ -112,7 +149,14 @@ def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tup
                          agent.x, agent.y, agent.closing_speed, agent.heading_offset, agent.lateral_rate,
                          agent.history_s, agent.lane, agent.phase, pi, agent.occluded, ego.speed,
                          ego.lane_offset, ego.committed_lateral_rate))
-    return rows
+    repaired = scene.ego.velocity_repaired + sum(a.velocity_repaired for a in scene.agents)
+    return rows, {"truncated": truncated, "velocities_repaired": int(repaired),
+                  "library_warnings": int(getattr(scene, "library_warnings", 0))}
+
+
+def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tuple[Any, ...]]:
+    """The labelled window rows of one scene (`label_windows` without its diagnostics)."""
+    return label_windows(scene, f, cfg)[0]
 
 
 def process_item(reader: str, item: str, cfg: CorpusConfig) -> ItemResult:
@@ -120,15 +164,31 @@ def process_item(reader: str, item: str, cfg: CorpusConfig) -> ItemResult:
     t0 = time.perf_counter()
     try:
         scenes = get_reader(reader).read(item, cfg)
+        out = []
+        for sc in scenes:
+            f = scene_features(sc, cfg)
+            rows, diag = label_windows(sc, f, cfg)
+            others = [a.xy[a.valid] for a in sc.agents]
+            fp = scene_fingerprint(sc.ego.xy[sc.ego.valid],
+                                   np.concatenate(others) if others else np.zeros((0, 2)), cfg.label)
+            out.append(SceneResult(sc.source, sc.scene_id, sc.path, rows, mine_interactions(sc, f, cfg),
+                                   sc.issues, diag, fp))
     except SceneError as exc:
-        return ItemResult(reader, item, error=exc.reason, damaged=getattr(exc, "damaged", True),
+        where = "" if os.path.abspath(exc.path) == os.path.abspath(item) else f"{os.path.basename(exc.path)}: "
+        return ItemResult(reader, item, error=where + exc.reason, damaged=getattr(exc, "damaged", True),
                           seconds=time.perf_counter() - t0)
-    out = []
-    for sc in scenes:
-        f = scene_features(sc, cfg)
-        out.append(SceneResult(sc.source, sc.scene_id, sc.path, scene_windows(sc, f, cfg),
-                               mine_interactions(sc, f, cfg), sc.issues))
+    except Exception as exc:  # noqa: BLE001 - one bad file never costs the build: it is skipped with a reason
+        return ItemResult(reader, item, error=f"unreadable ({one_line(exc)})", seconds=time.perf_counter() - t0)
     return ItemResult(reader, item, out, seconds=time.perf_counter() - t0)
+
+
+def one_line(exc: BaseException, limit: int = 300) -> str:
+    """``Type: message`` on one line, without ANSI colour codes, at most ``limit`` characters."""
+    import re
+
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip().splitlines()
+    msg = f"{type(exc).__name__}: {text[-1] if text else ''}".rstrip(": ")
+    return msg if len(msg) <= limit else msg[: limit - 1] + "…"
 
 
 def _process_star(args: tuple[str, str, CorpusConfig]) -> ItemResult:
@@ -187,7 +247,14 @@ def run_ray(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
             done, pending = ray.wait(pending, num_returns=1)
             bar.update(len(done))
         bar.close()
-        return list(ray.get(futures))
+        results: list[ItemResult] = []
+        for (r, it), fut in zip(items, futures, strict=True):
+            try:
+                results.append(ray.get(fut))
+            except Exception as exc:  # noqa: BLE001 - a crashed worker: the item is skipped, as locally
+                cause = getattr(exc, "cause", None)
+                results.append(ItemResult(r, it, error=f"unreadable ({one_line(cause or exc)})"))
+        return results
     finally:
         if started:
             ray.shutdown()
@@ -216,15 +283,35 @@ def _schema(cols: Sequence[tuple[str, str]], meta: dict[str, str] | None = None)
     return pa.schema([pa.field(n, types[t], nullable=False) for n, t in cols], metadata=meta)
 
 
-def _atomic_write_bytes(path: Path, write: Callable[[str], None]) -> str:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return tmp
+def label_diagnostics(scenes: Sequence[SceneResult], before_cap: Sequence[tuple[str, str]],
+                      after_cap: Sequence[tuple[str, str]], duplicates: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Per-source label diagnostics for the manifest.
+
+    Args:
+        scenes: the kept (de-duplicated) scenes; before_cap: (source, label) of every window
+        before the majority cap; after_cap: (source, label) of every written window; duplicates: from
+        `find_duplicates`.
+    Returns:
+        source → ``windows_truncated`` (skipped: the agent's track ends inside the horizon),
+        ``velocities_repaired`` (track steps whose annotated velocity the positions contradicted),
+        ``labels_before_cap`` / ``labels_after_cap`` (label → windows), ``duplicate_scenes`` (dropped),
+        ``library_warnings_silenced`` (notices a reader's library printed and the reader counted instead).
+    """
+    out: dict[str, Any] = {}
+    sources = sorted({sc.source for sc in scenes} | {d["source"] for d in duplicates})
+    for src in sources:
+        mine = [sc for sc in scenes if sc.source == src]
+        before = Counter(lab for s, lab in before_cap if s == src)
+        after = Counter(lab for s, lab in after_cap if s == src)
+        out[src] = {
+            "windows_truncated": sum(sc.diagnostics.get("truncated", 0) for sc in mine),
+            "velocities_repaired": sum(sc.diagnostics.get("velocities_repaired", 0) for sc in mine),
+            "labels_before_cap": {lab: before.get(lab, 0) for lab in LABELS},
+            "labels_after_cap": {lab: after.get(lab, 0) for lab in LABELS},
+            "duplicate_scenes": sum(1 for d in duplicates if d["source"] == src),
+            "library_warnings_silenced": sum(sc.diagnostics.get("library_warnings", 0) for sc in mine),
+        }
+    return out
 
 
 def _rel(path: str, root: Path) -> str:
@@ -252,6 +339,7 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
     if engine not in RUNNERS:
         raise ValueError(f"unknown engine {engine!r}; known: {list(ENGINES)}")
     root = Path(root)
+    check_out(Path(out))  # a file or an unrelated folder is refused before any data is read
     if items is None:
         if not root.is_dir():
             raise FileNotFoundError(f"data folder {root} does not exist")
@@ -285,9 +373,17 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
                 problems.append(f"{sc.path}: {msg}")
     if strict and problems:
         raise CorpusError("strict build failed, nothing written:\n  " + "\n  ".join(problems))
+    duplicates = find_duplicates({sc.scene_id: (sc.source, *sc.fingerprint) for sc in scenes}, cfg.label)
+    dropped = {d["scene_id"] for d in duplicates}
+    for d in duplicates:
+        d["file"] = next(_rel(sc.path, root) for sc in scenes if sc.scene_id == d["scene_id"])
+    scenes = [sc for sc in scenes if sc.scene_id not in dropped]  # de-duplicated before the split
     rows = [r for sc in scenes for r in sc.rows]
     if not rows:
-        raise CorpusError("no windows could be extracted; nothing written")
+        why = [f"{f}: {r}" for f, r in sorted(skipped)] + [f"{d['file']}: {d['issue']}" for d in issues]
+        raise CorpusError("no windows could be extracted; nothing written" + (
+            ":\n  " + "\n  ".join(why[:50]) + (f"\n  … and {len(why) - 50} more" if len(why) > 50 else "")
+            if why else f" ({len(scenes)} scene(s) read, none gave a window)"))
     rows.sort(key=lambda r: (r[1], r[2], r[3]))
     by_source: dict[str, list[str]] = defaultdict(list)
     for sc in scenes:
@@ -315,6 +411,8 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
                                 schema=ischema)
     label_counts = Counter(r[5] for r in rows)
     source_counts = Counter(r[0] for r in rows)
+    diagnostics = label_diagnostics(scenes, [(r[0], r[5]) for sc in scenes for r in sc.rows],
+                                    [(r[0], r[5]) for r in rows], duplicates)
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "config_hash": chash,
@@ -334,28 +432,17 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
                   "val_scenes": sorted(s for s, v in split.items() if v == "val")},
         "files": sorted(_rel(it, root) for _, it in items),
         "skipped": [{"file": f, "reason": r} for f, r in sorted(skipped)],
+        "duplicates": duplicates,
+        "label_diagnostics": diagnostics,
         "issues": sorted(issues, key=lambda d: (d["file"], d["issue"])),
         "vocab": {"labels": list(LABELS), "lanes": list(LANES), "phases": list(PHASES)},
     }
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     pq_opts = {"compression": "zstd", "write_statistics": True}
-    tmps: list[tuple[str, Path]] = []
-    try:
-        for name, table in (("windows.parquet", wtab), ("interactions.parquet", itab)):
-            dest = out / name
-            tmps.append((_atomic_write_bytes(dest, lambda p, t=table: pq.write_table(t, p, **pq_opts)), dest))
-        for name, obj in (("nominal_scenes.json", nominal), ("manifest.json", manifest)):
-            dest = out / name
-            text = json.dumps(obj, indent=2, sort_keys=False) + "\n"
-            tmps.append((_atomic_write_bytes(dest, lambda p, s=text: Path(p).write_text(s)), dest))
-    except BaseException:
-        for tmp, _ in tmps:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        raise
-    for tmp, dest in tmps:  # manifest is last: a corpus is complete once its manifest is in place
-        os.replace(tmp, dest)
+    commit_corpus(Path(out), {  # one unit: a new folder swapped in whole (data/store.py)
+        "windows.parquet": lambda p: pq.write_table(wtab, p, **pq_opts),
+        "interactions.parquet": lambda p: pq.write_table(itab, p, **pq_opts),
+        "nominal_scenes.json": lambda p: p.write_text(json.dumps(nominal, indent=2, sort_keys=False) + "\n"),
+    }, manifest)
     return BuildReport(out, len(rows), len(split), len(inter), skipped, time.perf_counter() - t_start,
                        read_seconds)
 
@@ -365,9 +452,7 @@ def corpus_stats(folder: Path) -> dict[str, Any]:
     import pyarrow.parquet as pq
 
     folder = Path(folder)
-    wpath = folder / "windows.parquet"
-    if not wpath.is_file():
-        raise FileNotFoundError(f"{wpath} does not exist (build the corpus first)")
+    wpath = verified_file(folder, "windows.parquet")  # manifest present, every file matches its hash
     try:
         pf = pq.ParquetFile(wpath)
         meta = {k.decode(): v.decode() for k, v in (pf.schema_arrow.metadata or {}).items()}
