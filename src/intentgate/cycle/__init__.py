@@ -1,6 +1,6 @@
 """The decision layer's core: one pure cycle step shared by replay, evaluation and live input.
 
-One cycle (SPEC §3–§7): carry vanished agents → geometric forecast π_pred (`intentgate.forecast`) →
+One cycle (docs/spec.md §3–§7): carry vanished agents → geometric forecast π_pred (`intentgate.forecast`) →
 fixed-schema record (`intentgate.serialize`) → intent model with a deadline (`layer.DeadlineIntent`)
 → divergence gate (`intentgate.gate`) → maneuver gating / plan repair (`intentgate.planner`) →
 corridor envelope (`envelope`). `cycle_step` runs it; arms are data (`arms`); records are frozen

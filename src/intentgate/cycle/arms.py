@@ -1,4 +1,4 @@
-"""Experiment arms as data (SPEC §8): which stages of the cycle run, and what acts on their output.
+"""Experiment arms as data (docs/spec.md §8): which stages of the cycle run, and what acts on their output.
 
 An arm is a frozen `ArmSpec`; the cycle step reads its fields and never tests an arm's name. Adding an
 arm is one `register_arm` call (or pass an unregistered `ArmSpec` straight to the step / replay).

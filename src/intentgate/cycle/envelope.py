@@ -1,4 +1,4 @@
-"""Corridor safety envelope: reject a committed horizon that leaves the (tightened) corridor (SPEC §7).
+"""Corridor safety envelope: reject a committed horizon that leaves the (tightened) corridor (docs/spec.md §7).
 
 Signal only, as in the paper: no minimum-risk maneuver runs.
 """

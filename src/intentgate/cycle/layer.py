@@ -52,7 +52,7 @@ class IntentCall:
 
 
 class DeadlineIntent:
-    """Wrap an `IntentModel` with a per-cycle budget (SPEC §10.4).
+    """Wrap an `IntentModel` with a per-cycle budget (docs/spec.md §10.4).
 
     In live use (``realtime=True``) a call that misses its budget is discarded and the cycle uses the
     geometry-only cue; otherwise the miss is only logged so that replays stay deterministic.

@@ -1,4 +1,4 @@
-"""The pure cycle step (SPEC §3–§7): carry → forecast → serialize → intent → gate → gating/repair → envelope.
+"""The pure cycle step (docs/spec.md §3–§7): carry → forecast → serialize → intent → gate → gating/repair → envelope.
 
 `cycle_step(state, inp, arm, cfg, intent) -> (state, outcome)` is a pure function of its arguments
 (the wall-clock durations it records change a decision only under ``realtime=True``, through the

@@ -1,4 +1,4 @@
-"""The ego lane as a world-anchored reference path, for the lane-relative labelling rule (SPEC §3).
+"""The ego lane as a world-anchored reference path, for the lane-relative labelling rule (docs/spec.md §3).
 
 A `LanePath` is a centre polyline with a width per point. Lateral positions measured against it
 (`LanePath.frenet`) do not swing with road curvature or ego yaw the way an ego-frame band does, and an
