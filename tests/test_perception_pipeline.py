@@ -236,8 +236,10 @@ def test_second_clip_runs(tmp_path: Path) -> None:
 def test_bench_command_prints_medians(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     _need_data()
     rc = main(["bench", "perception", str(VIDEO), "--weights", str(WEIGHTS), "--max-frames", "8",
-               "--repeats", "1"])
-    out = json.loads(capsys.readouterr().out)
+               "--repeats", "1", "--json", str(tmp_path / "b.json")])
+    text = capsys.readouterr().out
+    out = json.loads((tmp_path / "b.json").read_text())
     assert rc == 0 and out["frames"] == 8 and set(out["median_ms"]) >= {"lanes", "detect", "track"}
-    assert out["end_to_end_fps"] > 0
+    assert out["end_to_end_fps"] > 0 and out["ratio_end_to_end_vs_detector_only"] > 0
+    assert "ratio end to end / detector alone" in text and "ultralytics" in text  # human table, a ratio, why
     shutil.rmtree(tmp_path, ignore_errors=True)
