@@ -104,7 +104,13 @@ def plot_timeline(exp: Experiment, configs: list[str], path: Path, dt: float = 0
                                     alpha=0.5, lw=0)
                     handles.setdefault("zoomed window (right)", zb)
             else:
-                centre = a.t0_s if a.t0_s is not None else (r.gate_cycle or 0) * dt
+                first_red = next((k for k, v in enumerate(r.risk) if v == "red"), None)
+                centre = a.t0_s if a.t0_s is not None else (first_red * dt if first_red is not None else None)
+                if centre is None:  # no t0 and never Red: nothing to zoom on
+                    ax.set_axis_off()
+                    ax.text(0.5, 0.5, "no t0 and no Red cycle:\nnothing to zoom on", ha="center", va="center",
+                            fontsize=8, transform=ax.transAxes)
+                    continue
                 ax.set_xlim(centre - zoom_s, centre + zoom_s)
                 ticks = [centre + i * dt for i in range(-int(zoom_s / dt), int(zoom_s / dt) + 1)]
                 ax.set_xticks(ticks)
@@ -114,11 +120,12 @@ def plot_timeline(exp: Experiment, configs: list[str], path: Path, dt: float = 0
                 _label_instants(ax, events)
                 ax.set_yticklabels([])
                 if row == 0:
-                    ax.set_title("zoom around t0 (one tick per 100 ms cycle)", fontsize=8)
+                    what = "t0" if a.t0_s is not None else "the first Red (no t0)"
+                    ax.set_title(f"zoom around {what}, one tick per cycle", fontsize=8)
             if row < n - 1:
                 ax.tick_params(labelbottom=col == 1)
     axes[-1, 0].set_xlabel("t (s)")
-    axes[-1, 1].set_xlabel("ms after t0" if a.t0_s is not None else "ms around t_gate")
+    axes[-1, 1].set_xlabel("ms after t0" if a.t0_s is not None else "ms after the first Red")
     for risk, c in RISK_COLOURS.items():
         handles[f"{risk.capitalize()} (risk state)"] = Patch(color=c, alpha=0.3)
     fig.legend(list(handles.values()), list(handles.keys()), loc="lower center", ncol=5, fontsize=7.5,
