@@ -6,15 +6,17 @@ nothing with the fast path (``intentgate.data.descriptors`` / ``labels`` / ``cor
 
 - recomputes the ego frame at every future step from the ego's own pose at that step;
 - takes every speed from position differences (never the annotated velocity);
-- decides lane membership against the map lane centre lines (the ego's lane and the lanes that
-  continue it, joined by shared end points), or, where a scene has no map or the ego is on no lane,
-  against a band of ± half a lane width around the ego's recorded path.
+- decides lane membership against the ego lane at t, world-anchored for the whole window (never the
+  ego frame): the map lane the ego is on at t and the lanes that continue it forward and backward (joined
+  by shared end points; at a fork the lane the ego drives along, else the straightest), or, where a scene
+  has no map or the ego is on no lane, a band of ± half a lane width around the ego's recorded path.
 
 The rule (SPEC §3), with precedence merge, pass, yield, block, uncertain:
 
 - ``merge``: the agent is outside the ego lane at t, is inside it for ``merge_dwell_s`` from some later
-  step, its own lateral distance to *that* lane shrank at ``merge_lateral_rate`` or faster, its heading
-  is within ``MERGE_HEADING_DEG`` of the ego's and it moves at ``min_speed`` or faster;
+  (entry) step, its own lateral distance to that lane shrank at
+  ``merge_lateral_rate`` or faster, its heading is within ``merge_max_heading_deg`` of the ego's at t and at
+  the entry step, and it moves at ``merge_min_speed`` or faster at the entry step;
 - ``pass``: its ego-frame longitudinal position changes sign while it is never inside the ego lane;
 - ``yield``: its speed drops by ``yield_decel`` or more while the gap (centre distance) does not
   shrink by more than ``gap_tolerance``;
@@ -34,28 +36,12 @@ from typing import Any
 
 import numpy as np
 
-#: deg, a merging agent's heading must be within this of the ego's (SPEC §3: "within 45°").
-MERGE_HEADING_DEG = 45.0
 #: deg, a lane matches the ego only where its direction is within this of the ego heading.
 EGO_LANE_HEADING_DEG = 45.0
 #: m, the ego is on a lane when its distance to the centre line is at most half the width plus this.
 EGO_LANE_MARGIN = 0.5
-#: m, a lane continues another when its first point lies this close to the other's last point.
-CONNECT_TOL = 1.0
-#: m, how far along the lane graph (forward and backward) the ego lane is followed.
-LANE_REACH = 120.0
-#: m, lane width for the path band where the scene has no map (SPEC §3 KITTI: ±1.75 m band).
-PATH_LANE_WIDTH = 3.5
-#: m, how far along the ego's recorded path (each way) the path band reaches; extended straight.
-PATH_REACH = 150.0
 #: steps, half-window of the position difference that gives a speed (0.2 s each side at 10 Hz).
 SPEED_HALF_STEPS = 2
-#: m/s, "actually moving" where the label config names no minimum speed.
-DEFAULT_MIN_SPEED = 0.5
-
-
-def _cfg(cfg: Any, name: str, default: float) -> float:
-    return float(getattr(cfg, name, default))
 
 
 def wrap_deg(a: float) -> float:
@@ -81,45 +67,49 @@ class Polyline:
             distance (m), signed lateral offset (m, + left of the driving direction), half width there
             (m), unit direction (2,) there.
         """
-        a, b = self.pts[:-1], self.pts[1:]
+        return Polyline.nearest(self.pts[:-1], self.pts[1:], self.half[:-1], self.half[1:], np.asarray(p, float))
+
+    @staticmethod
+    def nearest(a: np.ndarray, b: np.ndarray, ha: np.ndarray, hb: np.ndarray,
+                p: np.ndarray) -> tuple[float, float, float, np.ndarray]:
+        """Nearest of the segments a[i] → b[i] (M, 2) to ``p``, with half widths ha → hb (M,)."""
         ab = b - a
-        L2 = np.maximum((ab * ab).sum(1), 1e-12)
-        u = np.clip(((p - a) * ab).sum(1) / L2, 0.0, 1.0)
-        foot = a + u[:, None] * ab
-        rel = p - foot
-        d = np.hypot(rel[:, 0], rel[:, 1])
-        d = np.where((ab * ab).sum(1) < 1e-12, np.inf, d)  # degenerate segments never match
+        L2 = (ab * ab).sum(1)
+        u = np.clip(((p - a) * ab).sum(1) / np.maximum(L2, 1e-12), 0.0, 1.0)
+        rel = p - (a + u[:, None] * ab)
+        d = np.where(L2 < 1e-12, np.inf, np.hypot(rel[:, 0], rel[:, 1]))  # degenerate segments never match
         i = int(np.argmin(d))
-        direction = ab[i] / math.sqrt(L2[i])
+        direction = ab[i] / math.sqrt(max(L2[i], 1e-12))
         side = float(direction[0] * rel[i, 1] - direction[1] * rel[i, 0])
-        half = float((1 - u[i]) * self.half[i] + u[i] * self.half[i + 1])
+        half = float((1 - u[i]) * ha[i] + u[i] * hb[i])
         dist = float(d[i])
         return dist, (math.copysign(dist, side) if dist > 0 else 0.0), half, direction
 
     def length(self) -> float:
         return float(np.hypot(*np.diff(self.pts, axis=0).T).sum()) if len(self.pts) > 1 else 0.0
 
-    def far_from(self, p: np.ndarray, margin: float) -> bool:
-        """True when ``p`` is more than ``margin`` m outside the bounding box (a cheap pre-check)."""
-        lo, hi = self.pts.min(0) - margin, self.pts.max(0) + margin
-        return bool((p < lo).any() or (p > hi).any())
 
 
-@dataclass
 class EgoLane:
-    """The ego lane at one step: a set of centre lines (map) or the ego-path band."""
+    """The ego lane at one step: a set of centre lines (map) or the ego-path band.
 
-    lines: list[Polyline]
-    mode: str  # "map" or "path"
+    Args:
+        lines: the centre lines; all their segments are searched together for the nearest one.
+        mode: "map" or "path".
+    """
+
+    def __init__(self, lines: list[Polyline], mode: str) -> None:
+        self.lines = lines
+        self.mode = mode
+        pts = np.vstack([np.vstack([ln.pts, [np.nan, np.nan]]) for ln in lines])  # NaN rows split lines
+        half = np.concatenate([np.r_[ln.half, np.nan] for ln in lines])
+        keep = np.isfinite(pts[:-1, 0]) & np.isfinite(pts[1:, 0])  # segments inside one line only
+        self.a, self.b = pts[:-1][keep], pts[1:][keep]
+        self.ha, self.hb = half[:-1][keep], half[1:][keep]
 
     def offset(self, p: np.ndarray) -> tuple[float, float]:
         """Signed lateral offset (m, + left) of ``p`` from the nearest centre line, and the half width."""
-        best_d, best = math.inf, (math.inf, 0.0)
-        for line in self.lines:
-            d, off, half, _ = line.project(p)
-            if d < best_d:
-                best_d, best = d, (off, half)
-        return best
+        return Polyline.nearest(self.a, self.b, self.ha, self.hb, np.asarray(p, float))[1:3]
 
     def contains(self, p: np.ndarray) -> bool:
         off, half = self.offset(p)
@@ -145,9 +135,13 @@ class ReferenceLabeller:
     Args:
         scene: a `Scene` from the project's readers.
         cfg: the frozen `LabelConfig` (only its documented constants are read).
+        lane_width: m, width of the ego-path band (default: ``SceneConfig.default_lane_width``).
     """
 
-    def __init__(self, scene: Any, cfg: Any) -> None:
+    def __init__(self, scene: Any, cfg: Any, lane_width: float | None = None) -> None:
+        from intentgate.data.config import SceneConfig
+
+        self.lane_width = SceneConfig().default_lane_width if lane_width is None else lane_width  # m, path band
         self.scene = scene
         self.cfg = cfg
         self.dt = float(scene.t[1] - scene.t[0])
@@ -156,9 +150,12 @@ class ReferenceLabeller:
         self.lanes = [Polyline(np.asarray(lane.centre, float), np.asarray(lane.width, float) / 2, lane.lane_id)
                       for lane in scene.lanes]
         self.lengths = [ln.length() for ln in self.lanes]
+        self.box_lo = np.array([ln.pts.min(0) for ln in self.lanes]).reshape(-1, 2)  # (n_lanes, 2) m
+        self.box_hi = np.array([ln.pts.max(0) for ln in self.lanes]).reshape(-1, 2)
         self.successors, self.predecessors = self._connect()
         self._ego_lane_cache: dict[int, EgoLane] = {}
-        self._path = self._ego_path()
+        self._path, self._path_steps = self._ego_path()
+        self._hits: dict[int, int] = {}
 
     # --- geometry -------------------------------------------------------------------------------
     def _connect(self) -> tuple[dict[int, list[int]], dict[int, list[int]]]:
@@ -170,37 +167,51 @@ class ReferenceLabeller:
         starts = np.array([ln.pts[0] for ln in self.lanes])
         for i, ln in enumerate(self.lanes):
             d = np.hypot(*(starts - ln.pts[-1]).T)
-            for j in np.flatnonzero(d <= CONNECT_TOL):
+            for j in np.flatnonzero(d <= self.cfg.lane_chain_gap):
                 if j != i:
                     succ[i].append(int(j))
                     pred[int(j)].append(i)
         return succ, pred
 
-    def _ego_path(self) -> np.ndarray:
-        """(n, 2) the ego's recorded positions, standstill repeats dropped."""
+    def _ego_path(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 2) the ego's recorded positions (standstill repeats dropped) and (n,) their scene steps."""
         ego = self.scene.ego
         pts: list[np.ndarray] = []
+        steps: list[int] = []
         for k in range(len(self.scene.t)):
             if ego.valid[k] and np.isfinite(ego.xy[k]).all():
                 if not pts or np.hypot(*(ego.xy[k] - pts[-1])) > 0.05:
                     pts.append(np.asarray(ego.xy[k], float))
-        return np.array(pts) if pts else np.zeros((0, 2))
+                    steps.append(k)
+        return (np.array(pts) if pts else np.zeros((0, 2))), np.array(steps, int)
 
-    def _reach(self, start: int, graph: dict[int, list[int]]) -> list[int]:
-        """Lanes reachable from ``start`` along ``graph`` within LANE_REACH metres (start excluded)."""
+    def _ego_hits(self, i: int) -> int:
+        """How many of the ego's recorded positions lie inside lane ``i`` (cached)."""
+        if i not in self._hits:
+            ln = self.lanes[i]
+            near = self._path[((self._path >= ln.pts.min(0) - 5.0) & (self._path <= ln.pts.max(0) + 5.0)).all(1)]
+            self._hits[i] = sum(1 for p in near if abs(ln.project(p)[1]) <= ln.project(p)[2])
+        return self._hits[i]
+
+    def _turn(self, i: int, j: int, forward: bool) -> float:
+        """Heading change (deg) from lane ``i`` into lane ``j`` (forward) or from ``j`` into ``i``."""
+        a, b = (self.lanes[i], self.lanes[j]) if forward else (self.lanes[j], self.lanes[i])
+        d1, d2 = a.pts[-1] - a.pts[-2], b.pts[1] - b.pts[0]
+        return abs(wrap_deg(math.degrees(math.atan2(d2[1], d2[0]) - math.atan2(d1[1], d1[0]))))
+
+    def _chain(self, start: int, graph: dict[int, list[int]], forward: bool) -> list[int]:
+        """One line of lanes from ``start`` along ``graph`` up to ``lane_path_reach`` m (start excluded).
+
+        At a fork the lane the ego's recorded path runs along is taken, else the straightest one."""
         out: list[int] = []
-        frontier = [(start, 0.0)]
-        seen = {start}
-        while frontier:
-            i, dist = frontier.pop()
-            for j in graph[i]:
-                if j in seen:
-                    continue
-                seen.add(j)
-                out.append(j)
-                d = dist + self.lengths[j]
-                if d < LANE_REACH:
-                    frontier.append((j, d))
+        i, dist = start, 0.0
+        while dist < self.cfg.lane_path_reach:
+            options = [j for j in graph[i] if j != start and j not in out]
+            if not options:
+                break
+            i = max(options, key=lambda j: (self._ego_hits(j), -self._turn(i, j, forward), -j))
+            out.append(i)
+            dist += self.lengths[i]
         return out
 
     def ego_lane(self, k: int) -> EgoLane:
@@ -211,18 +222,18 @@ class ReferenceLabeller:
         p, h = np.asarray(ego.xy[k], float), float(ego.heading[k])
         hv = np.array([math.cos(h), math.sin(h)])
         best, best_d = None, math.inf
-        for i, ln in enumerate(self.lanes):
-            if ln.far_from(p, 10.0):
-                continue
+        near = np.flatnonzero(((p >= self.box_lo - 10.0) & (p <= self.box_hi + 10.0)).all(1)) if self.lanes else []
+        for i in near:
+            ln = self.lanes[i]
             d, _, half, direction = ln.project(p)
             if d > half + EGO_LANE_MARGIN:
                 continue
             if float(direction @ hv) < math.cos(math.radians(EGO_LANE_HEADING_DEG)):
                 continue
             if d < best_d:
-                best, best_d = i, d
+                best, best_d = int(i), d
         if best is not None:
-            ids = [best] + self._reach(best, self.successors) + self._reach(best, self.predecessors)
+            ids = [best] + self._chain(best, self.successors, True) + self._chain(best, self.predecessors, False)
             lane = EgoLane([self.lanes[i] for i in ids], "map")
         else:
             lane = EgoLane([self._path_band(k)], "path")
@@ -230,29 +241,24 @@ class ReferenceLabeller:
         return lane
 
     def _path_band(self, k: int) -> Polyline:
-        """The ego's recorded path within PATH_REACH of its position at step ``k``, extended straight."""
-        ego = self.scene.ego
-        p0 = np.asarray(ego.xy[k], float)
-        path = self._path
-        h = float(ego.heading[k])
-        if len(path) < 2:
-            hv = np.array([math.cos(h), math.sin(h)])
-            pts = np.array([p0 - PATH_REACH * hv, p0 + PATH_REACH * hv])
-        else:
+        """The ego's recorded path within ``lane_path_reach`` m (along it) of its position at step ``k``,
+        both ends extended straight by ``lane_path_extension`` m."""
+        ego, cfg = self.scene.ego, self.cfg
+        reach, ext = cfg.lane_path_reach, cfg.lane_path_extension
+        path, steps = self._path, self._path_steps
+        if len(path) >= 2:
             s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]
-            i0 = int(np.argmin(np.hypot(*(path - p0).T)))
-            keep = np.abs(s - s[i0]) <= PATH_REACH
-            pts = path[keep]
-            if len(pts) < 2:
-                hv = np.array([math.cos(h), math.sin(h)])
-                pts = np.array([p0 - PATH_REACH * hv, p0 + PATH_REACH * hv])
-            else:
-                d0 = (pts[0] - pts[min(1, len(pts) - 1)])
-                d1 = (pts[-1] - pts[max(len(pts) - 2, 0)])
-                d0 = d0 / max(np.hypot(*d0), 1e-9)
-                d1 = d1 / max(np.hypot(*d1), 1e-9)
-                pts = np.vstack([pts[0] + PATH_REACH * d0, pts, pts[-1] + PATH_REACH * d1])
-        return Polyline(pts, np.full(len(pts), PATH_LANE_WIDTH / 2), "ego-path")
+            here = s[max(0, int(np.searchsorted(steps, k, side="right")) - 1)]  # arc length at step k
+            pts = path[np.abs(s - here) <= reach]
+        else:
+            pts = path
+        if len(pts) < 2 or float(np.hypot(*(pts[-1] - pts[0]))) < 1.0:  # a standing ego: along its heading
+            h = float(ego.heading[k])
+            pts = np.array([ego.xy[k], ego.xy[k] + np.array([math.cos(h), math.sin(h)])])
+        d0 = (pts[0] - pts[1]) / max(float(np.hypot(*(pts[0] - pts[1]))), 1e-9)
+        d1 = (pts[-1] - pts[-2]) / max(float(np.hypot(*(pts[-1] - pts[-2]))), 1e-9)
+        pts = np.vstack([pts[0] + ext * d0, pts, pts[-1] + ext * d1])
+        return Polyline(pts, np.full(len(pts), self.lane_width / 2), "ego-path")
 
     def ego_frame(self, k: int, p: np.ndarray) -> tuple[float, float]:
         """World point → (x forward, y left) in the ego frame of step ``k``, m."""
@@ -292,12 +298,13 @@ class ReferenceLabeller:
         if last_valid < k + H:
             return RefLabel(None, "truncated future", {"track_end_t": float(sc.t[last_valid])})
         obs = [bool(agent.valid[s]) for s in steps]
-        if np.mean(obs) < _cfg(cfg, "min_future_valid", 0.8):
+        if np.mean(obs) < cfg.min_future_valid:
             return RefLabel(None, "future mostly unobserved", {"observed": float(np.mean(obs))})
         ok = [s for s, o in zip(steps, obs, strict=True) if o]
 
         # per-step quantities, ego frame recomputed at each step
-        in_lane = {s: self.ego_lane(s).contains(agent.xy[s]) for s in ok}
+        lane = self.ego_lane(k)  # the ego lane at t, world-anchored for the whole window
+        in_lane = {s: lane.contains(agent.xy[s]) for s in ok}
         x = {s: self.ego_frame(s, agent.xy[s])[0] for s in ok}
         gap = {s: float(np.hypot(*(agent.xy[s] - sc.ego.xy[s]))) for s in ok}
         v = {s: self.speed(agent, s) for s in ok}
@@ -307,29 +314,29 @@ class ReferenceLabeller:
                              "x0": x[k], "xH": x[k + H], "v0": v[k], "vH": v[k + H],
                              "gap0": gap[k], "gapH": gap[k + H]}
 
-        merge = self._merge(agent, k, ok, in_lane, v)
-        q.update(merge[1])
-        if merge[0]:
-            return RefLabel("merge", "merge", q)
+        is_merge, mq = self._merge(agent, k, lane, in_lane, v)
+        q.update(mq)
+        # pass: the longitudinal position changes sign, never inside the ego lane
         s0 = math.copysign(1.0, x[k]) if x[k] != 0 else 0.0
-        flips = s0 != 0 and any(math.copysign(1.0, x[s]) == -s0 and x[s] != 0 for s in ok)
+        flips = s0 != 0 and any(x[s] != 0 and math.copysign(1.0, x[s]) == -s0 for s in ok)
         never_in = not any(in_lane.values())
-        q["x_sign_change"], q["never_in_lane"] = flips, never_in
-        if flips and never_in:
-            return RefLabel("pass", "pass", q)
+        is_pass = flips and never_in
+        # yield: slows by yield_decel or more, the gap does not shrink
         drop = v[k] - v[k + H]
-        q["dv"] = drop
-        if drop >= cfg.yield_decel and gap[k + H] >= gap[k] - tol:
-            return RefLabel("yield", "yield", q)
+        is_yield = drop >= cfg.yield_decel and gap[k + H] >= gap[k] - tol
+        # block: inside the ego lane and ahead throughout, constant speed, the gap not growing
         dv_max = max(abs(v[s] - v[k]) for s in ok)
-        q["dv_max"] = dv_max
         holds = all(in_lane[s] and x[s] > 0 for s in ok)
-        q["holds_corridor"] = holds
-        if holds and dv_max < cfg.block_dv and gap[k + H] <= gap[k] + tol:
-            return RefLabel("block", "block", q)
+        is_block = holds and dv_max < cfg.block_dv and gap[k + H] <= gap[k] + tol
+        q.update({"x_sign_change": flips, "never_in_lane": never_in, "drop": drop, "dv_max": dv_max,
+                  "holds_corridor": holds, "merge": is_merge, "pass": is_pass, "yield": is_yield,
+                  "block": is_block})
+        for name, holds_rule in (("merge", is_merge), ("pass", is_pass), ("yield", is_yield), ("block", is_block)):
+            if holds_rule:
+                return RefLabel(name, name, q)
         return RefLabel("uncertain", "uncertain", q)
 
-    def _merge(self, agent: Any, k: int, ok: list[int], in_lane: dict[int, bool],
+    def _merge(self, agent: Any, k: int, lane: EgoLane, in_lane: dict[int, bool],
                v: dict[int, float]) -> tuple[bool, dict[str, Any]]:
         """Merge test; returns (holds, quantities)."""
         cfg = self.cfg
@@ -346,17 +353,16 @@ class ReferenceLabeller:
         if entry is None:
             return False, q
         q["entry_dt"] = round((entry - k) * self.dt, 3)
-        target = self.ego_lane(entry)  # the lane it enters, measured at t and at entry
-        off0, half0 = target.offset(agent.xy[k])
-        off1, _ = target.offset(agent.xy[entry])
+        off0, half0 = lane.offset(agent.xy[k])
+        off1, _ = lane.offset(agent.xy[entry])
         rate = (abs(off0) - abs(off1)) / ((entry - k) * self.dt)
         ego_h = self.scene.ego.heading
         head = max(abs(wrap_deg(math.degrees(agent.heading[s] - ego_h[s]))) for s in (k, entry))
-        moving = float(np.mean([v[s] for s in ok if s <= entry]))
-        q.update({"lat0": off0, "lat_entry": off1, "lat_rate": rate, "heading_off": head, "mean_speed": moving,
+        moving = v[entry] if entry in v else 0.0
+        q.update({"lat0": off0, "lat_entry": off1, "lat_rate": rate, "heading_off": head, "speed_entry": moving,
                   "outside_target_at_t": abs(off0) > half0})
-        holds = (abs(off0) > half0 and rate >= cfg.merge_lateral_rate and head <= MERGE_HEADING_DEG
-                 and moving >= _cfg(cfg, "min_speed", DEFAULT_MIN_SPEED))
+        holds = (abs(off0) > half0 and rate >= cfg.merge_lateral_rate and head <= cfg.merge_max_heading_deg
+                 and moving >= cfg.merge_min_speed)
         return holds, q
 
 

@@ -1,4 +1,4 @@
-"""``intentgate corpus build|stats`` and ``intentgate bench corpus``."""
+"""``intentgate corpus build|stats|gallery`` and ``intentgate bench corpus``."""
 
 from __future__ import annotations
 
@@ -36,6 +36,20 @@ def _stats(args: argparse.Namespace) -> int:
           f"schema {stats['schema_version']}, config {stats['config_hash']}")
     if args.json:
         Path(args.json).write_text(json.dumps(stats, indent=2) + "\n")
+    return 0
+
+
+def _gallery(args: argparse.Namespace) -> int:
+    from .gallery import GalleryConfig, GalleryError, build_gallery
+
+    try:
+        gcfg = GalleryConfig(per_cell=args.per_cell, seed=args.seed, columns=args.columns, dpi=args.dpi)
+        paths = build_gallery(Path(args.corpus), Path(args.out), Path(args.data), gcfg,
+                              log=None if args.quiet else print)
+    except GalleryError as exc:
+        print(f"intentgate corpus gallery: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {len(paths)} gallery grids to {args.out}")
     return 0
 
 
@@ -83,6 +97,23 @@ def register(sub: Any) -> None:
     s.add_argument("corpus", help="corpus folder")
     s.add_argument("--json", default=None, help="write the stats JSON here")
     s.set_defaults(func=_stats)
+    from .gallery import GalleryConfig
+
+    gd = GalleryConfig()
+    g = csub.add_parser("gallery", help="bird's-eye PNG grids of random windows per source × label",
+                        description="For each source × label of CORPUS, draw random windows (ego and agent over "
+                                    "t … t + 2 s, lane lines, the label and the quantities that decided it) "
+                                    "from the scenes re-read via the data files its manifest lists.",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    g.add_argument("corpus", help="corpus folder (with manifest.json)")
+    g.add_argument("--out", default="gallery", help="folder for the PNGs (<source>__<label>.png)")
+    g.add_argument("--data", default="../shared/data", help="data folder the corpus was built from")
+    g.add_argument("--per-cell", type=int, default=gd.per_cell, help="windows per source × label grid")
+    g.add_argument("--seed", type=int, default=gd.seed, help="seed of the window draw (same seed, same pictures)")
+    g.add_argument("--columns", type=int, default=gd.columns, help="panels per row")
+    g.add_argument("--dpi", type=int, default=gd.dpi, help="PNG resolution")
+    g.add_argument("--quiet", action="store_true", help="do not print each written file")
+    g.set_defaults(func=_gallery)
 
 
 def register_bench(sub: Any) -> None:
