@@ -28,6 +28,8 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _stats(args: argparse.Namespace) -> int:
+    if args.json and Path(args.json).is_dir():
+        raise ValueError(f"--json {args.json} is a folder; give a file path")
     stats = corpus_stats(Path(args.corpus))
     print(format_table(Path(args.corpus)))
     print(f"scenes {stats['scenes']} (train {len(stats['split']['train_scenes'])}, "
@@ -79,14 +81,15 @@ def _bench(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     """Add ``corpus build`` and ``corpus stats`` to the top-level subparsers."""
-    p = sub.add_parser("corpus", help="build / inspect the rule-labelled interaction corpus (SPEC §3)")
+    p = sub.add_parser("corpus", help="build / inspect the rule-labelled interaction corpus (docs/spec.md §3)")
     csub = p.add_subparsers(dest="corpus_command", metavar="ACTION", required=True)
     b = csub.add_parser("build", help="read every dataset under DATA and write the corpus",
                         description="Read scenarionet / av2 / commonroad / kitti data under DATA, label "
-                                    "windows (SPEC §3), mine interactions and write Parquet + manifest.")
+                                    "windows (docs/spec.md §3), mine interactions and write Parquet + manifest.")
     b.add_argument("data", help="data folder (e.g. ../shared/data)")
     b.add_argument("--out", required=True, help="corpus folder to write")
-    b.add_argument("--engine", choices=ENGINES, default="local", help="local process pool or Ray tasks")
+    b.add_argument("--engine", choices=ENGINES, default="local",
+                   help="local process pool or Ray tasks (default: %(default)s)")
     b.add_argument("--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores)")
     b.add_argument("--strict", action="store_true", help="fail (write nothing) on any bad file or track")
     b.add_argument("--readers", default=None, help="comma-separated reader names (default: all)")
@@ -95,7 +98,7 @@ def register(sub: Any) -> None:
     s = csub.add_parser("stats", help="print the label distribution of a corpus",
                         description="Print the label table of a corpus and optionally write its stats JSON.")
     s.add_argument("corpus", help="corpus folder")
-    s.add_argument("--json", default=None, help="write the stats JSON here")
+    s.add_argument("--json", default=None, help="write the stats JSON here (default: not written)")
     s.set_defaults(func=_stats)
     from .gallery import GalleryConfig
 
@@ -121,8 +124,8 @@ def register_bench(sub: Any) -> None:
     p = sub.add_parser("corpus", help="corpus-build throughput (windows/s), local vs Ray",
                        description="Build the corpus with each engine into a temp dir and report windows/s.")
     p.add_argument("data", help="data folder (e.g. ../shared/data)")
-    p.add_argument("--workers", type=int, default=2, help="processes / Ray CPUs")
-    p.add_argument("--engines", default="local,ray", help="comma-separated engines to time")
-    p.add_argument("--limit", type=int, default=0, help="only the first N files (0: all)")
-    p.add_argument("--json", default=None, help="write results JSON here")
+    p.add_argument("--workers", type=int, default=2, help="processes / Ray CPUs (default: %(default)s)")
+    p.add_argument("--engines", default="local,ray", help="comma-separated engines to time (default: %(default)s)")
+    p.add_argument("--limit", type=int, default=0, help="only the first N files, 0 = all (default: %(default)s)")
+    p.add_argument("--json", default=None, help="write results JSON here (default: not written)")
     p.set_defaults(func=_bench)
