@@ -36,10 +36,6 @@ from typing import Any
 
 import numpy as np
 
-#: deg, a lane matches the ego only where its direction is within this of the ego heading.
-EGO_LANE_HEADING_DEG = 45.0
-#: m, the ego is on a lane when its distance to the centre line is at most half the width plus this.
-EGO_LANE_MARGIN = 0.5
 #: steps, half-window of the position difference that gives a speed (0.2 s each side at 10 Hz).
 SPEED_HALF_STEPS = 2
 
@@ -139,9 +135,12 @@ class ReferenceLabeller:
     """
 
     def __init__(self, scene: Any, cfg: Any, lane_width: float | None = None) -> None:
-        from intentgate.data.config import SceneConfig
+        from intentgate.data.config import DescriptorConfig, SceneConfig
 
         self.lane_width = SceneConfig().default_lane_width if lane_width is None else lane_width  # m, path band
+        # the ego is on a lane within half its width + this (m), heading within this (deg) of its direction
+        self.lane_margin = DescriptorConfig().offroad_margin
+        self.lane_heading_deg = DescriptorConfig().lane_heading_tol_deg
         self.scene = scene
         self.cfg = cfg
         self.dt = float(scene.t[1] - scene.t[0])
@@ -156,6 +155,7 @@ class ReferenceLabeller:
         self._ego_lane_cache: dict[int, EgoLane] = {}
         self._path, self._path_steps = self._ego_path()
         self._hits: dict[int, int] = {}
+        self.lane_ids: dict[int, list[str]] = {}  # step → lane ids of the ego lane chain (map scenes)
 
     # --- geometry -------------------------------------------------------------------------------
     def _connect(self) -> tuple[dict[int, list[int]], dict[int, list[int]]]:
@@ -226,25 +226,36 @@ class ReferenceLabeller:
         for i in near:
             ln = self.lanes[i]
             d, _, half, direction = ln.project(p)
-            if d > half + EGO_LANE_MARGIN:
+            if d > half + self.lane_margin:
                 continue
-            if float(direction @ hv) < math.cos(math.radians(EGO_LANE_HEADING_DEG)):
+            if float(direction @ hv) < math.cos(math.radians(self.lane_heading_deg)):
                 continue
             if d < best_d:
                 best, best_d = int(i), d
         if best is not None:
-            ids = [best] + self._chain(best, self.successors, True) + self._chain(best, self.predecessors, False)
-            lane = EgoLane([self.lanes[i] for i in ids], "map")
+            ids = self._chain(best, self.predecessors, False)[::-1] + [best] + self._chain(best, self.successors, True)
+            self.lane_ids[k] = [self.lanes[i].name for i in ids]
+            lane = EgoLane([self._extend(Polyline(np.vstack([self.lanes[i].pts for i in ids]),
+                                                  np.concatenate([self.lanes[i].half for i in ids]), "ego-lane"))],
+                           "map")
         else:
             lane = EgoLane([self._path_band(k)], "path")
         self._ego_lane_cache[k] = lane
         return lane
 
+    def _extend(self, line: Polyline) -> Polyline:
+        """``line`` with straight extensions of ``lane_path_extension`` m beyond both ends."""
+        pts, half, ext = line.pts, line.half, self.cfg.lane_path_extension
+        d0 = (pts[0] - pts[1]) / max(float(np.hypot(*(pts[0] - pts[1]))), 1e-9)
+        d1 = (pts[-1] - pts[-2]) / max(float(np.hypot(*(pts[-1] - pts[-2]))), 1e-9)
+        return Polyline(np.vstack([pts[0] + ext * d0, pts, pts[-1] + ext * d1]), np.r_[half[0], half, half[-1]],
+                        line.name)
+
     def _path_band(self, k: int) -> Polyline:
         """The ego's recorded path within ``lane_path_reach`` m (along it) of its position at step ``k``,
         both ends extended straight by ``lane_path_extension`` m."""
         ego, cfg = self.scene.ego, self.cfg
-        reach, ext = cfg.lane_path_reach, cfg.lane_path_extension
+        reach = cfg.lane_path_reach
         path, steps = self._path, self._path_steps
         if len(path) >= 2:
             s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]
@@ -255,10 +266,7 @@ class ReferenceLabeller:
         if len(pts) < 2 or float(np.hypot(*(pts[-1] - pts[0]))) < 1.0:  # a standing ego: along its heading
             h = float(ego.heading[k])
             pts = np.array([ego.xy[k], ego.xy[k] + np.array([math.cos(h), math.sin(h)])])
-        d0 = (pts[0] - pts[1]) / max(float(np.hypot(*(pts[0] - pts[1]))), 1e-9)
-        d1 = (pts[-1] - pts[-2]) / max(float(np.hypot(*(pts[-1] - pts[-2]))), 1e-9)
-        pts = np.vstack([pts[0] + ext * d0, pts, pts[-1] + ext * d1])
-        return Polyline(pts, np.full(len(pts), self.lane_width / 2), "ego-path")
+        return self._extend(Polyline(pts, np.full(len(pts), self.lane_width / 2), "ego-path"))
 
     def ego_frame(self, k: int, p: np.ndarray) -> tuple[float, float]:
         """World point → (x forward, y left) in the ego frame of step ``k``, m."""

@@ -45,7 +45,7 @@ class GalleryConfig:
     seed: int = 0  # seed of the per-cell window draw
     columns: int = 3  # panels per row
     panel_w: float = 3.4  # in, panel width
-    panel_h: float = 2.9  # in, panel height
+    panel_h: float = 3.2  # in, panel height (the quantities are printed below each panel)
     dpi: int = 90  # PNG resolution (dots per inch)
     min_view: float = 30.0  # m, smallest extent of a panel's view (both axes)
     margin: float = 6.0  # m, view margin around the drawn trajectories
@@ -68,16 +68,19 @@ class WindowRef:
 
 def read_corpus_windows(corpus: Path) -> tuple[dict[str, Any], list[WindowRef]]:
     """The manifest and the windows of a built corpus; `GalleryError` where either is missing."""
+    from .store import CorpusIntegrityError, verified_file
+
     corpus = Path(corpus)
     mpath = corpus / "manifest.json"
     if not mpath.is_file():
         raise GalleryError(f"{corpus}: no manifest.json (not a corpus written by `intentgate corpus build`)")
     try:
+        wpath = verified_file(corpus, "windows.parquet")
         manifest = json.loads(mpath.read_text())
         import pyarrow.parquet as pq
 
-        t = pq.read_table(corpus / "windows.parquet", columns=["source", "scene_id", "agent_id", "t", "label"])
-    except (OSError, ValueError) as exc:
+        t = pq.read_table(wpath, columns=["source", "scene_id", "agent_id", "t", "label"])
+    except (CorpusIntegrityError, OSError, ValueError) as exc:
         raise GalleryError(f"{corpus}: unreadable corpus ({exc})") from None
     if "files" not in manifest:
         raise GalleryError(f"{mpath}: the manifest lists no data files")
@@ -281,8 +284,7 @@ def draw_panel(ax: Any, ex: WindowExplainer, w: WindowRef, gcfg: GalleryConfig) 
     mark = "" if e["label"] == w.label else f" (now {e['label']})"
     ax.text(0.02, 0.98, f"{w.label}{mark}", transform=ax.transAxes, va="top", fontsize=8, color=colour,
             weight="bold")
-    ax.text(0.02, 0.02, explain_text(e), transform=ax.transAxes, va="bottom", fontsize=6.3, family="monospace",
-            bbox={"facecolor": "white", "alpha": 0.75, "lw": 0, "pad": 1})
+    ax.set_xlabel(explain_text(e), fontsize=6.3, family="monospace", loc="left")
     return str(e["label"])
 
 
