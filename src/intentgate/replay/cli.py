@@ -287,7 +287,7 @@ def describe_anchors(table: str, exp: Experiment) -> str:
 
     >>> from intentgate.replay.harness import Anchors, Experiment
     >>> exp = Experiment("clip", "heuristic", Anchors(None, None, None), (), {})
-    >>> describe_anchors("scenario clip\\nanchors: t0 None s | x", exp).splitlines()[1][:60]
+    >>> describe_anchors("scenario clip\nanchors: t0 None s | x", exp).splitlines()[1][:60]
     'anchors: no interaction detected (no vehicle passed the ego '
     """
     a = exp.anchors
