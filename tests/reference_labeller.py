@@ -5,7 +5,8 @@ nothing with the fast path (``intentgate.data.descriptors`` / ``labels`` / ``cor
 `Scene` from the readers (world-frame positions only), and for one agent at one time t
 
 - recomputes the ego frame at every future step from the ego's own pose at that step;
-- takes every speed from position differences (never the annotated velocity);
+- takes speeds as SPEC §3 says: the annotated speed unless it contradicts the position differences by
+  more than ``velocity_check_tol`` (then the positions), or, with ``speed_source="positions"``, always the positions;
 - decides lane membership against the ego lane at t, world-anchored for the whole window (never the
   ego frame): the map lane the ego is on at t and the lanes that continue it forward and backward (joined
   by shared end points; at a fork the lane the ego drives along, else the straightest), or, where a scene
@@ -16,7 +17,8 @@ The rule (SPEC §3), with precedence merge, pass, yield, block, uncertain:
 - ``merge``: the agent is outside the ego lane at t, is inside it for ``merge_dwell_s`` from some later
   (entry) step, its own lateral distance to that lane shrank at
   ``merge_lateral_rate`` or faster, its heading is within ``merge_max_heading_deg`` of the ego's at t and at
-  the entry step, and it moves at ``merge_min_speed`` or faster at the entry step;
+  the entry step (crossing and turning-in traffic are not merges), and it moves at ``merge_min_speed`` or
+  faster at the entry step;
 - ``pass``: its ego-frame longitudinal position changes sign while it is never inside the ego lane;
 - ``yield``: its speed drops by ``yield_decel`` or more while the gap (centre distance) does not
   shrink by more than ``gap_tolerance``;
@@ -132,15 +134,20 @@ class ReferenceLabeller:
         scene: a `Scene` from the project's readers.
         cfg: the frozen `LabelConfig` (only its documented constants are read).
         lane_width: m, width of the ego-path band (default: ``SceneConfig.default_lane_width``).
+        speed_source: "spec" (annotated speed unless the positions contradict it) or "positions".
     """
 
-    def __init__(self, scene: Any, cfg: Any, lane_width: float | None = None) -> None:
+    def __init__(self, scene: Any, cfg: Any, lane_width: float | None = None, speed_source: str = "spec") -> None:
         from intentgate.data.config import DescriptorConfig, SceneConfig
 
         self.lane_width = SceneConfig().default_lane_width if lane_width is None else lane_width  # m, path band
         # the ego is on a lane within half its width + this (m), heading within this (deg) of its direction
         self.lane_margin = DescriptorConfig().offroad_margin
         self.lane_heading_deg = DescriptorConfig().lane_heading_tol_deg
+        if speed_source not in ("spec", "positions"):
+            raise ValueError(f"speed_source must be 'spec' or 'positions', not {speed_source!r}")
+        self.speed_source = speed_source
+        self.velocity_tol = SceneConfig().velocity_check_tol  # m/s, annotation vs positions
         self.scene = scene
         self.cfg = cfg
         self.dt = float(scene.t[1] - scene.t[0])
@@ -194,9 +201,11 @@ class ReferenceLabeller:
         return self._hits[i]
 
     def _turn(self, i: int, j: int, forward: bool) -> float:
-        """Heading change (deg) from lane ``i`` into lane ``j`` (forward) or from ``j`` into ``i``."""
-        a, b = (self.lanes[i], self.lanes[j]) if forward else (self.lanes[j], self.lanes[i])
-        d1, d2 = a.pts[-1] - a.pts[-2], b.pts[1] - b.pts[0]
+        """How far (deg) lane ``j`` turns away from lane ``i``: the angle between ``i``'s direction where
+        they meet and ``j``'s direction at its far end (a turning connector scores high)."""
+        a, b = self.lanes[i].pts, self.lanes[j].pts
+        d1 = a[-1] - a[-2] if forward else a[1] - a[0]
+        d2 = b[-1] - b[-2] if forward else b[1] - b[0]
         return abs(wrap_deg(math.degrees(math.atan2(d2[1], d2[0]) - math.atan2(d1[1], d1[0]))))
 
     def _chain(self, start: int, graph: dict[int, list[int]], forward: bool) -> list[int]:
@@ -221,8 +230,8 @@ class ReferenceLabeller:
         ego = self.scene.ego
         p, h = np.asarray(ego.xy[k], float), float(ego.heading[k])
         hv = np.array([math.cos(h), math.sin(h)])
-        best, best_d = None, math.inf
         near = np.flatnonzero(((p >= self.box_lo - 10.0) & (p <= self.box_hi + 10.0)).all(1)) if self.lanes else []
+        candidates = []  # lanes the ego is on at k, heading-compatible: (ego hits, -distance, index)
         for i in near:
             ln = self.lanes[i]
             d, _, half, direction = ln.project(p)
@@ -230,8 +239,9 @@ class ReferenceLabeller:
                 continue
             if float(direction @ hv) < math.cos(math.radians(self.lane_heading_deg)):
                 continue
-            if d < best_d:
-                best, best_d = int(i), d
+            candidates.append((self._ego_hits(int(i)), -d, -int(i)))
+        # overlapping lanes (a connector starting inside another lane): the one the ego drives along
+        best = -max(candidates)[2] if candidates else None
         if best is not None:
             ids = self._chain(best, self.predecessors, False)[::-1] + [best] + self._chain(best, self.successors, True)
             self.lane_ids[k] = [self.lanes[i].name for i in ids]
@@ -275,8 +285,8 @@ class ReferenceLabeller:
         d = np.asarray(p, float) - ego.xy[k]
         return float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1])
 
-    def speed(self, track: Any, k: int) -> float:
-        """m/s at step ``k`` from the positions ±SPEED_HALF_STEPS around it (one contiguous valid run)."""
+    def position_velocity(self, track: Any, k: int) -> np.ndarray:
+        """(2,) m/s at step ``k`` from the positions ±SPEED_HALF_STEPS around it (one contiguous valid run)."""
         lo = hi = k
         T = len(self.scene.t)
         while lo > 0 and k - lo < SPEED_HALF_STEPS and track.valid[lo - 1]:
@@ -284,8 +294,19 @@ class ReferenceLabeller:
         while hi < T - 1 and hi - k < SPEED_HALF_STEPS and track.valid[hi + 1]:
             hi += 1
         if hi == lo:
-            return 0.0
-        return float(np.hypot(*(track.xy[hi] - track.xy[lo]))) / ((hi - lo) * self.dt)
+            return np.zeros(2)
+        return (track.xy[hi] - track.xy[lo]) / ((hi - lo) * self.dt)
+
+    def speed(self, track: Any, k: int) -> float:
+        """m/s at step ``k``. ``speed_source="positions"``: from the positions only; ``"spec"`` (SPEC §3:
+        kinematics come from positions where the annotated velocity contradicts them): the annotated speed
+        unless its vector differs from the position velocity by more than ``velocity_check_tol``."""
+        v_pos = self.position_velocity(track, k)
+        if self.speed_source == "spec":
+            v_ann = np.asarray(track.velocity[k], float)
+            if np.isfinite(v_ann).all() and float(np.hypot(*(v_ann - v_pos))) <= self.velocity_tol:
+                return float(np.hypot(*v_ann))
+        return float(np.hypot(*v_pos))
 
     # --- the rule -------------------------------------------------------------------------------
     def label(self, agent_id: str, t: float) -> RefLabel:
@@ -418,8 +439,8 @@ def read_scenes(data_root: Any, files: Any, cfg: Any) -> dict[str, Any]:
     return scenes
 
 
-def compare_corpus(corpus_dir: Any, data_root: Any, cfg: Any = None,
-                   sources: Any = None) -> tuple[dict[tuple[str, str], tuple[int, int]], list[Disagreement]]:
+def compare_corpus(corpus_dir: Any, data_root: Any, cfg: Any = None, sources: Any = None,
+                   speed_source: str = "spec") -> tuple[dict[tuple[str, str], tuple[int, int]], list[Disagreement]]:
     """Re-derive every window label of a built corpus with the reference labeller.
 
     Returns:
@@ -449,7 +470,7 @@ def compare_corpus(corpus_dir: Any, data_root: Any, cfg: Any = None,
             ref = RefLabel(None, "scene not re-read")
         else:
             if sid not in labellers:
-                labellers[sid] = ReferenceLabeller(scenes[sid], cfg.label)
+                labellers[sid] = ReferenceLabeller(scenes[sid], cfg.label, speed_source=speed_source)
             ref = labellers[sid].label(r["agent_id"], r["t"])
         c = counts.setdefault((r["source"], r["label"]), [0, 0])
         c[1] += 1
@@ -475,10 +496,11 @@ def agreement_table(counts: dict[tuple[str, str], tuple[int, int]]) -> str:
 
 
 if __name__ == "__main__":  # python tests/reference_labeller.py CORPUS DATA [OUT.md]
+    import os
     import sys
     from collections import Counter
 
-    counts, bad = compare_corpus(sys.argv[1], sys.argv[2])
+    counts, bad = compare_corpus(sys.argv[1], sys.argv[2], speed_source=os.environ.get("REF_SPEED", "spec"))
     table = agreement_table(counts)
     kinds = Counter((d.source, d.corpus, d.reference) for d in bad)
     text = ["## Agreement (share of corpus-labelled windows the reference reproduces)", "", table, "",
