@@ -39,7 +39,7 @@ from .labels import FutureKinematics, cap_majority, find_duplicates, label_futur
 from .lanepath import EgoLanePaths
 from .mining import Interaction, mine_interactions, nominal_scenes
 from .readers import discover_all, get_reader
-from .scene import Scene, SceneError, wrap_angle
+from .scene import Scene, SceneError
 from .store import check_out, commit_corpus, verified_file
 
 #: windows.parquet columns, in order, with their Arrow types.
@@ -89,26 +89,21 @@ class ItemResult:
     seconds: float = 0.0  # s, wall-clock of this item (reported, never written)
 
 
-def _window_kinematics(scene: Scene, f: SceneFeatures, paths: EgoLanePaths, i: int, xy: np.ndarray,
-                       heading: np.ndarray, k: int, obs: np.ndarray, cfg: CorpusConfig) -> FutureKinematics:
-    """The labelling future of agent ``i`` from cycle ``k``: lane-relative lateral offsets against the ego
-    lane at ``k``, ego-relative longitudinal position and gap at each step."""
+def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, paths: EgoLanePaths, xy: np.ndarray,
+                       cfg: CorpusConfig) -> FutureKinematics:
+    """The labelling future of agent ``i`` from cycle ``k``: lateral offsets against the ego lane at ``k``
+    (world-anchored for the whole window) of its world positions ``xy`` (T, 2), heading offsets to the ego
+    and the ego-relative longitudinal position and gap at each step."""
     H = int(round(cfg.label.horizon_s / cfg.scene.dt))
     sl = slice(k, k + H + 1)
-    path = paths.path(k)
-    n = H + 1
-    if path is None:
-        lat, half, hoff = np.full(n, np.inf), np.zeros(n), np.zeros(n)
-    else:
-        _, lat, half, tangent = path.frenet(xy[sl])
-        hoff = np.abs(np.degrees(wrap_angle(heading[sl] - tangent)))
-    return FutureKinematics(f.x[i, sl], lat, half, hoff, f.rng[i, sl], f.speed[i, sl], obs, cfg.scene.dt,
-                            path is not None)
+    lat, half = paths.offsets(k, xy[sl])
+    return FutureKinematics(f.x[i, sl], lat, half, np.abs(f.heading_offset[i, sl]), f.rng[i, sl], f.speed[i, sl],
+                            obs, cfg.scene.dt)
 
 
 def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
                                                                                  dict[str, int]]:
-    """Labelled windows of one scene (SPEC §3): every ``window_step_s`` for every described agent.
+    """Labelled windows of one scene (docs/spec.md §3): every ``window_step_s`` for every described agent.
 
     Returns the rows and diagnostics: ``truncated`` (windows skipped because the agent's track ends inside
     the horizon), ``velocities_repaired`` (track steps of the scene whose annotated velocity the positions
@@ -126,7 +121,7 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
         tr = tracks[aid]
         seen = np.flatnonzero(tr.valid)
         last = int(seen[-1]) if seen.size else -1
-        xy, heading, _, _ = held_state(tr, dt, dc.hold_s)
+        xy, _, _, _ = held_state(tr, dt, dc.hold_s)
         for k in range(0, T - H, step):
             if not (f.present[i, k] and f.ego_valid[k:k + H + 1].all()) or f.rng[i, k] > dc.max_range:
                 continue
@@ -141,7 +136,7 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
             if obs.mean() < lc.min_future_valid:
                 continue
             obs[0] = True  # the held (occluded) estimate is the current state
-            fk = _window_kinematics(scene, f, paths, i, xy, heading, k, obs, cfg)
+            fk = _window_kinematics(f, i, k, obs, paths, xy, cfg)
             label = label_future(fk, lc)
             agent, ego, pi = describe(f, i, k, cfg)
             rows.append((scene.source, scene.scene_id, aid, float(scene.t[k]), "", label,

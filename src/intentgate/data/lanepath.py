@@ -1,4 +1,4 @@
-"""The ego lane as a world-anchored reference path, for the lane-relative labelling rule (SPEC §3).
+"""The ego lane as a world-anchored reference path, for the lane-relative labelling rule (docs/spec.md §3).
 
 A `LanePath` is a centre polyline with a width per point. Lateral positions measured against it
 (`LanePath.frenet`) do not swing with road curvature or ego yaw the way an ego-frame band does, and an
@@ -8,8 +8,10 @@ agent's lateral offset from it changes only through the agent's own motion.
   ego's heading-compatible nearest centre point, chained with its geometric successors and predecessors
   (`LabelConfig.lane_chain_gap`, `lane_chain_heading_deg`) up to `LabelConfig.lane_path_reach` metres;
   where a lane has several, the one the ego's recorded trajectory runs along is taken (else the
-  straightest). Where the ego is on no lane at k, the ego lane is unknown.
-- Without a map (KITTI) the ego lane is the ego's whole recorded path with the default lane width.
+  straightest).
+- Without a map (KITTI), or where the ego is on no lane at k, the ego lane is the ego's recorded path
+  (positions, standstill repeats dropped) within `LabelConfig.lane_path_reach` metres along it of the
+  ego's position at k, with the default lane width.
 
 Both ends are extended by straight lines (`LabelConfig.lane_path_extension`) so every point has a
 lateral offset.
@@ -28,20 +30,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import CorpusConfig
-from .scene import Scene, resample_polyline
+from .scene import Scene
 
 
 @dataclass(frozen=True, slots=True)
 class LanePath:
-    """A lane centre polyline. Arrays: points (N, 2) m, widths (N,) m; N ≥ 2."""
+    """A lane centre polyline. Arrays: points (N, 2) m, widths (N,) m, s (N,) m arc length; N ≥ 2."""
 
     points: np.ndarray
     widths: np.ndarray
+    s: np.ndarray
 
     @staticmethod
-    def from_polyline(points: np.ndarray, widths: np.ndarray, extension: float) -> LanePath:
+    def from_polyline(points: np.ndarray, widths: np.ndarray, extension: float, spacing: float = 1.0) -> LanePath:
         """From a centre polyline (N ≥ 2 distinct points) with widths, extended straight by ``extension``
-        m at both ends."""
+        m at both ends (points every ``spacing`` m on the extensions)."""
         p = np.asarray(points, float)
         w = np.asarray(widths, float)
         keep = np.r_[True, np.hypot(*np.diff(p, axis=0).T) > 1e-6]
@@ -50,12 +53,15 @@ class LanePath:
             raise ValueError("a lane path needs two distinct points")
         d0 = (p[0] - p[1]) / max(float(np.hypot(*(p[0] - p[1]))), 1e-9)
         d1 = (p[-1] - p[-2]) / max(float(np.hypot(*(p[-1] - p[-2]))), 1e-9)
-        p = np.vstack([p[0] + d0 * extension, p, p[-1] + d1 * extension])
-        w = np.r_[w[0], w, w[-1]]
-        return LanePath(p, w)
+        steps = np.arange(1, int(np.ceil(extension / spacing)) + 1) * (extension / np.ceil(extension / spacing))
+        head = p[0] + steps[::-1, None] * d0
+        tail = p[-1] + steps[:, None] * d1
+        p = np.vstack([head, p, tail])
+        w = np.r_[np.full(len(head), w[0]), w, np.full(len(tail), w[-1])]
+        return LanePath(p, w, np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
 
     def frenet(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Project world points onto the path (nearest segment).
+        """Project world points onto the path (nearest segment among those next to the nearest points).
 
         Args:
             xy: (M, 2) m, world frame.
@@ -64,24 +70,28 @@ class LanePath:
             direction), half (M,) m half lane width at the foot, tangent (M,) rad direction of the path there.
         """
         q = np.asarray(xy, float).reshape(-1, 2)
-        a, b = self.points[:-1], self.points[1:]
+        n_seg = len(self.points) - 1
+        kk = min(4, len(self.points))
+        d2 = ((q[:, None, :] - self.points[None]) ** 2).sum(-1)
+        near = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
+        cand = np.clip(np.concatenate([near - 1, near], axis=1), 0, n_seg - 1)  # (M, C) segment ids
+        a, b = self.points[cand], self.points[cand + 1]
         seg = b - a
-        ln = np.hypot(seg[:, 0], seg[:, 1])
-        u = seg / ln[:, None]
-        rel = q[:, None, :] - a[None, :, :]  # (M, S, 2)
-        along = np.clip((rel * u[None]).sum(-1), 0.0, ln[None, :])
-        foot = a[None] + along[..., None] * u[None]
+        ln = np.maximum(np.hypot(seg[..., 0], seg[..., 1]), 1e-12)
+        u = seg / ln[..., None]
+        rel = q[:, None, :] - a
+        along = np.clip((rel * u).sum(-1), 0.0, ln)
+        foot = a + along[..., None] * u
         dist = np.hypot(*(q[:, None, :] - foot).transpose(2, 0, 1))
-        j = dist.argmin(1)
+        c = dist.argmin(1)
         rows = np.arange(len(q))
-        uj = u[j]
-        r = q - a[j]
+        j = cand[rows, c]
+        uj, lj, aj = u[rows, c], ln[rows, c], along[rows, c]
+        r = q - self.points[j]
         d = uj[:, 0] * r[:, 1] - uj[:, 1] * r[:, 0]
-        s0 = np.r_[0.0, np.cumsum(ln)]
-        s = s0[j] + along[rows, j]
-        frac = along[rows, j] / ln[j]
+        frac = aj / lj
         half = ((1 - frac) * self.widths[j] + frac * self.widths[j + 1]) / 2
-        return s, d, half, np.arctan2(uj[:, 1], uj[:, 0])
+        return self.s[j] + aj, d, half, np.arctan2(uj[:, 1], uj[:, 0])
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -91,7 +101,7 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 
 
 class EgoLanePaths:
-    """The ego-lane reference path of every cycle of one scene (cached per ego lane)."""
+    """The ego-lane reference path of every cycle of one scene (cached per ego lane / cycle)."""
 
     def __init__(self, scene: Scene, cfg: CorpusConfig) -> None:
         from .descriptors import LaneIndex
@@ -102,38 +112,63 @@ class EgoLanePaths:
         ok = ego.valid & np.isfinite(ego.xy).all(1) & np.isfinite(ego.heading)
         self._ego_xy = ego.xy[ok]
         self.index = LaneIndex.build(scene)
-        self.lane_at = np.full(len(scene.t), -1, int)  # (T,) index into scene.lanes, -1: no ego lane
+        self.lane_at = np.full(len(scene.t), -1, int)  # (T,) index into scene.lanes, -1: on no lane
         if self.index is not None and ok.any():
             dc = cfg.descriptors
             idx, dist = self.index.match(ego.xy[ok], ego.heading[ok], dc)
             on = dist <= self.index.widths[idx] / 2 + dc.offroad_margin
             self.lane_at[np.flatnonzero(ok)] = np.where(on, self.index.lane_of[idx], -1)
-        self._no_map: LanePath | None = None
+        # the ego's recorded path: valid positions, standstill repeats (< 5 cm) dropped, arc length per cycle
+        pts: list[np.ndarray] = []
+        self._arc_at = np.zeros(len(scene.t))  # (T,) m, arc length of the ego's last path point up to k
+        arc = 0.0
+        for k in range(len(scene.t)):
+            if ok[k] and (not pts or float(np.hypot(*(ego.xy[k] - pts[-1]))) > 0.05):
+                if pts:
+                    arc += float(np.hypot(*(ego.xy[k] - pts[-1])))
+                pts.append(np.asarray(ego.xy[k], float))
+            self._arc_at[k] = arc
+        self._path_xy = np.array(pts) if pts else np.zeros((0, 2))
+        self._path_s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(self._path_xy, axis=0).T))] if pts else np.zeros(0)
 
-    def path(self, k: int) -> LanePath | None:
-        """The ego lane at cycle ``k``; None where it is unknown (a map, but the ego is on no lane)."""
-        if self.index is None:
-            if self._no_map is None:
-                self._no_map = self._ego_path()
-            return self._no_map
+    def key(self, k: int) -> int:
+        """Identity of the ego lane at cycle ``k``: its index in ``Scene.lanes``, or -1 - k for the ego's
+        recorded path around cycle k (no map, or the ego on no lane)."""
         lane = int(self.lane_at[k])
-        if lane < 0:
-            return None
-        if lane not in self._cache:
-            self._cache[lane] = self._chain(lane)
-        return self._cache[lane]
+        return lane if lane >= 0 else -1 - k
 
-    def _ego_path(self) -> LanePath:
+    def path(self, k: int) -> LanePath:
+        """The ego lane at cycle ``k``: the chained map lane under the ego, else the ego's recorded path
+        within ``lane_path_reach`` m (along it) of its position at k."""
+        key = self.key(k)
+        if key not in self._cache:
+            self._cache[key] = self._chain(key) if key >= 0 else self._ego_path(k)
+        return self._cache[key]
+
+    def offsets(self, k: int, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M,) lateral offsets (m, + left) and half widths (m) of world points ``xy`` (M, 2) from the ego
+        lane of cycle ``k``; NaN where a point is not finite."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        ok = np.isfinite(xy).all(1)
+        lat, half = np.full(len(xy), np.nan), np.full(len(xy), np.nan)
+        if ok.any():
+            _, lat[ok], half[ok], _ = self.path(k).frenet(xy[ok])
+        return lat, half
+
+    def _ego_path(self, k: int) -> LanePath:
         sc, lc = self.cfg.scene, self.cfg.label
-        p = resample_polyline(self._ego_xy, sc.lane_point_spacing) if len(self._ego_xy) else self._ego_xy
-        if len(p) < 2 or float(np.hypot(*(p[-1] - p[0]))) < sc.lane_point_spacing:
+        p = self._path_xy
+        if len(p) >= 2:
+            p = p[np.abs(self._path_s - self._arc_at[k]) <= lc.lane_path_reach]
+        if len(p) < 2 or float(np.hypot(*(p[-1] - p[0]))) < 1.0:
             # a standing ego: its lane is the line through it along its heading
             ego = self.scene.ego
-            k = int(np.flatnonzero(ego.valid)[0])
-            h = float(ego.heading[k])
-            c = ego.xy[k]
+            j = k if ego.valid[k] else int(np.flatnonzero(ego.valid)[0])
+            h = float(ego.heading[j])
+            c = ego.xy[j]
             p = np.vstack([c, c + np.array([math.cos(h), math.sin(h)])])
-        return LanePath.from_polyline(p, np.full(len(p), sc.default_lane_width), lc.lane_path_extension)
+        return LanePath.from_polyline(p, np.full(len(p), sc.default_lane_width), lc.lane_path_extension,
+                                      sc.lane_point_spacing)
 
     def _on_lane(self, lane: int) -> int:
         """How many ego trajectory points lie within half a lane width of lane ``lane``'s centre."""
