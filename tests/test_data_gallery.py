@@ -113,3 +113,11 @@ def test_help_names_every_default(capsys: pytest.CaptureFixture[str]):
     for opt in ("--out", "--data", "--per-cell", "--seed", "--columns", "--dpi"):
         assert opt in out
     assert out.count("(default:") >= 6
+
+
+def test_source_and_label_filters(tiny: tuple[Path, Path], tmp_path: Path):
+    root, corpus = tiny
+    paths = build_gallery(corpus, tmp_path / "g", root, GalleryConfig(per_cell=1, labels=("merge",)))
+    assert [p.name for p in paths] == ["scenarionet-nuscenes__merge.png"]
+    with pytest.raises(GalleryError, match="no windows"):
+        build_gallery(corpus, tmp_path / "g", root, GalleryConfig(sources=("kitti",)))

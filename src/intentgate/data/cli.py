@@ -45,7 +45,9 @@ def _gallery(args: argparse.Namespace) -> int:
     from .gallery import GalleryConfig, GalleryError, build_gallery
 
     try:
-        gcfg = GalleryConfig(per_cell=args.per_cell, seed=args.seed, columns=args.columns, dpi=args.dpi)
+        gcfg = GalleryConfig(per_cell=args.per_cell, seed=args.seed, columns=args.columns, dpi=args.dpi,
+                             sources=tuple(args.sources.split(",")) if args.sources else (),
+                             labels=tuple(args.labels.split(",")) if args.labels else ())
         paths = build_gallery(Path(args.corpus), Path(args.out), Path(args.data), gcfg,
                               log=None if args.quiet else print)
     except GalleryError as exc:
@@ -115,6 +117,8 @@ def register(sub: Any) -> None:
     g.add_argument("--seed", type=int, default=gd.seed, help="seed of the window draw (same seed, same pictures)")
     g.add_argument("--columns", type=int, default=gd.columns, help="panels per row")
     g.add_argument("--dpi", type=int, default=gd.dpi, help="PNG resolution")
+    g.add_argument("--sources", default="", help="comma-separated sources to draw (default: all)")
+    g.add_argument("--labels", default="", help="comma-separated labels to draw (default: all)")
     g.add_argument("--quiet", action="store_true", help="do not print each written file")
     g.set_defaults(func=_gallery)
 

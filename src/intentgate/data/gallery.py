@@ -49,6 +49,8 @@ class GalleryConfig:
     dpi: int = 90  # PNG resolution (dots per inch)
     min_view: float = 30.0  # m, smallest extent of a panel's view (both axes)
     margin: float = 6.0  # m, view margin around the drawn trajectories
+    sources: tuple[str, ...] = ()  # only these sources (empty: all)
+    labels: tuple[str, ...] = ()  # only these labels (empty: all)
 
     def __post_init__(self) -> None:
         if self.per_cell < 1 or self.columns < 1 or self.dpi < 10:
@@ -176,10 +178,10 @@ class WindowExplainer:
         if k + H >= len(scene.t) or not f.present[i, k]:
             return None
         tr = next(a for a in scene.agents if a.track_id == agent_id)
-        xy, heading, _, _ = held_state(tr, dt, cfg.descriptors.hold_s)
+        xy, _, _, _ = held_state(tr, dt, cfg.descriptors.hold_s)
         obs = f.observed[i, k:k + H + 1].copy()
         obs[0] = True
-        fk = _window_kinematics(scene, f, self.paths, i, xy, heading, k, obs, cfg)
+        fk = _window_kinematics(f, i, k, obs, self.paths, xy, cfg)
         return label_window_explain(fk, cfg.label), self.paths.path(k)
 
 
@@ -311,6 +313,11 @@ def build_gallery(corpus: Path, out: Path, data: Path, gcfg: GalleryConfig | Non
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     explainers: dict[str, WindowExplainer] = {}
+    rows = [r for r in rows if (not gcfg.sources or r.source in gcfg.sources)
+            and (not gcfg.labels or r.label in gcfg.labels)]
+    if not rows:
+        raise GalleryError(f"{corpus}: no windows of sources {list(gcfg.sources) or 'any'} with labels "
+                           f"{list(gcfg.labels) or 'any'}")
     for (source, label), windows in sample_windows(rows, gcfg.per_cell, gcfg.seed).items():
         ncol = min(gcfg.columns, len(windows))
         nrow = math.ceil(len(windows) / ncol)
