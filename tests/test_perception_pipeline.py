@@ -151,10 +151,10 @@ def test_truncated_video_gives_a_readable_partial_result(tmp_path: Path) -> None
     half.write_bytes(data[: len(data) // 2])
     src = FrameSource.open(half)
     res = perceive(src, NullDetector(), PERCEPTION_V1, tmp_path / "o", figures=False, video=False)
-    header, frames = read_descriptors(Path(res["descriptors_path"]))
-    assert 50 < res["frames"] < 221 and len(frames) == res["frames"] == header["frames"]
+    header, frames = read_descriptors(Path(res.descriptors_path))
+    assert 50 < res.frames < 221 and len(frames) == res.frames == header["frames"]
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["truncated"] is True
-    assert res["lane_fit_rate"] > 0.8
+    assert res.lane_fit_rate > 0.8
 
 
 def _write_frames(folder: Path, frames: list[np.ndarray]) -> None:
@@ -174,7 +174,7 @@ def test_frames_of_varying_size_are_resized(tmp_path: Path) -> None:
     (tmp_path / "seq" / "0009.png").write_bytes(b"broken")  # an undecodable frame mid-sequence
     src = FrameSource.open(tmp_path / "seq", fps=25.0)
     res = perceive(src, NullDetector(), PERCEPTION_V1, tmp_path / "o", figures=False, video=False)
-    header, recs = read_descriptors(Path(res["descriptors_path"]))
+    header, recs = read_descriptors(Path(res.descriptors_path))
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert len(recs) == 12 and summary["resized_frames"] == 2 and summary["unreadable_frames"] == 1
     assert recs[4]["lane_valid"] and recs[7]["lane_valid"] and not recs[9]["lane_valid"]
@@ -188,12 +188,12 @@ def test_frames_without_lanes_are_flagged_not_fatal(tmp_path: Path) -> None:
     _write_frames(tmp_path / "night", frames)
     res = perceive(FrameSource.open(tmp_path / "night"), NullDetector(), PERCEPTION_V1, tmp_path / "o",
                    figures=True, video=True)
-    header, recs = read_descriptors(Path(res["descriptors_path"]))
-    assert res["lane_fit_rate"] == 0.0 and res["lane_width_m"] is None
+    header, recs = read_descriptors(Path(res.descriptors_path))
+    assert res.lane_fit_rate == 0.0 and res.lane_width_m is None
     assert header["lane_width_m"] is None and header["horizon_px"] == pytest.approx(0.56 * 540)
     assert all(not r["lane_valid"] and r["lane_center_offset"] is None and r["ego_lane_offset"] is None
                for r in recs)
-    assert "NaN" not in Path(res["descriptors_path"]).read_text()
+    assert "NaN" not in Path(res.descriptors_path).read_text()
 
 
 def test_interrupted_run_leaves_a_readable_prefix(tmp_path: Path) -> None:

@@ -1,7 +1,6 @@
 import json
 import math
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +8,7 @@ import pytest
 
 from intentgate.checks import check_case_determinism, check_probabilities
 from intentgate.config import get_config
-from intentgate.intent import create_model, model_names
+from intentgate.intent import create_model
 from intentgate.replay import DeadlineIntent, LayerState, layer_step, run_replay
 from intentgate.replay.descriptors import load_descriptor_case_report
 from intentgate.scenarios import Case, PerceptionFrame, build_case, case_names
@@ -47,16 +46,36 @@ def test_nominal_pass_has_no_red_under_v2b():
     assert "red" not in r.risk and not r.exited
 
 
-@pytest.mark.parametrize("model_name", [n for n in model_names() if n == "heuristic"])
-def test_probabilities_conformance(model_name):
-    case = build_case("main-case")
-    r = run_replay(case, get_config("v1"), "baseline", HEUR, log_path=None)
-    assert r.cycles == 80
+def _records(case_name="main-case"):
     from intentgate.serialize import serialize
 
-    recs = [serialize(a, EgoState(25.0, 0.0, 0.0), "passes_clear", get_config("v1").serializer)
-            for fr in case.frames[::10] for a in fr.agents]
-    check_probabilities(create_model(model_name), recs)
+    case = build_case(case_name)
+    return [serialize(a, EgoState(25.0, 0.0, 0.0), m, get_config(v).serializer)
+            for fr in case.frames[::10] for a in fr.agents for m in ("passes_clear", "crosses_lane")
+            for v in ("v1", "v2c")]
+
+
+@pytest.mark.parametrize("model_name", ["heuristic", "classical"])
+def test_probabilities_conformance(model_name):
+    """Every fast registered model (the shipped classical one included) gives calibrated distributions."""
+    try:
+        model = create_model(model_name)
+    except (FileNotFoundError, ImportError) as exc:
+        pytest.skip(f"{model_name} unavailable: {exc}")
+    recs = _records()
+    assert len(recs) > 20
+    check_probabilities(model, recs)
+
+
+@pytest.mark.slow
+def test_probabilities_conformance_lm():
+    """The LM with its shipped adapter (loads SmolLM2-135M: slow)."""
+    pytest.importorskip("torch")
+    from intentgate.intent.lm import default_adapter_path
+
+    if default_adapter_path() is None:
+        pytest.skip("no shipped LM adapter")
+    check_probabilities(create_model("lm"), _records()[:6])
 
 
 @pytest.mark.parametrize("cfg", ["v1", "v2b"])
@@ -71,7 +90,6 @@ def test_wall_clock_jitter_never_changes_a_replay_decision():
         model_id, tau = "slow", 1.0
 
         def logits(self, records):
-            time.sleep(0.0)
             return HEUR.logits(records)
 
     ticks = iter(range(10**9))
@@ -183,7 +201,7 @@ def test_descriptor_file_bad_lines(tmp_path):
                         "history_s": 1.0, "lateral_rate": 0.0}]}
     nan_agent = dict(good, frame=1, t=0.04, agents=[dict(good["agents"][0], x=float("nan"))])
     lines = [json.dumps({"header": {"fps": 25.0, "lane_width_m": 3.6}}), json.dumps(good),
-             json.dumps(nan_agent).replace("NaN", "NaN"), json.dumps(dict(good, frame=2, t=0.08))[:-9]]
+             json.dumps(nan_agent), json.dumps(dict(good, frame=2, t=0.08))[:-9]]
     p.write_text("\n".join(lines) + "\n")
     case, rep = load_descriptor_case_report(p)
     assert rep.frames == 2 and rep.dropped_agents == 1 and rep.bad_lines == 1

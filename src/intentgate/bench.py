@@ -27,7 +27,8 @@ def synthetic_log(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.nda
     return conf, labels, modes
 
 
-def gate_loop(conf: np.ndarray, labels: np.ndarray, modes: np.ndarray, cfg: GateConfig):
+def gate_loop(conf: np.ndarray, labels: np.ndarray, modes: np.ndarray, cfg: GateConfig
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-cycle path: iterate `gate_step`; returns (s_bar, raised, risk codes)."""
     st = GateState()
     n = len(conf)

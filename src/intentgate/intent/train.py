@@ -175,15 +175,6 @@ def load_split(corpus: str | os.PathLike[str], split: str = "train", column: str
                  tuple(cols["source"][i] for i in keep))
 
 
-def corpus_sources(corpus: str | os.PathLike[str]) -> dict[str, int]:
-    """Windows per data source."""
-    import pyarrow.parquet as pq
-
-    src = pq.read_table(corpus_file(corpus), columns=["source"]).column("source").to_pylist()
-    vals, counts = np.unique(np.array(src, dtype=object), return_counts=True)
-    return {str(v): int(c) for v, c in zip(vals, counts, strict=True)}
-
-
 # -- model -------------------------------------------------------------------------------------
 def build_lora_model(cfg: TrainConfig, base: str | os.PathLike[str] | None = None,
                      model: Any = None, tokenizer: Any = None) -> tuple[Any, Any, str, Path | None]:

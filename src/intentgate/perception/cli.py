@@ -89,7 +89,7 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     result = perceive(source, detector, cfg, args.out, figures=not args.no_figures, video=not args.no_video,
                       figure_frames=_parse_frames(args.figure_frames), progress=progress,
                       max_frames=args.max_frames)
-    text = json.dumps(result, indent=2, allow_nan=False)
+    text = json.dumps(result.to_json(), indent=2, allow_nan=False)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text + "\n")

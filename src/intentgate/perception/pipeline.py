@@ -17,7 +17,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,6 @@ from .detect import Detector
 from .ground import GroundPlane, estimate_horizon, make_ground_plane
 from .track import ByteTracker
 
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 
 
@@ -231,6 +230,8 @@ def _finite_or_none(v: float | None, nd: int = 4) -> float | None:
 
 @dataclass
 class RunStats:
+    """Counters accumulated over pass 2."""
+
     frames_written: int = 0
     detections: int = 0
     track_ids: set[int] = field(default_factory=set)
@@ -238,13 +239,56 @@ class RunStats:
     dropped: int = 0
     agents: int = 0
     occluded: int = 0
-    max_track_frames: int = 0
     frames_per_track: dict[int, int] = field(default_factory=dict)
+
+    def add(self, rec: desc.FrameRecord) -> None:
+        """Count one written frame record."""
+        self.frames_written += 1
+        self.dropped += rec.dropped
+        for a in rec.agents:
+            self.agents += 1
+            self.occluded += int(a.descriptor.occluded)
+            self.range_noise += int(a.range_noise)
+            if not a.descriptor.occluded:
+                tid = int(a.descriptor.agent_id)
+                self.track_ids.add(tid)
+                self.frames_per_track[tid] = self.frames_per_track.get(tid, 0) + 1
+
+
+@dataclass(frozen=True, slots=True)
+class StageFps:
+    """Frames per second of each stage over the clip (0 when a stage never ran)."""
+
+    detect: float
+    track: float
+    lanes: float
+    total: float  # end to end, rendering excluded
+
+
+@dataclass(frozen=True, slots=True)
+class PerceptionResult:
+    """What `perceive` returns: the ``perceive`` command contract (`to_json`)."""
+
+    video: str
+    frames: int  # frames written to descriptors.jsonl
+    fps_video: float  # frames/s of the clip
+    lane_fit_rate: float  # fraction of frames with a valid lane fit
+    horizon_px: float  # px, clip horizon row
+    lane_width_m: float | None  # m, clip median lane width (None: no lane fit)
+    tracks: int  # distinct tracks seen unoccluded
+    detections: int
+    descriptors_path: str
+    stage_fps: StageFps
+    detector: str
+
+    def to_json(self) -> dict[str, Any]:
+        """The contract's JSON object (key order as written by the CLI)."""
+        return asdict(self)
 
 
 def perceive(source: FrameSource, detector: Detector, cfg: PerceptionConfig, out_dir: str | Path, *,
              figures: bool = True, video: bool = True, figure_frames: tuple[int, ...] | None = None,
-             progress: bool = False, max_frames: int | None = None) -> dict[str, Any]:
+             progress: bool = False, max_frames: int | None = None) -> PerceptionResult:
     """Run the whole stack over a clip and write ``out_dir/descriptors.jsonl`` (+ pictures).
 
     Args:
@@ -259,69 +303,22 @@ def perceive(source: FrameSource, detector: Detector, cfg: PerceptionConfig, out
         max_frames: stop after this many frames.
 
     Returns:
-        The summary dict of the ``perceive`` command contract (``stage_fps`` etc.); the same plus
-        diagnostics is written to ``out_dir/summary.json``.
+        The `PerceptionResult` of the ``perceive`` command contract; the same plus diagnostics is
+        written to ``out_dir/summary.json``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timer = StageTimer()
     t_start = time.perf_counter()
     geom = clip_geometry(source, cfg, timer, progress, max_frames)
-    n_frames = len(geom.lanes)
-    tracker = ByteTracker(cfg.tracker, source.fps)
-    path = out / "descriptors.jsonl"
-    stats = RunStats()
     render = None
     if figures or video:
         from .viz import Renderer
 
         render = Renderer(out, source, geom, cfg, video=video, figures=figures, figure_frames=figure_frames,
-                          n_frames=n_frames)
-    dstate = desc.DescriptorState()
-    render_s = 0.0
-    with path.open("w", encoding="utf-8") as fh:
-        fh.write(json.dumps(header_json(source, geom, cfg, detector.name), allow_nan=False) + "\n")
-        fh.flush()
-        for i, im in enumerate(_progress(source, progress, "perceive", n_frames, n_frames)):
-            t = i / source.fps
-            lf = geom.lanes[i] if i < n_frames else None
-            t0 = time.perf_counter()
-            if im is not None:
-                det = detector(im)
-                t1 = time.perf_counter()
-                trk = tracker.update(det)
-                t2 = time.perf_counter()
-                timer.add("detect", t1 - t0)
-                timer.add("track", t2 - t1)
-                stats.detections += len(det)
-            else:
-                from .detect import Detections
-
-                det = Detections.empty()
-                trk = tracker.update(det)
-                t2 = time.perf_counter()
-            if lf is None:
-                lf = lanes_mod.LaneFrame(False, None, None, False, False, None, ())
-            dstate, rec = desc.step(dstate, desc.FrameInputs(i, t, source.shape, trk, lf, geom.ground,
-                                                            geom.trusted_center_m, geom.lane_width_m),
-                                    cfg.descriptors)
-            fh.write(json.dumps(rec.to_json(), allow_nan=False) + "\n")
-            fh.flush()
-            timer.add("descriptors", time.perf_counter() - t2)
-            stats.frames_written += 1
-            stats.dropped += rec.dropped
-            for a in rec.agents:
-                stats.agents += 1
-                stats.occluded += int(a.descriptor.occluded)
-                stats.range_noise += int(a.range_noise)
-                if not a.descriptor.occluded:
-                    tid = int(a.descriptor.agent_id)
-                    stats.track_ids.add(tid)
-                    stats.frames_per_track[tid] = stats.frames_per_track.get(tid, 0) + 1
-            if render is not None and im is not None:
-                tr = time.perf_counter()
-                render.frame(i, im, lf, rec)
-                render_s += time.perf_counter() - tr
+                          n_frames=len(geom.lanes))
+    path = out / "descriptors.jsonl"
+    stats, render_s = _describe_clip(source, detector, cfg, geom, path, timer, render, progress)
     total_s = time.perf_counter() - t_start - render_s
     pictures: dict[str, Any] = {}
     if render is not None:
@@ -329,21 +326,63 @@ def perceive(source: FrameSource, detector: Detector, cfg: PerceptionConfig, out
         pictures = render.close()
         render_s += time.perf_counter() - tr
     n = stats.frames_written
-    result = {
-        "video": str(source.path),
-        "frames": n,
-        "fps_video": round(source.fps, 4),
-        "lane_fit_rate": round(geom.lane_fit_rate, 4),
-        "horizon_px": round(geom.ground.horizon_v, 2),
-        "lane_width_m": _finite_or_none(geom.lane_width_m, 3),
-        "tracks": len(stats.track_ids),
-        "detections": stats.detections,
-        "descriptors_path": str(path),
-        "stage_fps": {"detect": timer.fps("detect", n), "track": timer.fps("track", n),
-                      "lanes": timer.fps("lanes", n), "total": round(n / total_s, 2) if total_s > 0 else 0.0},
-        "detector": detector.name,
-    }
-    summary = dict(result)
+    result = PerceptionResult(
+        video=str(source.path), frames=n, fps_video=round(source.fps, 4),
+        lane_fit_rate=round(geom.lane_fit_rate, 4), horizon_px=round(geom.ground.horizon_v, 2),
+        lane_width_m=_finite_or_none(geom.lane_width_m, 3), tracks=len(stats.track_ids),
+        detections=stats.detections, descriptors_path=str(path),
+        stage_fps=StageFps(timer.fps("detect", n), timer.fps("track", n), timer.fps("lanes", n),
+                           round(n / total_s, 2) if total_s > 0 else 0.0),
+        detector=detector.name)
+    summary = _summary_json(result, source, geom, cfg, stats, timer, render_s, pictures)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    return result
+
+
+def _describe_clip(source: FrameSource, detector: Detector, cfg: PerceptionConfig, geom: ClipGeometry,
+                   path: Path, timer: StageTimer, render: Any, progress: bool) -> tuple[RunStats, float]:
+    """Pass 2: detect → track → descriptors per frame, one flushed JSON line each; returns (stats, render s)."""
+    from .detect import Detections
+
+    n_frames = len(geom.lanes)
+    tracker = ByteTracker(cfg.tracker, source.fps)
+    stats = RunStats()
+    dstate = desc.DescriptorState()
+    render_s = 0.0
+    with path.open("w", encoding="utf-8") as fh:
+        fh.write(json.dumps(header_json(source, geom, cfg, detector.name), allow_nan=False) + "\n")
+        fh.flush()
+        for i, im in enumerate(_progress(source, progress, "perceive", n_frames, n_frames)):
+            t0 = time.perf_counter()
+            det = detector(im) if im is not None else Detections.empty()
+            t1 = time.perf_counter()
+            trk = tracker.update(det)
+            t2 = time.perf_counter()
+            if im is not None:
+                timer.add("detect", t1 - t0)
+                timer.add("track", t2 - t1)
+                stats.detections += len(det)
+            lf = geom.lanes[i] if i < n_frames else None
+            if lf is None:
+                lf = lanes_mod.LaneFrame(False, None, None, False, False, None, ())
+            dstate, rec = desc.step(dstate, desc.FrameInputs(i, i / source.fps, source.shape, trk, lf, geom.ground,
+                                                            geom.trusted_center_m, geom.lane_width_m),
+                                    cfg.descriptors)
+            fh.write(json.dumps(rec.to_json(), allow_nan=False) + "\n")
+            fh.flush()
+            timer.add("descriptors", time.perf_counter() - t2)
+            stats.add(rec)
+            if render is not None and im is not None:
+                tr = time.perf_counter()
+                render.frame(i, im, lf, rec)
+                render_s += time.perf_counter() - tr
+    return stats, render_s
+
+
+def _summary_json(result: PerceptionResult, source: FrameSource, geom: ClipGeometry, cfg: PerceptionConfig,
+                  stats: RunStats, timer: StageTimer, render_s: float, pictures: dict[str, Any]) -> dict[str, Any]:
+    """``summary.json``: the contract plus diagnostics."""
+    summary = result.to_json()
     summary.update({
         "config_hash": cfg.content_hash(),
         "config_version": cfg.version,
@@ -360,5 +399,4 @@ def perceive(source: FrameSource, detector: Detector, cfg: PerceptionConfig, out
         "render_s": round(render_s, 3),
         "pictures": pictures,
     })
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    return result
+    return summary

@@ -1,8 +1,7 @@
 """Multi-object tracking: ByteTrack over the detector output, with stable integer ids.
 
-The default implementation is ``supervision.ByteTrack`` (supervision < 0.31); where only the newer
-``trackers`` package is installed its ``ByteTrackTracker`` is used. Parameters come from the frozen
-`TrackerConfig`.
+The implementation is ``supervision.ByteTrack`` (supervision < 0.31, pinned by the ``perception``
+extra). Parameters come from the frozen `TrackerConfig`.
 """
 
 from __future__ import annotations
@@ -35,22 +34,16 @@ class Tracks:
         return [self.class_names[int(c)] for c in self.class_id]
 
 
-def _bytetrack_class() -> tuple[Any, str]:
-    """(constructor, flavour) of the available ByteTrack implementation."""
+def _supervision() -> Any:
+    """The ``supervision`` module, with its ``ByteTrack`` (removed in 0.31)."""
     try:
         import supervision as sv
-
-        if hasattr(sv, "ByteTrack"):
-            return sv.ByteTrack, "supervision"
-    except ImportError:
-        pass
-    try:
-        from trackers import ByteTrackTracker  # type: ignore[import-not-found]
-
-        return ByteTrackTracker, "trackers"
     except ImportError as exc:
-        raise ImportError("ByteTrack needs supervision<0.31 (pip install 'intentgate[perception]') "
-                          "or the trackers package") from exc
+        raise ImportError("ByteTrack needs supervision<0.31 (pip install 'intentgate[perception]')") from exc
+    if not hasattr(sv, "ByteTrack"):
+        raise ImportError(f"supervision {getattr(sv, '__version__', '?')} has no ByteTrack; "
+                          "install supervision<0.31 (pip install 'intentgate[perception]')")
+    return sv
 
 
 class ByteTracker:
@@ -62,22 +55,13 @@ class ByteTracker:
     """
 
     def __init__(self, cfg: TrackerConfig, fps: float) -> None:
-        import supervision as sv
-
-        self._sv = sv
-        ctor, self.flavour = _bytetrack_class()
+        sv = self._sv = _supervision()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            if self.flavour == "supervision":
-                self._impl = ctor(track_activation_threshold=cfg.track_activation_threshold,
-                                  lost_track_buffer=cfg.lost_track_buffer,
-                                  minimum_matching_threshold=cfg.minimum_matching_threshold,
-                                  frame_rate=fps, minimum_consecutive_frames=cfg.minimum_consecutive_frames)
-            else:  # pragma: no cover - exercised only where trackers replaces supervision's tracker
-                self._impl = ctor(track_activation_threshold=cfg.track_activation_threshold,
-                                  lost_track_buffer=cfg.lost_track_buffer,
-                                  minimum_iou_threshold=1.0 - cfg.minimum_matching_threshold,
-                                  frame_rate=fps, minimum_consecutive_frames=cfg.minimum_consecutive_frames)
+            self._impl = sv.ByteTrack(track_activation_threshold=cfg.track_activation_threshold,
+                                      lost_track_buffer=cfg.lost_track_buffer,
+                                      minimum_matching_threshold=cfg.minimum_matching_threshold,
+                                      frame_rate=fps, minimum_consecutive_frames=cfg.minimum_consecutive_frames)
         self.cfg = cfg
 
     def update(self, det: Detections) -> Tracks:
@@ -88,7 +72,7 @@ class ByteTracker:
                           class_id=np.asarray(det.class_id, dtype=int))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            out = self._impl.update_with_detections(d) if self.flavour == "supervision" else self._impl.update(d)
+            out = self._impl.update_with_detections(d)
         tid = out.tracker_id if out.tracker_id is not None else np.zeros(0, dtype=int)
         keep = np.asarray(tid) >= 0
         conf = out.confidence if out.confidence is not None else np.ones(len(out))
