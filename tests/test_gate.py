@@ -9,6 +9,7 @@ from intentgate.bench import gate_loop, synthetic_log
 from intentgate.config import get_config
 from intentgate.gate import GateInput, gate_batch, gate_step, score
 from intentgate.types import LABELS, GateState, RiskState
+from intentgate.types import MODES as MODES_
 from intentgate.variants import (
     ScoreVariant,
     eligibility_names,
@@ -94,8 +95,18 @@ def test_score_variants():
     assert score(inp, V2B.__class__(**{**_fields(V2B), "score": "conf_only"}))[0] == pytest.approx(0.3)
     geo = V2B.__class__(**{**_fields(V2B), "score": "geometry_only"})
     assert score(inp, geo)[0] == 1.0 and score(GateInput(0.7, "pass", "passes_clear"), geo)[0] == 0.0
-    # no model output → geometry cue whatever the variant
-    assert score(GateInput(0.0, None, "crosses_lane"), V2B)[0] == 1.0
+    assert score(inp, geo)[1] == 0.0  # a model-free variant reports no consistency term
+    # no model output → geometry cue whatever the variant, d = 0 and c_t = 0 in the decision
+    assert score(GateInput(0.0, None, "crosses_lane"), V2B) == (1.0, 0.0)
+    _, dec = gate_step(GateState(), GateInput(0.8, None, "crosses_lane"), V2B)
+    assert dec.confidence == 0.0 and dec.d == 0.0 and dec.label is None
+
+
+def test_state_counts_cycles():
+    st = GateState()
+    for k in range(3):
+        st, _ = gate_step(st, GateInput(0.9, "pass", "passes_clear"), V2B)
+        assert st.cycles == k + 1
 
 
 def test_pure_eligibility_lifts_the_veto():
@@ -168,3 +179,22 @@ def test_a_registered_variant_reaches_both_paths(monkeypatch):
     s_bar, raised, risk = gate_loop(conf, labels, modes, cfg)
     b = gate_batch(conf, labels, modes, cfg)
     assert np.array_equal(s_bar, b.s_bar) and np.array_equal(risk, b.risk)
+
+
+@pytest.mark.parametrize("name", ["v1", "v2a", "v2b"])
+def test_batch_continues_from_a_raised_state(name):
+    """`gate_batch(s_bar0, raised0)` over the second half equals iterating `gate_step` from that state."""
+    cfg = get_config(name).gate
+    conf, labels, modes = synthetic_log(3000, seed=_seed("continue", name))
+    checked_raised = 0
+    for cut in range(50, 3000, 97):
+        st = GateState()
+        for i in range(cut):
+            li = int(labels[i])
+            st, _ = gate_step(st, GateInput(float(conf[i]), LABELS[li] if li >= 0 else None, MODES_[modes[i]]), cfg)
+        checked_raised += st.raised
+        s_bar, raised, risk = gate_loop(conf[cut:], labels[cut:], modes[cut:], cfg, state=st)
+        b = gate_batch(conf[cut:], labels[cut:], modes[cut:], cfg, s_bar0=st.s_bar, raised0=st.raised)
+        assert np.array_equal(s_bar, b.s_bar) and np.array_equal(raised, b.raised) and np.array_equal(risk, b.risk)
+    if cfg.hysteresis:
+        assert checked_raised > 0  # some cut points start raised

@@ -195,3 +195,21 @@ def test_agent_hold_and_late_boundaries():
     assert not any(n.startswith("late:") for n in out.notes)
     _, out = step(st, 1.0 + late + 1e-6, [a])
     assert any(n.startswith("late:") for n in out.notes)
+
+
+def test_batch_from_a_raised_state_releases_once_and_stays_released():
+    """raised0 = True: a first cycle just below θ_off releases; the next one at θ_off is only Yellow."""
+    import numpy as np
+
+    off = get_config("v2b").gate.theta_off
+    cfg = _exact_gate("v2b", {"block": down(off), "yield": off})
+    seq = ["block", "yield", "yield"]
+    st, loop = GateState(s_bar=0.9, raised=True), []
+    for lab in seq:
+        st, d = gate_step(st, GateInput(0.9, lab, "passes_clear"), cfg)
+        loop.append(CODES[d.risk])
+    li = np.array([LABELS.index(x) for x in seq])
+    b = gate_batch(np.full(3, 0.9), li, np.full(3, MODES.index("passes_clear")), cfg, s_bar0=0.9, raised0=True)
+    assert loop == b.risk.tolist() == [0, 1, 1]
+    held = gate_batch(np.full(1, 0.9), li[1:2], np.full(1, MODES.index("passes_clear")), cfg, s_bar0=0.9, raised0=True)
+    assert held.risk.tolist() == [2]  # at θ_off a raised flag holds

@@ -27,10 +27,10 @@ def synthetic_log(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.nda
     return conf, labels, modes
 
 
-def gate_loop(conf: np.ndarray, labels: np.ndarray, modes: np.ndarray, cfg: GateConfig
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-cycle path: iterate `gate_step`; returns (s_bar, raised, risk codes)."""
-    st = GateState()
+def gate_loop(conf: np.ndarray, labels: np.ndarray, modes: np.ndarray, cfg: GateConfig,
+              state: GateState | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-cycle path: iterate `gate_step` from ``state``; returns (s_bar, raised, risk codes)."""
+    st = state if state is not None else GateState()
     n = len(conf)
     s_bar = np.empty(n)
     raised = np.empty(n, dtype=bool)

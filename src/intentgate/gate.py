@@ -55,11 +55,12 @@ def is_eligible(inp: GateInput, cfg: GateConfig) -> bool:
     return bool(get_eligibility(cfg.eligibility).scalar(inp.label == _UNCERTAIN, cfg.abstention))
 
 
-def _risk(raised: bool, eligible: bool, s_bar: float, cfg: GateConfig) -> RiskState:
-    """Red when raised; Yellow in the band [θ_off, θ_on) or above θ_on while vetoed; else Green."""
+def _risk(raised: bool, s_bar: float, cfg: GateConfig) -> RiskState:
+    """Red when raised; else Yellow from θ_off up (the band [θ_off, θ_on), a vetoed cycle above θ_on,
+    and a v2a cycle just released); else Green."""
     if raised:
         return RiskState.RED
-    if s_bar >= cfg.theta_off or (not eligible and s_bar >= cfg.theta_on):
+    if s_bar >= cfg.theta_off:
         return RiskState.YELLOW
     return RiskState.GREEN
 
@@ -78,7 +79,7 @@ def gate_step(state: GateState, inp: GateInput, cfg: GateConfig) -> tuple[GateSt
         raised = True if on else (state.raised and s_bar >= cfg.theta_off)
     else:
         raised = on
-    risk = _risk(raised, eligible, s_bar, cfg)
+    risk = _risk(raised, s_bar, cfg)
     new = dataclasses.replace(state, s_bar=s_bar, raised=raised, cycles=state.cycles + 1)
     conf = inp.confidence if inp.label is not None else 0.0
     return new, GateDecision(s, s_bar, conf, d, inp.label, inp.pi_pred, eligible, raised, risk,
@@ -138,6 +139,6 @@ def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarr
         raised = (last_on > last_off) | ((last_on < 0) & (last_off < 0) & raised0)
     else:
         raised = on
-    yellow = ~raised & ((s_bar >= cfg.theta_off) | (~eligible & (s_bar >= cfg.theta_on)))
+    yellow = ~raised & (s_bar >= cfg.theta_off)  # θ_off < θ_on: covers vetoed cycles above θ_on
     risk = np.where(raised, 2, np.where(yellow, 1, 0)).astype(np.int8)
     return GateBatch(s, np.asarray(s_bar), eligible, raised, risk)

@@ -32,7 +32,7 @@ import numpy as np
 
 from .anchors import interaction_t0
 from .config import content_hash
-from .types import AgentDescriptor, PerceptionFrame
+from .types import POST_WINDOW_S, AgentDescriptor, PerceptionFrame
 
 __all__ = ["Case", "CaseParams", "PerceptionFrame", "build_case", "case_names", "generate", "register_case"]
 
@@ -158,7 +158,7 @@ def generate(name: str, description: str, p: CaseParams) -> Case:
             occluded = x_rel <= 0 or bearing > p.fov_deg / 2
             overlap = abs(x_rel) < (p.agent_length + 4.6) / 2
             if t >= t0:
-                post_until = t0 + 3.0 if post_until is None else post_until
+                post_until = t0 + POST_WINDOW_S if post_until is None else post_until
             if p.kind == "merge":
                 phase = "post" if t >= t0 else ("during" if ay > -(half + p.agent_width / 2) else "pre")
             else:

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from intentgate.config import ForecastConfig, Hashable
+from intentgate.types import POST_WINDOW_S
 
 #: Version of the windows.parquet schema; bump when a column changes meaning.
 SCHEMA_VERSION = "1.0"
@@ -45,7 +46,7 @@ class DescriptorConfig(Hashable):
     lane_search_k: int = 16  # nearest lane points examined per query
     band_offroad_lanes: float = 3.0  # no map: |y| beyond this many lane widths → offroad
     band_max_yaw_rate: float = 0.1  # rad/s, no map: while the ego turns faster, lanes are `unknown`
-    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (SPEC §2)
+    post_window_s: float = POST_WINDOW_S  # s, phase `post` lasts this long after t0 (SPEC §2)
     ego_length: float = 4.7  # m, ego length where the source gives none
     ego_width: float = 1.9  # m
     max_range: float = 80.0  # m, agents farther than this from the ego are not described

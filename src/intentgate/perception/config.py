@@ -21,6 +21,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from intentgate.config import Hashable
+from intentgate.types import POST_WINDOW_S
 
 #: Vehicle classes the decision layer consumes (COCO names).
 VEHICLE_CLASSES: tuple[str, ...] = ("car", "truck", "bus", "motorcycle")
@@ -155,7 +156,7 @@ class DescriptorConfig(Hashable):
     ego_speed_mps: float = 25.0  # m/s, nominal ego speed (monocular video has no odometry)
     rate_window_s: float = 0.6  # s, window of the least-squares range-rate (closing speed) fit
     min_rate_samples: int = 4  # observations needed before a rate is reported (else 0)
-    post_window_s: float = 3.0  # s, phase `post` lasts this long after t0 (SPEC §2)
+    post_window_s: float = POST_WINDOW_S  # s, phase `post` lasts this long after t0 (SPEC §2)
     edge_margin_px: float = 4.0  # px, a box within this of the left/right/bottom border is leaving view
     during_range_m: float = 4.0  # m, a contact range below this counts as longitudinal overlap
     # m, a box on the left/right/bottom border is `during` only below this contact range (a distant car
