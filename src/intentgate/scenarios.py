@@ -81,7 +81,7 @@ class Case:
 
     @property
     def t0_s(self) -> float | None:
-        """t0: ``t0_given_s`` when set, else the SPEC §8 rule on the frames (`anchors.interaction_t0`)."""
+        """t0: ``t0_given_s`` when set, else the docs/spec.md §8 rule on the frames (`anchors.interaction_t0`)."""
         if self.t0_given_s is not None:
             return self.t0_given_s
         return interaction_t0(self.frames, self.interaction_agent, self.interaction_kind, self.lane_half_width)

@@ -15,7 +15,7 @@ LABELS: tuple[str, ...] = ("yield", "block", "merge", "pass", "uncertain")
 
 
 class ForecastMode(StrEnum):
-    """Geometric forecast mode π_pred (SPEC §5), in the fixed order of the d-table rows."""
+    """Geometric forecast mode π_pred (docs/spec.md §5), in the fixed order of the d-table rows."""
 
     OPENS_GAP = "opens_gap"
     CLOSES_GAP = "closes_gap"
@@ -24,7 +24,7 @@ class ForecastMode(StrEnum):
     AMBIGUOUS = "ambiguous"
 
 
-#: Geometric forecast modes (SPEC §5) as plain strings, in the fixed order of the d-table rows.
+#: Geometric forecast modes (docs/spec.md §5) as plain strings, in the fixed order of the d-table rows.
 MODES: tuple[str, ...] = tuple(m.value for m in ForecastMode)
 LANES: tuple[str, ...] = ("ego", "left", "right", "oncoming", "offroad", "unknown")
 PHASES: tuple[str, ...] = ("pre", "during", "post")
@@ -60,7 +60,7 @@ def _finite(name: str, value: float) -> None:
 
 @dataclass(frozen=True, slots=True)
 class AgentDescriptor:
-    """What perception knows about one nearby vehicle at one cycle, in the ego frame (SPEC §2).
+    """What perception knows about one nearby vehicle at one cycle, in the ego frame (docs/spec.md §2).
 
     Construction validates: non-finite values and unknown categories raise `DescriptorError`.
     Implausible-but-finite values (e.g. a 300 m/s closing speed from monocular ranging) are kept;
@@ -98,7 +98,7 @@ class AgentDescriptor:
 
 @dataclass(frozen=True, slots=True)
 class EgoState:
-    """Ego fields of the serialized record (SPEC §2)."""
+    """Ego fields of the serialized record (docs/spec.md §2)."""
 
     speed: float  # m/s, ego longitudinal speed
     lane_offset: float  # m, perceived lateral offset from the perceived lane centre, + left
@@ -134,7 +134,7 @@ class CycleInput:
 
 @dataclass(frozen=True, slots=True)
 class IntentDistribution:
-    """Calibrated intent distribution of one agent at one cycle (SPEC §4)."""
+    """Calibrated intent distribution of one agent at one cycle (docs/spec.md §4)."""
 
     agent_id: str
     probs: tuple[float, ...]  # (5,) probabilities in LABELS order, sum 1

@@ -37,6 +37,10 @@ class VideoError(ValueError):
     """The input cannot be read as a video or an image sequence."""
 
 
+#: frames/s, the highest frame rate accepted as an override (``--fps``).
+MAX_FPS = 1000.0
+
+
 @dataclass
 class FrameSource:
     """A re-iterable sequence of BGR frames from a video file or a folder of images.
@@ -60,6 +64,8 @@ class FrameSource:
         import cv2
 
         p = Path(path)
+        if fps is not None and not (math.isfinite(fps) and 0.0 < fps <= MAX_FPS):
+            raise ValueError(f"frame rate must be a finite number in (0, {MAX_FPS:g}] frames/s, got {fps!r}")
         if not p.exists():
             raise FileNotFoundError(f"video not found: {p}")
         if p.is_dir():
@@ -280,6 +286,9 @@ class PerceptionResult:
     descriptors_path: str
     stage_fps: StageFps
     detector: str
+    truncated: bool  # decoding stopped before the container's frame count
+    frames_expected: int  # the container's frame count (0: unknown)
+    unreadable_frames: int  # folder images that could not be decoded
 
     def to_json(self) -> dict[str, Any]:
         """The contract's JSON object (key order as written by the CLI)."""
@@ -333,7 +342,8 @@ def perceive(source: FrameSource, detector: Detector, cfg: PerceptionConfig, out
         detections=stats.detections, descriptors_path=str(path),
         stage_fps=StageFps(timer.fps("detect", n), timer.fps("track", n), timer.fps("lanes", n),
                            round(n / total_s, 2) if total_s > 0 else 0.0),
-        detector=detector.name)
+        detector=detector.name, truncated=source.truncated, frames_expected=source.frame_count_hint,
+        unreadable_frames=source.unreadable)
     summary = _summary_json(result, source, geom, cfg, stats, timer, render_s, pictures)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     return result
