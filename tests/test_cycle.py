@@ -134,3 +134,35 @@ def test_an_unregistered_arm_spec_runs_as_data():
     # a tightened envelope rejects at least wherever the plain one does
     assert all(m.envelope_reject for m, e in zip(r.decisions, env_only.decisions, strict=True) if e.envelope_reject)
     assert sum(d.envelope_reject for d in r.decisions) > sum(d.envelope_reject for d in env_only.decisions)
+
+
+class _Ticks:
+    """A clock that advances 0.1 s per call: every model call measures exactly 100 ms."""
+
+    def __init__(self):
+        self.n = 0
+
+    def __call__(self):
+        self.n += 1
+        return self.n * 0.1
+
+
+def test_deadline_wrapper_measures_and_compares_exactly():
+    recs = ["r"]
+    fixed = Fixed([_onehot("pass")])
+    call = DeadlineIntent(fixed, 100.0, clock=_Ticks())(recs)
+    assert call.ms == pytest.approx(100.0) and not call.deadline_miss and call.fallback is None  # not > budget
+    call = DeadlineIntent(fixed, 99.9, clock=_Ticks())(recs)
+    assert call.deadline_miss and call.fallback is None and call.logits is not None  # logged only
+    call = DeadlineIntent(fixed, 99.9, realtime=True, clock=_Ticks())(recs)
+    assert call.deadline_miss and call.fallback is FallbackReason.DEADLINE and call.logits is None
+
+    class Boom:
+        model_id, tau = "boom", 1.0
+
+        def logits(self, records):
+            raise RuntimeError("no")
+
+    call = DeadlineIntent(Boom(), 1.0, realtime=True, clock=_Ticks())(recs)
+    assert call.fallback is FallbackReason.MODEL_ERROR and call.ms == pytest.approx(100.0)
+    assert not call.deadline_miss and "RuntimeError" in call.error
