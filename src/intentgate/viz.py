@@ -126,8 +126,8 @@ def plot_timeline(exp: Experiment, configs: list[str], path: Path, dt: float = 0
                 ax.tick_params(labelbottom=col == 1)
     axes[-1, 0].set_xlabel("t (s)")
     axes[-1, 1].set_xlabel("ms after t0" if a.t0_s is not None else "ms after the first Red")
-    for risk, c in RISK_COLOURS.items():
-        handles[f"{risk.capitalize()} (risk state)"] = Patch(color=c, alpha=0.3)
+    for risk_name, c in RISK_COLOURS.items():
+        handles[f"{risk_name.capitalize()} (risk state)"] = Patch(color=c, alpha=0.3)
     fig.legend(list(handles.values()), list(handles.keys()), loc="lower center", ncol=5, fontsize=7.5,
                frameon=False, bbox_to_anchor=(0.5, 0.005))
     fig.suptitle(f"{exp.scenario}: smoothed divergence s̄ of the Full arm ({exp.model_id})", fontsize=10)
