@@ -1,0 +1,177 @@
+"""Anticipation on tracks (SPEC §9) and the fused-score fit (SPEC §10.3).
+
+A track is one (scene, agent) sequence of corpus windows (every 0.5 s, the paper's 2 Hz protocol);
+it is positive when any window is labelled block or merge. Each score variant runs through the gate's
+batch path per track (EWMA restarted per track) under the primary gate (v2b) with the variant's score
+and eligibility; its θ_on is swept (`metrics.theta_sweep`), and each variant is read at its own best
+Youden J and at a common matched false-positive level.
+
+The fused score s = (1 − c) + λ·d + w·geo (`gate.score`, variant ``fused``) gets (λ, w) from a grid
+search maximising the best-J on the **train** split, then θ_on from the best J on **val**.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..config import ExperimentConfig
+from ..gate import gate_batch
+from ..types import LABELS, MODES
+from .config import SweepConfig
+from .metrics import SweepPoint, TrackScores, best_youden, matched_fp_point, matched_fp_target, theta_sweep
+
+
+@dataclass(frozen=True, slots=True)
+class TrackSet:
+    """Windows of a set of tracks with the model's per-window output; arrays are (n,)."""
+
+    track: np.ndarray  # int, contiguous per track, time-ordered
+    t: np.ndarray  # s
+    conflict: np.ndarray  # bool
+    confidence: np.ndarray  # c_t
+    label_idx: np.ndarray  # MAP label index
+    mode_idx: np.ndarray  # π_pred index
+    starts: np.ndarray  # (n_tracks + 1,) offsets of each track's windows
+
+
+def track_set(windows: Any, model: Any, split: str, conflict_labels: Sequence[str], record_col: str = "record_v1",
+              tau_default: float = 1.0) -> TrackSet:
+    """Tracks of ``split`` ("train", "val" or "all") with the model's distributions."""
+    w = windows if split == "all" else windows[windows["split"] == split]
+    w = w.sort_values(["scene_id", "agent_id", "t"], kind="stable")
+    recs = w[record_col].tolist()
+    z = np.asarray(model.logits(recs), dtype=np.float64).reshape(len(recs), len(LABELS)) if recs else \
+        np.zeros((0, len(LABELS)))
+    tau = getattr(model, "tau", tau_default) or tau_default
+    a = z / tau
+    a -= a.max(axis=1, keepdims=True) if len(a) else 0.0
+    p = np.exp(a)
+    p /= p.sum(axis=1, keepdims=True) if len(p) else 1.0
+    keys = list(zip(w["scene_id"].tolist(), w["agent_id"].tolist(), strict=True))
+    track = np.zeros(len(keys), np.int64)
+    starts = [0]
+    for n in range(1, len(keys)):
+        track[n] = track[n - 1] + (keys[n] != keys[n - 1])
+        if keys[n] != keys[n - 1]:
+            starts.append(n)
+    starts.append(len(keys))
+    return TrackSet(track, w["t"].to_numpy(float), w["label"].isin(list(conflict_labels)).to_numpy(bool),
+                    p.max(axis=1) if len(p) else np.zeros(0), p.argmax(axis=1) if len(p) else np.zeros(0, np.int64),
+                    np.array([MODES.index(m) for m in w["pi_pred"].tolist()], np.int64), np.asarray(starts))
+
+
+def gate_scores(ts: TrackSet, cfg: ExperimentConfig) -> TrackScores:
+    """s̄ and eligibility per window under ``cfg``'s gate, the EWMA restarted per track.
+
+    The raw score and eligibility come from `gate_batch` over all windows at once (both are per
+    window); the EWMA is advanced for all tracks together, one in-track position at a time (identical
+    to `gate_batch` per track: tested).
+    """
+    n = len(ts.t)
+    if n == 0:
+        return TrackScores(ts.track, ts.t, np.zeros(0), np.zeros(0, bool), ts.conflict)
+    gb = gate_batch(ts.confidence, ts.label_idx, ts.mode_idx, cfg.gate)
+    a = cfg.gate.alpha
+    starts, ends = ts.starts[:-1], ts.starts[1:]
+    s_bar = np.zeros(n)
+    prev = np.zeros(len(starts))
+    for i in range(int((ends - starts).max())):
+        live = starts + i < ends
+        idx = (starts + i)[live]
+        cur = a * prev[live] + (1.0 - a) * gb.s[idx]
+        s_bar[idx] = cur
+        prev[live] = cur
+    return TrackScores(ts.track, ts.t, s_bar, gb.eligible, ts.conflict)
+
+
+def sweep_gate(cfg: ExperimentConfig, sc: SweepConfig) -> ExperimentConfig:
+    """The gate used for sweeping: θ_off offset small enough for the lowest θ of the grid."""
+    off = min(sc.yellow_offset, sc.theta_min / 2)
+    return cfg.with_gate(yellow_offset=off, theta_on=max(cfg.gate.theta_on, 2 * off + 1e-9))
+
+
+@dataclass(frozen=True, slots=True)
+class FusedFit:
+    """Fitted fused score: weights on train, threshold on val."""
+
+    lam: float
+    weight: float
+    theta: float
+    train_j: float
+    val_j: float
+
+    def gate_changes(self) -> dict[str, float]:
+        return {"lam": self.lam, "fused_weight": self.weight, "theta_on": self.theta}
+
+
+def fit_fused(train: TrackSet, val: TrackSet, base: ExperimentConfig, sc: SweepConfig, lams: Sequence[float],
+              weights: Sequence[float]) -> FusedFit:
+    """Grid-search (λ, w) on train by best J, then θ by best J on val."""
+    grid = sc.grid()
+    best: tuple[float, float, float] | None = None
+    for lam in lams:
+        for w in weights:
+            cfg = sweep_gate(base, sc).with_gate(score="fused", lam=lam, fused_weight=w)
+            j = best_youden(theta_sweep(gate_scores(train, cfg), grid)).j
+            if best is None or j > best[0] + 1e-12:
+                best = (j, lam, w)
+    assert best is not None
+    j_tr, lam, w = best
+    cfg = sweep_gate(base, sc).with_gate(score="fused", lam=lam, fused_weight=w)
+    pt = best_youden(theta_sweep(gate_scores(val, cfg), grid))
+    theta = max(pt.theta, cfg.gate.yellow_offset + 1e-6)
+    return FusedFit(lam, w, round(theta, 6), round(j_tr, 6), round(pt.j, 6))
+
+
+@dataclass(frozen=True, slots=True)
+class AnticipationRow:
+    """One row of the anticipation table (the JSON contract's fields plus J and counts)."""
+
+    variant: str
+    eligibility: str
+    theta: float
+    detection: float
+    fp: float
+    anticipated: int
+    lead_s: float | None
+    matched_fp: bool
+    j: float
+    positives: int
+    negatives: int
+
+
+def anticipation_table(ts: TrackSet, base: ExperimentConfig, sc: SweepConfig, variants: Sequence[str],
+                       eligibilities: Sequence[str], fused: FusedFit | None
+                       ) -> tuple[list[AnticipationRow], dict[tuple[str, str], list[SweepPoint]]]:
+    """Best-J and matched-FP rows for every variant × eligibility, and the full sweeps (for the ROC)."""
+    grid = sc.grid()
+    sweeps: dict[tuple[str, str], list[SweepPoint]] = {}
+    for v in variants:
+        for e in eligibilities:
+            ch: dict[str, Any] = {"score": v, "eligibility": e}
+            if v == "fused" and fused is not None:
+                ch.update(lam=fused.lam, fused_weight=fused.weight)
+            cfg = sweep_gate(base, sc).with_gate(**ch)
+            sweeps[(v, e)] = theta_sweep(gate_scores(ts, cfg), grid)
+    bests = {k: best_youden(p) for k, p in sweeps.items()}
+    target = matched_fp_target(list(bests.values()))
+    rows = []
+    for (v, e), pts in sweeps.items():
+        b = bests[(v, e)]
+        if v == "fused" and fused is not None:  # its threshold comes from val, not from this sweep
+            b = min(pts, key=lambda p: abs(p.theta - fused.theta))
+        m = matched_fp_point(pts, target)
+        for p, matched in ((b, False), (m, True)):
+            rows.append(AnticipationRow(v, e, p.theta, round(p.detection, 6), round(p.fp, 6), p.anticipated,
+                                        None if p.lead_s is None else round(p.lead_s, 3), matched, round(p.j, 6),
+                                        p.positives, p.negatives))
+    return rows, sweeps
+
+
+def to_dict(row: AnticipationRow) -> dict[str, Any]:
+    return dataclasses.asdict(row)

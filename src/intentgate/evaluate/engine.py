@@ -1,0 +1,247 @@
+"""Run the per-scene evaluation work on ``--engine local`` (process pool) or ``ray``, resumably.
+
+A work item is one data file (one or more scenes). For each it builds the fault-injection cases,
+replays them (`faults.evaluate_case`) and scores the scene open-loop (`nominal.score_scene`). Every
+case and every scene result is written to its own JSON file under the cache folder, keyed by a hash
+of everything that determines it; a rerun loads what is there and recomputes only what is missing.
+A cache file that does not parse, has the wrong hash or the wrong fields is recomputed, never trusted.
+Results are deterministic, so both engines give identical numbers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..data.config import CorpusConfig
+from ..data.mining import Interaction
+from .cases import Skipped, build_cases, uninjected
+from .config import EvalConfig
+from .faults import CaseResult, RunSpec, evaluate_case
+from .nominal import GateSpec, SceneNominal, score_scene
+
+ENGINES: tuple[str, ...] = ("local", "ray")
+
+
+@dataclass(frozen=True, slots=True)
+class EvalJob:
+    """Everything a worker needs (picklable)."""
+
+    corpus_cfg: CorpusConfig
+    eval_cfg: EvalConfig
+    model_name: str
+    model_kwargs: tuple[tuple[str, str], ...]
+    model_id: str
+    specs: tuple[RunSpec, ...]
+    gate_specs: tuple[GateSpec, ...]
+    interactions: dict[str, list[Interaction]]  # scene id → mined interactions
+    windows: dict[str, list[tuple[float, str]]]  # scene id → (t, label) of its windows
+    cache_dir: str
+
+    def job_hash(self) -> str:
+        parts = [self.corpus_cfg.content_hash(), self.eval_cfg.content_hash(), self.model_id,
+                 *(f"{s.label}:{s.cfg.content_hash()}" for s in self.specs),
+                 *(f"{g.config}/{g.variant}/{g.eligibility}:{g.cfg.content_hash()}" for g in self.gate_specs)]
+        return hashlib.sha256("\x1f".join(parts).encode()).hexdigest()[:16]
+
+
+@dataclass(slots=True)
+class ItemOutput:
+    item: str
+    cases: list[CaseResult] = field(default_factory=list)
+    skipped: list[Skipped] = field(default_factory=list)
+    nominal: list[SceneNominal] = field(default_factory=list)
+    error: str | None = None
+    recomputed_corrupt: int = 0  # cache files found unusable and recomputed
+    from_cache: int = 0  # results loaded from the cache
+
+
+_MODELS: dict[tuple[str, tuple[tuple[str, str], ...]], Any] = {}
+
+
+def _model(job: EvalJob) -> Any:
+    from ..intent import create_model
+    from .replay import MemoIntent
+
+    key = (job.model_name, job.model_kwargs)
+    if key not in _MODELS:
+        _MODELS[key] = MemoIntent(create_model(job.model_name, **dict(job.model_kwargs)))
+    return _MODELS[key]
+
+
+def _key(job_hash: str, kind: str, name: str) -> str:
+    return hashlib.sha256(f"{job_hash}\x1f{kind}\x1f{name}".encode()).hexdigest()[:24]
+
+
+def _write(path: Path, obj: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, separators=(",", ":")))
+    os.replace(tmp, path)
+
+
+def _read(path: Path, expect: str) -> dict[str, Any] | None:
+    """The cached payload, or None when absent; raises ValueError when present but unusable."""
+    if not path.exists():
+        return None
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"unreadable ({exc})") from None
+    if not isinstance(d, dict) or d.get("hash") != expect or "payload" not in d:
+        raise ValueError("wrong hash or layout")
+    return d["payload"]
+
+
+def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
+    """All cases and the open-loop scoring of one data file; never raises on bad input."""
+    from ..data.descriptors import scene_features
+    from ..data.readers import get_reader
+    from ..data.scene import SceneError
+
+    out = ItemOutput(item)
+    jh = job.job_hash()
+    root = Path(job.cache_dir)
+    ipath = root / "items" / f"{_key(jh, 'item', item)}.json"
+    # 1. a complete cached item: load every piece, recompute if any piece is unusable
+    try:
+        manifest = _read(ipath, jh)
+    except ValueError:
+        manifest, out.recomputed_corrupt = None, out.recomputed_corrupt + 1
+    if manifest is not None:
+        try:
+            cases = [CaseResult.from_json(_req(root / "cases" / f"{_key(jh, 'case', k)}.json", jh))
+                     for k in manifest["cases"]]
+            nominal = [SceneNominal.from_json(_req(root / "nominal" / f"{_key(jh, 'scene', s)}.json", jh))
+                       for s in manifest["scenes"]]
+            out.cases, out.nominal = cases, nominal
+            out.skipped = [Skipped(**s) for s in manifest["skipped"]]
+            out.error = manifest.get("error")
+            out.from_cache = len(cases) + len(nominal)
+            return out
+        except (ValueError, KeyError, TypeError):
+            out.recomputed_corrupt += 1
+            out.cases, out.nominal, out.skipped = [], [], []
+    # 2. compute (reusing any per-case file that is still valid)
+    cfg, ec = job.corpus_cfg, job.eval_cfg
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # some readers' libraries print
+            scenes = get_reader(reader).read(item, cfg)
+    except SceneError as exc:
+        out.error = exc.reason
+        _write(ipath, {"hash": jh, "payload": {"cases": [], "scenes": [], "skipped": [], "error": exc.reason}})
+        return out
+    model = _model(job)
+    eval_hash = ec.content_hash()
+    for sc in scenes:
+        f = scene_features(sc, cfg)
+        cases, skipped = build_cases(sc, f, job.interactions.get(sc.scene_id, []), cfg, ec.injection)
+        out.skipped.extend(skipped)
+        for case in cases:
+            cpath = root / "cases" / f"{_key(jh, 'case', case.name)}.json"
+            try:
+                cached = _read(cpath, jh)
+            except ValueError:
+                cached, out.recomputed_corrupt = None, out.recomputed_corrupt + 1
+            res = None
+            if cached is not None:
+                try:
+                    res = CaseResult.from_json(cached)
+                    out.from_cache += 1
+                except (KeyError, TypeError):
+                    out.recomputed_corrupt += 1
+            if res is None:
+                res = evaluate_case(case, uninjected(case), job.specs, model, eval_hash)
+                _write(cpath, {"hash": jh, "payload": res.to_json()})
+            out.cases.append(res)
+        nom = score_scene(sc, f, cfg, model, job.windows.get(sc.scene_id, []), job.gate_specs, ec.nominal,
+                          ec.injection.max_agents)
+        _write(root / "nominal" / f"{_key(jh, 'scene', sc.scene_id)}.json", {"hash": jh, "payload": nom.to_json()})
+        out.nominal.append(nom)
+    _write(ipath, {"hash": jh, "payload": {"cases": [c.key for c in out.cases],
+                                           "scenes": [n.scene_id for n in out.nominal],
+                                           "skipped": [_asdict(s) for s in out.skipped], "error": None}})
+    return out
+
+
+def _req(path: Path, jh: str) -> dict[str, Any]:
+    d = _read(path, jh)
+    if d is None:
+        raise ValueError(f"{path.name} missing")
+    return d
+
+
+def _asdict(s: Skipped) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    return asdict(s)
+
+
+def _star(args: tuple[EvalJob, str, str]) -> ItemOutput:
+    return evaluate_item(*args)
+
+
+def _bar(total: int, quiet: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="file", desc="evaluate", disable=quiet, file=sys.stderr)
+
+
+def run_local(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet: bool) -> list[ItemOutput]:
+    """Items on a spawn process pool (in-process when ``workers`` ≤ 1), results in item order."""
+    args = [(job, r, it) for r, it in items]
+    bar = _bar(len(args), quiet)
+    res: list[ItemOutput] = []
+    try:
+        if workers <= 1 or len(args) <= 1:
+            for a in args:
+                res.append(_star(a))
+                bar.update(1)
+        else:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for r in pool.imap(_star, args, chunksize=1):
+                    res.append(r)
+                    bar.update(1)
+    finally:
+        bar.close()
+    return res
+
+
+def run_ray(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet: bool) -> list[ItemOutput]:
+    """Items as Ray tasks (a local Ray instance with ``workers`` CPUs unless one is running)."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--engine ray needs the optional dependency 'ray' (install the `data` extra)") from None
+    started = False
+    if not ray.is_initialized():
+        ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False,
+                 configure_logging=False, logging_level="ERROR")
+        started = True
+    try:
+        task = ray.remote(num_cpus=1)(evaluate_item)
+        ref = ray.put(job)
+        futures = [task.remote(ref, r, it) for r, it in items]
+        bar = _bar(len(futures), quiet)
+        pending = list(futures)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            bar.update(len(done))
+        bar.close()
+        return list(ray.get(futures))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+RUNNERS: dict[str, Callable[..., list[ItemOutput]]] = {"local": run_local, "ray": run_ray}

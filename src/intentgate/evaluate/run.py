@@ -1,0 +1,353 @@
+"""The evidence engine end to end: preregistration, anticipation, replays, false triggers, verdicts.
+
+`run_evaluation` is what ``intentgate report`` calls; it returns an `Evaluation` whose ``contract()``
+is the report JSON (the issue's contract, exactly) and whose other fields feed the report pages.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections import Counter, defaultdict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import content_hash, get_config
+from ..data.config import CorpusConfig
+from .anticipation import AnticipationRow, FusedFit, anticipation_table, fit_fused, track_set
+from .cases import Skipped
+from .config import PRIMARY_ARM, PRIMARY_CONFIG, EvalConfig, PreregConfig
+from .corpus import check_config, interactions_by_scene, read_corpus, resolve_data_root, work_items
+from .engine import RUNNERS, EvalJob, ItemOutput
+from .faults import GATE_FREE, CaseResult, run_specs
+from .metrics import SweepPoint, median_or_none, rate
+from .nominal import GateSpec, SceneNominal, Trigger
+from .prereg import CRITERIA, keep_failures, register
+
+MODEL_KWARG: dict[str, str] = {"lm": "adapter", "classical": "path"}  # how --adapter reaches each model
+
+
+@dataclass
+class Evaluation:
+    """Everything measured by one run (the JSON contract plus the report's details)."""
+
+    model_id: str
+    config_hash: str
+    split: str
+    engine: str
+    false_triggers: list[dict[str, Any]]
+    anticipation: list[AnticipationRow]
+    sweeps: dict[tuple[str, str], list[SweepPoint]]
+    fault_injection: dict[str, Any]
+    prereg: list[dict[str, str]]
+    cases: list[CaseResult]
+    skipped: list[Skipped]
+    nominal: list[SceneNominal]
+    fused: FusedFit
+    main_case: Any  # replay.harness.Experiment
+    reliability: dict[str, list[float]]
+    timings: dict[str, float]
+    item_errors: list[tuple[str, str]]
+    cache: dict[str, int]
+    scene_items: dict[str, tuple[str, str]]
+    data_root: str
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def contract(self) -> dict[str, Any]:
+        return {"model": self.model_id, "config_hash": self.config_hash, "split": self.split,
+                "false_triggers": self.false_triggers,
+                "anticipation": [{k: (v if v is not None else float("nan")) if k == "lead_s" else v
+                                  for k, v in asdict(r).items()
+                                  if k in ("variant", "eligibility", "theta", "detection", "fp", "anticipated",
+                                           "lead_s", "matched_fp")} for r in self.anticipation],
+                "fault_injection": self.fault_injection, "prereg": self.prereg}
+
+
+def _gate_specs(ec: EvalConfig, fused: FusedFit) -> list[GateSpec]:
+    specs = [GateSpec(c, "full", "deployed", get_config(c)) for c in ec.configs]
+    base = get_config(ec.ablation_config)
+    for v in ec.variants:
+        for e in ec.eligibilities:
+            if v == "full" and e == "deployed":
+                continue
+            ch: dict[str, Any] = {"score": v, "eligibility": e}
+            if v == "fused":
+                ch.update(fused.gate_changes())
+            specs.append(GateSpec(ec.ablation_config, v, e, base.with_gate(**ch)))
+    return specs
+
+
+def config_label(config: str, eligibility: str) -> str:
+    """Table label of a configuration under an eligibility (``v2b`` / ``v2b/pure``)."""
+    return config if eligibility == "deployed" else f"{config}/pure"
+
+
+def false_trigger_rows(nominal: Sequence[SceneNominal]) -> list[dict[str, Any]]:
+    """Aggregate the per-scene counts into the contract's false_triggers rows."""
+    agg: dict[tuple[str, str, str], list[int]] = {}
+    dt = nominal[0].dt if nominal else 0.1
+    for sc in nominal:
+        for c in sc.counts:
+            a = agg.setdefault((c.config, c.variant, c.eligibility), [0, 0, 0, 0])
+            a[0] += c.cycles
+            a[1] += c.triggers
+            a[2] += c.yellow
+            a[3] += c.red
+    rows = []
+    for (cfg, var, elig), (cyc, trig, yel, red) in agg.items():
+        minutes = cyc * dt / 60.0
+        rows.append({"config": config_label(cfg, elig), "variant": var, "triggers": trig, "minutes": round(minutes, 4),
+                     "per_minute": round(rate(trig, 1) / minutes, 4) if minutes else 0.0,
+                     "yellow_frac": round(rate(yel, cyc), 6), "red_frac": round(rate(red, cyc), 6)})
+    return rows
+
+
+def triggers_of(nominal: Sequence[SceneNominal], config: str, variant: str, eligibility: str) -> list[Trigger]:
+    return [t for sc in nominal for c in sc.counts if (c.config, c.variant, c.eligibility) == (config, variant,
+                                                                                                 eligibility)
+            for t in c.anatomy]
+
+
+def fi_summary(cases: Sequence[CaseResult], config: str, arm: str, variant: str = "full",
+               eligibility: str = "deployed", dt: float = 0.1) -> dict[str, Any]:
+    """Fault-injection aggregates of one (config, arm, variant, eligibility) over ``cases``."""
+    n = len(cases)
+    base_exit = gate = before_exit = contained = before_onset = onset_n = 0
+    leads_exit: list[float] = []
+    leads_onset: list[float] = []
+    clears: list[float] = []
+    reds: list[float] = []
+    env_ms: list[float] = []
+    never = ctrl_red = ctrl_n = exits = 0
+    for c in cases:
+        b = c.run(GATE_FREE, "baseline", True)
+        r = c.run(config, arm, True, variant, eligibility)
+        if b is None or r is None:
+            continue
+        k0 = int(round(c.t0_s / dt))
+        exits += r.exited
+        if r.gate_cycle is not None:
+            gate += 1
+        if r.env_cycle is not None:
+            env_ms.append((r.env_cycle - k0) * dt * 1e3)
+        if b.exited:
+            base_exit += 1
+            contained += not r.exited
+            if r.gate_cycle is not None and b.exit_cycle is not None and r.gate_cycle < b.exit_cycle:
+                before_exit += 1
+            if r.gate_cycle is not None and b.exit_cycle is not None:
+                leads_exit.append((b.exit_cycle - r.gate_cycle) * dt * 1e3)
+        if c.drift_onset_s is not None:
+            onset_n += 1
+            if r.gate_cycle is not None:
+                lead = (c.drift_onset_s - r.gate_cycle * dt) * 1e3
+                leads_onset.append(lead)
+                before_onset += lead > 0
+        if r.red_clear_ms is not None:
+            clears.append(r.red_clear_ms)
+        never += r.red_never_cleared
+        reds.append(r.red_ms)
+        ctl = c.run(config, "full" if arm == "intent_only" else arm, False, variant, eligibility)
+        if ctl is not None:
+            ctrl_n += 1
+            ctrl_red += ctl.any_red
+    return {"cases": n, "baseline_exits": base_exit, "exits": exits, "gated": gate,
+            "gate_detection_rate": round(rate(gate, n), 6), "gate_before_exit": before_exit,
+            "gate_before_exit_rate": round(rate(before_exit, base_exit), 6),
+            "containment_rate": round(rate(contained, base_exit), 6),
+            "median_lead_to_exit_ms": median_or_none(leads_exit), "median_lead_to_onset_ms": median_or_none(leads_onset),
+            "before_onset": before_onset, "with_onset": onset_n,
+            "median_env_after_t0_ms": median_or_none(env_ms), "median_red_ms": median_or_none(reds),
+            "median_red_clear_ms": median_or_none(clears), "red_never_cleared": never,
+            "uninjected_false_trigger_rate": round(rate(ctrl_red, ctrl_n), 6), "controls": ctrl_n,
+            "leads_exit_ms": leads_exit, "leads_onset_ms": leads_onset, "red_ms": reds, "red_clear": clears}
+
+
+def fault_block(cases: Sequence[CaseResult], skipped: Sequence[Skipped]) -> dict[str, Any]:
+    """The contract's fault_injection block (primary config, Full arm)."""
+    s = fi_summary(cases, PRIMARY_CONFIG, PRIMARY_ARM)
+    n = len(cases)
+    base_exit = sum(1 for c in cases if (b := c.run(GATE_FREE, "baseline", True)) is not None and b.exited)
+    nan = float("nan")
+    return {"cases": n, "skipped": len(skipped), "by_source": dict(sorted(Counter(c.source for c in cases).items())),
+            "baseline_exit_rate": round(rate(base_exit, n), 6), "gate_detection_rate": s["gate_detection_rate"],
+            "gate_before_exit_rate": s["gate_before_exit_rate"],
+            "median_lead_to_exit_ms": s["median_lead_to_exit_ms"] if s["median_lead_to_exit_ms"] is not None else nan,
+            "containment_rate": s["containment_rate"],
+            "median_red_clear_ms": s["median_red_clear_ms"] if s["median_red_clear_ms"] is not None else nan,
+            "uninjected_false_trigger_rate": s["uninjected_false_trigger_rate"]}
+
+
+def _main_case(model: Any, configs: Sequence[str], replays: int) -> Any:
+    from ..replay.harness import run_experiment
+    from ..scenarios import build_case
+
+    return run_experiment(build_case("main-case"), [get_config(c) for c in configs], model, replays=replays)
+
+
+def prereg_verdicts(ft: list[dict[str, Any]], cases: Sequence[CaseResult], main: Any, nominal: Sequence[SceneNominal],
+                    crit: dict[str, Any], dt: float = 0.1) -> list[dict[str, str]]:
+    """A1–A4 from the measured values (thresholds from the registered file)."""
+    out = []
+    row = next((r for r in ft if r["config"] == PRIMARY_CONFIG and r["variant"] == "full"), None)
+    if row is None:
+        out.append({"id": "A1", "criterion": CRITERIA["A1"].format(**crit), "value": "no nominal cycles",
+                    "verdict": "fail"})
+    else:
+        ok = row["per_minute"] <= crit["a1_max_triggers_per_min"]
+        out.append({"id": "A1", "criterion": CRITERIA["A1"].format(**crit),
+                    "value": f"{row['per_minute']:.3f}/min ({row['triggers']} triggers in {row['minutes']:.2f} min)",
+                    "verdict": "pass" if ok else "fail"})
+    mrow = {(r.config, r.arm): r for r in main.rows}
+    m = mrow.get((PRIMARY_CONFIG, "full"))
+    main_ok = m is not None and m.gate_after_onset_ms is not None and m.gate_after_onset_ms < 0
+    s = fi_summary(cases, PRIMARY_CONFIG, "full", dt=dt)
+    fi_ok = s["with_onset"] > 0 and s["before_onset"] == s["with_onset"]
+    main_txt = "no gate" if m is None or m.gate_after_onset_ms is None else (
+        f"{abs(m.gate_after_onset_ms):.1f} ms {'after' if m.gate_after_onset_ms >= 0 else 'before'} the onset")
+    out.append({"id": "A2", "criterion": CRITERIA["A2"].format(**crit),
+                "value": f"main case: {main_txt}; fault injection: {s['before_onset']}/{s['with_onset']} cases "
+                         f"flag before the onset",
+                "verdict": "pass" if (main_ok and fi_ok) else "fail"})
+    ref = crit["a3_reference_config"]
+    diffs = []
+    for (c, arm), r in mrow.items():
+        rr = mrow.get((ref, arm))
+        if c != ref and rr is not None and (r.exits, r.repaired) != (rr.exits, rr.repaired):
+            diffs.append(f"{c}/{arm}: exits {r.exits} repaired {r.repaired} vs {rr.exits}/{rr.repaired}")
+    out.append({"id": "A3", "criterion": CRITERIA["A3"].format(**crit),
+                "value": "unchanged" if not diffs else "; ".join(diffs), "verdict": "pass" if not diffs else "fail"})
+    a4 = {}
+    for cfg in ("v1", PRIMARY_CONFIG):
+        scs = [c for sc in nominal for c in sc.counts
+               if (c.config, c.variant, c.eligibility) == (cfg, "full", "deployed") and c.merge_cycles > 0]
+        a4[cfg] = (sum(c.merge_yellow for c in scs), sum(c.merge_red for c in scs), len(scs))
+    (y1, r1, n1), (y2, r2, n2) = a4["v1"], a4[PRIMARY_CONFIG]
+    out.append({"id": "A4", "criterion": CRITERIA["A4"].format(**crit),
+                "value": f"Yellow {y1}/{n1} -> {y2}/{n2} scenes, Red {r1}/{n1} -> {r2}/{n2} scenes "
+                         f"(v1 -> {PRIMARY_CONFIG})", "verdict": "descriptive"})
+    return out
+
+
+def reliability(windows: Any, model: Any, split: str, bins: int = 10) -> dict[str, list[float]]:
+    """Confidence-bin reliability of the intent model on the split's windows (for the diagram)."""
+    from ..types import LABELS
+
+    w = windows if split == "all" else windows[windows["split"] == split]
+    if not len(w):
+        return {"conf": [], "acc": [], "count": []}
+    z = np.asarray(model.logits(w["record_v1"].tolist()), dtype=np.float64)
+    tau = getattr(model, "tau", 1.0) or 1.0
+    a = z / tau
+    a -= a.max(axis=1, keepdims=True)
+    p = np.exp(a)
+    p /= p.sum(axis=1, keepdims=True)
+    conf, pred = p.max(axis=1), p.argmax(axis=1)
+    truth = np.array([LABELS.index(x) for x in w["label"].tolist()])
+    edges = np.linspace(0, 1, bins + 1)
+    b = np.clip(np.digitize(conf, edges) - 1, 0, bins - 1)
+    out: dict[str, list[float]] = {"conf": [], "acc": [], "count": []}
+    for i in range(bins):
+        m = b == i
+        out["conf"].append(float(conf[m].mean()) if m.any() else float("nan"))
+        out["acc"].append(float((pred[m] == truth[m]).mean()) if m.any() else float("nan"))
+        out["count"].append(float(m.sum()))
+    out["ece"] = [float(sum(out["count"][i] / len(w) * abs(out["acc"][i] - out["conf"][i])
+                            for i in range(bins) if out["count"][i]))]
+    return out
+
+
+def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapter: str | None = None,
+                   split: str = "val", engine: str = "local", workers: int | None = None, data: Path | None = None,
+                   main_replays: int = 10, quiet: bool = False, ec: EvalConfig | None = None,
+                   max_files: int | None = None) -> Evaluation:
+    """Run every experiment of the report; per-case results are cached under ``out/cache``."""
+    import os
+
+    from ..intent import create_model
+    from .replay import MemoIntent
+
+    if split not in ("val", "all"):
+        raise ValueError(f"split must be val or all, got {split!r}")
+    if engine not in RUNNERS:
+        raise ValueError(f"unknown engine {engine!r}; known: {list(RUNNERS)}")
+    ec = ec or EvalConfig()
+    out = Path(out)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    crit = register(out / "prereg.json", PreregConfig())  # written (or verified) before anything runs
+    tables = read_corpus(corpus)
+    ccfg = CorpusConfig()
+    check_config(tables, ccfg)
+    root = resolve_data_root(tables, data)
+    items = work_items(tables, root)
+    if max_files is not None:
+        items = items[:max_files]
+    kwargs: tuple[tuple[str, str], ...] = ()
+    if adapter is not None:
+        if model_name not in MODEL_KWARG:
+            raise ValueError(f"--adapter is not used by model {model_name!r}")
+        kwargs = ((MODEL_KWARG[model_name], str(adapter)),)
+    t = time.perf_counter()
+    model = MemoIntent(create_model(model_name, **dict(kwargs)))
+    timings["model_load_s"] = time.perf_counter() - t
+    # anticipation + fused fit (train → weights, val → threshold)
+    t = time.perf_counter()
+    base = get_config(PRIMARY_CONFIG)
+    tr = track_set(tables.windows, model, "train", ec.sweep.conflict_labels)
+    va = track_set(tables.windows, model, "val", ec.sweep.conflict_labels)
+    fused = fit_fused(tr, va, base, ec.sweep, ec.fused.lams, ec.fused.weights)
+    ts = va if split == "val" else track_set(tables.windows, model, "all", ec.sweep.conflict_labels)
+    rows, sweeps = anticipation_table(ts, base, ec.sweep, ec.variants, ec.eligibilities, fused)
+    rel = reliability(tables.windows, model, "val")
+    timings["anticipation_s"] = time.perf_counter() - t
+    # replays + open-loop scoring per data file
+    specs = run_specs(ec.configs, ec.ablation_config, ec.variants, ec.eligibilities, fused.gate_changes())
+    gspecs = _gate_specs(ec, fused)
+    wins: dict[str, list[tuple[float, str]]] = defaultdict(list)
+    for sid, tt, lab in zip(tables.windows["scene_id"].tolist(), tables.windows["t"].tolist(),
+                            tables.windows["label"].tolist(), strict=True):
+        wins[sid].append((float(tt), lab))
+    job = EvalJob(ccfg, ec, model_name, kwargs, model.model_id, tuple(specs), tuple(gspecs),
+                  interactions_by_scene(tables), dict(wins), str(out / "cache"))
+    workers = workers or (1 if model_name == "lm" else (os.cpu_count() or 1))
+    t = time.perf_counter()
+    outputs: list[ItemOutput] = RUNNERS[engine](job, items, workers, quiet)
+    timings["replays_s"] = time.perf_counter() - t
+    cases = sorted((c for o in outputs for c in o.cases), key=lambda c: c.key)
+    skipped = sorted((s for o in outputs for s in o.skipped), key=lambda s: (s.scene_id, s.agent_id, s.t0, s.kind))
+    nominal = sorted((n for o in outputs for n in o.nominal), key=lambda n: n.scene_id)
+    scene_items = {n.scene_id: (r, it) for (r, it), o in zip(items, outputs, strict=True) for n in o.nominal}
+    listed = {(i.scene_id, i.agent_id, i.kind, round(i.t0, 3)) for i in tables.interactions}
+    seen = {(c.scene_id, c.agent_id, c.kind) for c in cases} | {(s.scene_id, s.agent_id, s.kind) for s in skipped}
+    for sid, aid, kind, t0 in sorted(listed):  # nothing dropped silently
+        if (sid, aid, kind) not in seen:
+            src = next((i.source for i in tables.interactions if i.scene_id == sid), "")
+            skipped.append(Skipped(src, sid, aid, kind, t0, "scene not re-read (its file is unreadable or unlisted)"))
+    t = time.perf_counter()
+    main = _main_case(model, ec.configs, main_replays)
+    timings["main_case_s"] = time.perf_counter() - t
+    ft = false_trigger_rows(nominal)
+    verdicts = prereg_verdicts(ft, cases, main, nominal, crit)
+    key = content_hash((model.model_id, tables.config_hash, ec.content_hash(), split))
+    verdicts = keep_failures(out / "prereg_ledger.json", key, verdicts)
+    timings["total_s"] = time.perf_counter() - t_all
+    cache = {"from_cache": sum(o.from_cache for o in outputs),
+             "recomputed_corrupt": sum(o.recomputed_corrupt for o in outputs),
+             "model_calls": model.calls, "model_hits": model.hits}
+    chash = content_hash((ec.content_hash(), *(s.cfg.content_hash() for s in specs),
+                          *(g.cfg.content_hash() for g in gspecs)))
+    ev = Evaluation(model.model_id, chash, split, engine, ft, rows, sweeps, fault_block(cases, skipped), verdicts,
+                    cases, skipped, nominal, fused, main, rel, timings,
+                    [(o.item, o.error) for o in outputs if o.error], cache, scene_items, str(root))
+    ev.extra.update(eval_config_hash=ec.content_hash(), model=model, interactions=interactions_by_scene(tables),
+                    configs=ec.configs, variants=ec.variants, eligibilities=ec.eligibilities,
+                    injection=f"{ec.injection.offset_m():.2f} m toward the interaction side for "
+                              f"{ec.injection.duration_s} s from {ec.injection.delay_frames} frame(s) after t0")
+    ev.extra["stats_median_compute_ms"] = statistics.median(
+        [r.compute_ms_median for c in cases for r in c.runs if r.arm == "full"] or [0.0])
+    return ev
