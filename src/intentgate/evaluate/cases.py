@@ -17,27 +17,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..data.config import CorpusConfig
-from ..data.descriptors import LANE_UNKNOWN, LaneIndex, SceneFeatures, describe
+from ..data.descriptors import LaneIndex, SceneFeatures, describe
 from ..data.mining import Interaction
 from ..data.scene import Scene
-from ..scenarios import Case, PerceptionFrame
+from ..scenarios import Case
+from ..types import PerceptionFrame
 from .config import InjectionConfig
 
 
 @dataclass(frozen=True, slots=True)
 class ReplayCase(Case):
-    """A `Case` whose t0 is the corpus's mined instant (not re-derived from the frames)."""
+    """A `Case` (t0 = the corpus's mined instant, ``t0_given_s``) with its provenance and disturbance."""
 
-    t0_fixed: float | None = None  # s since the window start
     source: str = ""  # dataset source of the scene
     scene_id: str = ""
     side: int = 1  # +1: disturbance to the left, −1: to the right
     disturb_start_s: float | None = None  # s since the window start; None: uninjected
     disturb_end_s: float | None = None  # s, first instant after the displacement
-
-    @property
-    def t0_s(self) -> float | None:  # type: ignore[override]
-        return self.t0_fixed
 
 
 @dataclass(frozen=True, slots=True)
@@ -152,6 +148,6 @@ def build_cases(scene: Scene, f: SceneFeatures, interactions: list[Interaction],
             name=name, description=f"{it.kind} with agent {it.agent_id} in {it.scene_id} at t0 {it.t0:.1f} s",
             params=None, frames=tuple(frames), frame_rate_hz=1.0 / dt, ego_speed=v0,
             interaction_agent=it.agent_id, interaction_kind=it.kind,
-            lane_half_width=inj.lane_width_m / 2, t0_fixed=t0w, source=it.source, scene_id=it.scene_id,
+            lane_half_width=inj.lane_width_m / 2, t0_given_s=t0w, source=it.source, scene_id=it.scene_id,
             side=side, disturb_start_s=round((d0 - ks) * dt, 6), disturb_end_s=round((d1 - ks) * dt, 6)))
     return out, skipped

@@ -138,7 +138,8 @@ def _metrics(spec: RunSpec, res: Any, case: ReplayCase, injected: bool, dt: floa
     return RunMetrics(spec.config, spec.arm, spec.variant, spec.eligibility, spec.cfg.content_hash(), injected,
                       bool(res.exited), res.exit_cycle, res.gate_cycle if gated else None, res.env_cycle,
                       round(red_after * dt * 1e3, 3), clear, never, rising_edges(risk) if gated else 0,
-                      "red" in risk, round(risk.count("yellow") / max(n, 1), 6), round(risk.count("red") / max(n, 1), 6),
+                      "red" in risk, round(risk.count("yellow") / max(n, 1), 6),
+                      round(risk.count("red") / max(n, 1), 6),
                       round(statistics.median(res.compute_ms), 3) if res.compute_ms else 0.0)
 
 

@@ -186,7 +186,8 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     B: list[Block] = [("h1", "intentgate evidence report")]
     B.append(("p", f"Model `{ev.model_id}`, config hash `{ev.config_hash}`, split `{ev.split}`, engine `{ev.engine}`. "
                    f"Fused score fitted on train: λ = {ev.fused.lam}, w = {ev.fused.weight}, θ_on = {ev.fused.theta} "
-                   f"(val, J {ev.fused.val_j:.3f}). Timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in ev.timings.items())
+                   f"(val, J {ev.fused.val_j:.3f}). Timings: "
+              + ", ".join(f"{k} {v:.1f} s" for k, v in ev.timings.items())
               + f". Cache: {ev.cache}."))
     # main case
     rows = []
@@ -251,8 +252,9 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     B.append(("h2", "False triggers on nominal segments (paper Table III)"))
     ft0 = c["false_triggers"]
     mins = ft0[0]["minutes"] if ft0 else 0.0
-    B.append(("p", f"{mins:.2f} min of nominal cycles ({sum(1 for n in ev.nominal if n.counts and n.counts[0].cycles)} "
-                   f"scenes with a nominal segment; paper: {paper.NOMINAL_MINUTES} min at 2 Hz, ours every 100 ms cycle)."))
+    n_sc = sum(1 for n in ev.nominal if n.counts and n.counts[0].cycles)
+    B.append(("p", f"{mins:.2f} min of nominal cycles ({n_sc} scenes with a nominal segment; paper: "
+                   f"{paper.NOMINAL_MINUTES} min at 2 Hz, ours every 100 ms cycle)."))
     rows = []
     for r in ft0:
         base_cfg = r["config"].split("/")[0]
@@ -287,7 +289,8 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
         rows.append([r.variant, r.eligibility, "matched FP" if r.matched_fp else "best J", f"{r.theta:.2f}",
                      f"{r.detection:.3f}", f"{r.fp:.3f}", f"{r.j:.3f}", r.anticipated, _f(r.lead_s, 1),
                      "–" if p is None else f"θ {p[0]}, det {p[1]}, FP {p[2]}, {p[3]}, {p[4]} s"])
-    B.append(("table", ["variant", "eligibility", "row", "θ", "det", "FP", "J", "anticipated", "lead s", "paper"], rows))
+    B.append(("table", ["variant", "eligibility", "row", "θ", "det", "FP", "J", "anticipated", "lead s", "paper"],
+              rows))
     det = {(r.variant, r.eligibility, r.matched_fp): r.detection for r in ev.anticipation}
     g, f_ = det.get(("geometry_only", "pure", True)), det.get(("full", "deployed", True))
     if g is not None and f_ is not None:
@@ -313,7 +316,8 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     # prereg
     B.append(("h2", "Preregistered acceptance (paper Table II)"))
     B.append(("table", ["id", "criterion", "ours", "verdict", "paper"],
-              [[v["id"], v["criterion"], v["value"], v["verdict"], paper.PREREG.get(v["id"], "–")] for v in c["prereg"]]))
+              [[v["id"], v["criterion"], v["value"], v["verdict"], paper.PREREG.get(v["id"], "–")]
+               for v in c["prereg"]]))
     B += _case_figs(ev, figdir)
     if ev.item_errors:
         B += [("h3", "Unreadable data files"), ("table", ["file", "reason"], [list(x) for x in ev.item_errors])]
