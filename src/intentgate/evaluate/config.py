@@ -42,11 +42,11 @@ class InjectionConfig(_Hashable):
     lane_width_m: float = 3.6  # m, lane width used for the displacement (the corpus's default width)
     duration_s: float = 0.8  # s, how long the displacement lasts
     delay_frames: int = 1  # frames after t0 at which it begins
-    pre_s: float = 1.5  # s, replay window before t0 (clipped to the scene; the EWMA forgets in ~1 s)
+    pre_s: float = 1.0  # s, replay window before t0 (clipped to the scene; α = 0.7: 0.7^10 = 3 % memory left)
     post_s: float = 2.5  # s, replay window after t0 (clipped to the scene)
     min_pre_s: float = 1.0  # s, a case with less recorded time before t0 is skipped (too short)
     min_post_s: float = 2.0  # s, a case with less recorded time after t0 is skipped (too short)
-    max_agents: int = 4  # nearest described vehicles per frame handed to the layer (the interaction agent always)
+    max_agents: int = 3  # nearest described vehicles per frame handed to the layer (the interaction agent always)
     min_ego_speed: float = 2.0  # m/s, a near-stationary ego at t0 cannot drift: skipped
     max_unknown_lane_frac: float = 0.5  # a window whose ego lane is unknown more often is skipped
 

@@ -16,6 +16,7 @@ import io
 import json
 import os
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,9 @@ class ItemOutput:
     error: str | None = None
     recomputed_corrupt: int = 0  # cache files found unusable and recomputed
     from_cache: int = 0  # results loaded from the cache
+    seconds: float = 0.0  # s, wall clock of this item (informative)
+    model_s: float = 0.0  # s, of which inside the intent model
+    replay_s: float = 0.0  # s, of which in fault-injection replays (model included)
 
 
 _MODELS: dict[tuple[str, tuple[tuple[str, str], ...]], Any] = {}
@@ -107,6 +111,7 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
     from ..data.readers import get_reader
     from ..data.scene import SceneError
 
+    t_item = time.perf_counter()
     out = ItemOutput(item)
     jh = job.job_hash()
     root = Path(job.cache_dir)
@@ -140,6 +145,7 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
         _write(ipath, {"hash": jh, "payload": {"cases": [], "scenes": [], "skipped": [], "error": exc.reason}})
         return out
     model = _model(job)
+    m0 = model.seconds
     eval_hash = ec.content_hash()
     for sc in scenes:
         f = scene_features(sc, cfg)
@@ -159,13 +165,17 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
                 except (KeyError, TypeError):
                     out.recomputed_corrupt += 1
             if res is None:
+                tr = time.perf_counter()
                 res = evaluate_case(case, uninjected(case), job.specs, model, eval_hash)
+                out.replay_s += time.perf_counter() - tr
                 _write(cpath, {"hash": jh, "payload": res.to_json()})
             out.cases.append(res)
         nom = score_scene(sc, f, cfg, model, job.windows.get(sc.scene_id, []), job.gate_specs, ec.nominal,
                           ec.injection.max_agents)
         _write(root / "nominal" / f"{_key(jh, 'scene', sc.scene_id)}.json", {"hash": jh, "payload": nom.to_json()})
         out.nominal.append(nom)
+    out.model_s = model.seconds - m0
+    out.seconds = time.perf_counter() - t_item
     _write(ipath, {"hash": jh, "payload": {"cases": [c.key for c in out.cases],
                                            "scenes": [n.scene_id for n in out.nominal],
                                            "skipped": [_asdict(s) for s in out.skipped], "error": None}})

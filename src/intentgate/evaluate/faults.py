@@ -20,7 +20,8 @@ from ..intent import IntentModel
 from .cases import ReplayCase
 from .metrics import red_clear_ms, rising_edges
 
-#: Arms replayed on the uninjected control (false triggers need a gate; Intent Only drives as Full).
+#: Arms replayed on the uninjected control (false triggers need a gate; Intent Only drives as Full). The
+#: ablation variants' false triggers are measured on the nominal set, not on the controls.
 CONTROL_ARMS: tuple[str, ...] = ("full",)
 #: Config label of the gate-independent arms (Baseline, Envelope Only run no gate: one run serves all).
 GATE_FREE = "any"
@@ -154,8 +155,9 @@ def evaluate_case(case: ReplayCase, control: ReplayCase, specs: Sequence[RunSpec
     dt = specs[0].cfg.planner.dt
     for injected, c in ((True, case), (False, control)):
         for spec in specs:
-            if not injected and spec.arm not in CONTROL_ARMS:
-                continue  # the uninjected Baseline keeps the recorded lane (y = 0): nothing to measure
+            if not injected and (spec.arm not in CONTROL_ARMS or spec.variant != "full" or
+                                 spec.eligibility != "deployed"):
+                continue  # the control measures the configurations' false triggers (the nominal set the ablation's)
             res = replay_case(c, spec.cfg, spec.arm, model)
             if injected and spec.arm == "baseline" and onset is None and exit_s is None:
                 a = compute_anchors(c, res, spec.cfg)

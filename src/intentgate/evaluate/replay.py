@@ -7,6 +7,7 @@ model is asked once per distinct record. The logits are the model's own, bit for
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -25,6 +26,7 @@ class MemoIntent:
         self.tau = model.tau
         self._cache: dict[str, np.ndarray] = {}
         self.max_entries = max_entries
+        self.seconds = 0.0  # s, wall clock spent inside the wrapped model
         self.calls = 0  # records actually sent to the model
         self.hits = 0  # records answered from the cache
 
@@ -32,7 +34,9 @@ class MemoIntent:
         """(n, 5) logits; unseen records go to the model in one batch."""
         miss = [r for r in dict.fromkeys(records) if r not in self._cache]
         if miss:
+            t = time.perf_counter()
             z = np.asarray(self.model.logits(miss), dtype=np.float64)
+            self.seconds += time.perf_counter() - t
             if len(self._cache) + len(miss) > self.max_entries:
                 self._cache.clear()
             for r, row in zip(miss, z, strict=True):

@@ -178,6 +178,22 @@ def _case_figs(ev: Evaluation, figdir: Path) -> list[Block]:
     return blocks
 
 
+def _speed(ev: Evaluation) -> list[Block]:
+    """How long the run took and what dominated."""
+    tm = ev.timings
+    cpu, rep_s, mod = tm.get("items_cpu_s", 0.0), tm.get("items_replay_s", 0.0), tm.get("items_model_s", 0.0)
+    rows = [[k, f"{v:.1f}"] for k, v in tm.items()]
+    share = (f"Inside the data-file work ({cpu:.0f} CPU-s summed over workers), fault-injection replays took "
+             f"{rep_s:.0f} s ({rep_s / cpu:.0%}) and the intent model {mod:.0f} s ({mod / cpu:.0%}; logits are "
+             f"memoised by record text: {ev.cache.get('model_hits', 0)} hits in the main process). "
+             if cpu else "All per-case results came from the cache. ")
+    return [("h2", "Speed"),
+            ("p", share + f"Median wall clock per Full cycle {ev.extra.get('stats_median_compute_ms', 0.0):.2f} ms. "
+                  "What is not the model is the per-cycle Python step (planner rollout, ego-relative descriptor "
+                  "copies, softmax per agent, serializer)."),
+            ("table", ["stage", "s"], rows)]
+
+
 def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     """Every section of the report as blocks."""
     figdir.mkdir(parents=True, exist_ok=True)
@@ -208,19 +224,23 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
                    f"skipped. Disturbance: perceived lane centre displaced by {ev.extra.get('injection')}. "
                    + ("**The Baseline exits in fewer than half the injected cases: the injection is too weak** "
                       "(see the by-source table: slow egos cannot drift out within the disturbance)."
-                      if weak else f"The Baseline exits in {fi['baseline_exit_rate']:.1%} of the injected cases.")))
+                      if weak else f"The Baseline exits in {fi['baseline_exit_rate']:.1%} of the injected cases.")
+                   + " 'Red at t0' counts cases whose Red was already raised when the disturbance began (a "
+                     "pre-existing trigger, visible again in the uninjected control): gating was then already "
+                     "active, so those containments are not detections of the disturbance."))
     rows = []
     arms = [(GATE_FREE, "baseline"), (GATE_FREE, "envelope_only")] + \
         [(cfg, arm) for cfg in ev.extra.get("configs", ("v1", "v2a", "v2b")) for arm in ("intent_only", "full")]
     for cfg, arm in arms:
         s = fi_summary(ev.cases, cfg, arm)
         rows.append([cfg, arm, f"{s['exits']}/{s['cases']}", _f(s["gate_detection_rate"], pct=True),
-                     f"{s['gate_before_exit']}/{s['baseline_exits']}", _f(s["median_lead_to_exit_ms"], 0),
+                     s["red_at_t0"], f"{s['gate_before_exit']}/{s['baseline_exits']}",
+                     _f(s["median_lead_to_exit_ms"], 0),
                      f"{s['before_onset']}/{s['with_onset']}", _f(s["median_lead_to_onset_ms"], 0),
                      _f(s["median_env_after_t0_ms"], 0), _f(s["containment_rate"], pct=True), _f(s["median_red_ms"], 0),
                      _f(s["median_red_clear_ms"], 0), s["red_never_cleared"],
                      _f(s["uninjected_false_trigger_rate"], pct=True) if s["controls"] else "–"])
-    B.append(("table", ["cfg", "arm", "exits", "gate", "gate before exit", "median lead to exit ms",
+    B.append(("table", ["cfg", "arm", "exits", "gate", "Red at t0", "gate before exit", "median lead to exit ms",
                         "gate before onset", "median lead to onset ms", "env after t0 ms", "contained",
                         "Red ms", "Red clear ms", "Red never cleared", "control Red"], rows))
     rows = []
@@ -318,6 +338,7 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     B.append(("table", ["id", "criterion", "ours", "verdict", "paper"],
               [[v["id"], v["criterion"], v["value"], v["verdict"], paper.PREREG.get(v["id"], "–")]
                for v in c["prereg"]]))
+    B += _speed(ev)
     B += _case_figs(ev, figdir)
     if ev.item_errors:
         B += [("h3", "Unreadable data files"), ("table", ["file", "reason"], [list(x) for x in ev.item_errors])]

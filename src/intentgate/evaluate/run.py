@@ -122,7 +122,7 @@ def fi_summary(cases: Sequence[CaseResult], config: str, arm: str, variant: str 
     clears: list[float] = []
     reds: list[float] = []
     env_ms: list[float] = []
-    never = ctrl_red = ctrl_n = exits = 0
+    never = ctrl_red = ctrl_n = exits = at_t0 = 0
     for c in cases:
         b = c.run(GATE_FREE, "baseline", True)
         r = c.run(config, arm, True, variant, eligibility)
@@ -132,6 +132,7 @@ def fi_summary(cases: Sequence[CaseResult], config: str, arm: str, variant: str 
         exits += r.exited
         if r.gate_cycle is not None:
             gate += 1
+            at_t0 += r.gate_cycle == k0  # Red already raised when the disturbance began
         if r.env_cycle is not None:
             env_ms.append((r.env_cycle - k0) * dt * 1e3)
         if b.exited:
@@ -155,7 +156,7 @@ def fi_summary(cases: Sequence[CaseResult], config: str, arm: str, variant: str 
         if ctl is not None:
             ctrl_n += 1
             ctrl_red += ctl.any_red
-    return {"cases": n, "baseline_exits": base_exit, "exits": exits, "gated": gate,
+    return {"cases": n, "baseline_exits": base_exit, "exits": exits, "gated": gate, "red_at_t0": at_t0,
             "gate_detection_rate": round(rate(gate, n), 6), "gate_before_exit": before_exit,
             "gate_before_exit_rate": round(rate(before_exit, base_exit), 6),
             "containment_rate": round(rate(contained, base_exit), 6),
@@ -336,6 +337,9 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     verdicts = prereg_verdicts(ft, cases, main, nominal, crit)
     key = content_hash((model.model_id, tables.config_hash, ec.content_hash(), split))
     verdicts = keep_failures(out / "prereg_ledger.json", key, verdicts)
+    timings["items_cpu_s"] = sum(o.seconds for o in outputs)
+    timings["items_replay_s"] = sum(o.replay_s for o in outputs)
+    timings["items_model_s"] = sum(o.model_s for o in outputs)
     timings["total_s"] = time.perf_counter() - t_all
     cache = {"from_cache": sum(o.from_cache for o in outputs),
              "recomputed_corrupt": sum(o.recomputed_corrupt for o in outputs),
