@@ -159,7 +159,8 @@ def anticipation_table(ts: TrackSet, base: ExperimentConfig, sc: SweepConfig, va
             cfg = sweep_gate(base, sc).with_gate(**ch)
             sweeps[(v, e)] = theta_sweep(gate_scores(ts, cfg), grid)
     bests = {k: best_youden(p) for k, p in sweeps.items()}
-    target = matched_fp_target(list(bests.values()))
+    pair = [bests[k] for k in sc.matched_pair if k in bests]
+    target = matched_fp_target(pair or list(bests.values()))
     rows = []
     for (v, e), pts in sweeps.items():
         b = bests[(v, e)]

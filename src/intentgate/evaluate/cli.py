@@ -20,6 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores; lm: 1)")
     p.add_argument("--data", default=None, help="data root the corpus was built from (default: found)")
     p.add_argument("--main-replays", type=int, default=10, help="replays of the main case (SPEC §8: 10)")
+    p.add_argument("--compare-models", default="classical,heuristic",
+                   help="comma-separated intent models whose anticipation rows are added (e.g. lm,classical,heuristic)")
     p.add_argument("--max-files", type=int, default=None, help="only the first N data files (a quick look)")
     p.add_argument("--out", required=True, help="report folder (index.md, index.html, cache/)")
     p.add_argument("--json", default=None, help="write the contract JSON here")
@@ -37,7 +39,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         ev = run_evaluation(Path(args.corpus), Path(args.out), args.model, args.adapter, args.split, args.engine,
                             args.workers, Path(args.data) if args.data else None, args.main_replays, args.quiet,
-                            max_files=args.max_files)
+                            max_files=args.max_files,
+                            compare=tuple(m for m in args.compare_models.split(",") if m))
     except PreregError as exc:
         print(f"intentgate: error: {exc}", file=sys.stderr)
         return 3

@@ -74,6 +74,8 @@ class SweepConfig(_Hashable):
     theta_step: float = 0.05  # grid step
     yellow_offset: float = 0.10  # θ_off = θ_on − this (capped at θ_on / 2 for the lowest θ)
     conflict_labels: tuple[str, ...] = ("block", "merge")  # a track is positive if any window has one
+    #: the paper's matched pair (Table IV daggers): the matched-FP level is the lower of their best-J FPs
+    matched_pair: tuple[tuple[str, str], ...] = (("full", "deployed"), ("geometry_only", "pure"))
 
     def grid(self) -> tuple[float, ...]:
         n = int(round((self.theta_max - self.theta_min) / self.theta_step)) + 1

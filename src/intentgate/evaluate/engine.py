@@ -48,7 +48,9 @@ class EvalJob:
     cache_dir: str
 
     def job_hash(self) -> str:
-        parts = [self.corpus_cfg.content_hash(), self.eval_cfg.content_hash(), self.model_id,
+        # only what determines a per-case / per-scene result (the sweep settings do not)
+        parts = [self.corpus_cfg.content_hash(), self.eval_cfg.injection.content_hash(),
+                 self.eval_cfg.nominal.content_hash(), self.model_id,
                  *(f"{s.label}:{s.cfg.content_hash()}" for s in self.specs),
                  *(f"{g.config}/{g.variant}/{g.eligibility}:{g.cfg.content_hash()}" for g in self.gate_specs)]
         return hashlib.sha256("\x1f".join(parts).encode()).hexdigest()[:16]
@@ -146,7 +148,7 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
         return out
     model = _model(job)
     m0 = model.seconds
-    eval_hash = ec.content_hash()
+    eval_hash = ec.injection.content_hash()
     for sc in scenes:
         f = scene_features(sc, cfg)
         cases, skipped = build_cases(sc, f, job.interactions.get(sc.scene_id, []), cfg, ec.injection)

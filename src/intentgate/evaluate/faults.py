@@ -84,7 +84,7 @@ class CaseResult:
     cycles: int
     drift_onset_s: float | None  # from the injected Baseline
     corridor_exit_s: float | None  # from the injected Baseline
-    eval_hash: str
+    eval_hash: str  # content hash of the InjectionConfig the case was built under
     model_id: str
     runs: tuple[RunMetrics, ...]
 

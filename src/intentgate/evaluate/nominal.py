@@ -182,8 +182,8 @@ def score_scene(scene: Scene, f: SceneFeatures, cfg: CorpusConfig, model: Any, w
                 best[k], arg[k] = s_flat[n], n
         has = arg >= 0
         c_conf[has], c_lab[has], c_mode[has] = conf[arg[has]], li[arg[has]], mode_idx[arg[has]]
-        for k in np.flatnonzero(has):
-            c_agent[k] = flat_j and f.agent_ids[flat_j[arg[k]]]
+        for kk in np.flatnonzero(has).tolist():
+            c_agent[kk] = f.agent_ids[flat_j[int(arg[kk])]]
         n_cyc = trig = yel = red = 0
         anatomy: list[Trigger] = []
         for a, b in segs:

@@ -300,8 +300,10 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     a0 = ev.anticipation[0] if ev.anticipation else None
     B.append(("p", f"{a0.positives if a0 else 0} positive and {a0.negatives if a0 else 0} negative tracks "
                    f"({ev.split} split; paper 394 / 1,863). Primary gate ({PRIMARY_CONFIG}) with the variant's score "
-                   "and eligibility; θ_on swept; rows at each variant's best Youden J and at the common matched FP "
-                   "level (the lowest best-J FP among the variants). The fused row's θ comes from val."))
+                   "and eligibility; θ_on swept; rows at each variant's best Youden J and at one common matched FP "
+                   "level: the lower of the best-J FPs of the paper's pair, full (deployed) and geometry-only "
+                   "(pure); each variant's matched row is its highest detection at FP ≤ that level. The fused "
+                   "row's θ comes from val."))
     rows = []
     for r in ev.anticipation:
         p = paper.ANTICIPATION.get((r.variant, r.matched_fp)) \
@@ -317,6 +319,23 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
         B.append(("p", f"Paper headline (geometry-only beats the model at matched FP, 0.800 vs 0.234): here "
                        f"geometry-only (pure) {g:.3f} vs full (deployed) {f_:.3f} with `{ev.model_id}`: "
                        + ("holds." if g > f_ else "does not hold.")))
+    comp = ev.extra.get("compare", {})
+    if comp:
+        rows = []
+        for mid, blob in sorted(comp.items()):
+            r = {(x["variant"], x["eligibility"], x["matched_fp"]): x for x in blob["rows"]}
+            f, g = r.get(("full", "deployed", True)), r.get(("geometry_only", "pure", True))
+            fb, gb = r.get(("full", "deployed", False)), r.get(("geometry_only", "pure", False))
+            fu = r.get(("fused", "deployed", False))
+            if f is None or g is None:
+                continue
+            rows.append([mid, f"{f['fp']:.3f} / {g['fp']:.3f}", f"{f['detection']:.3f}", f"{g['detection']:.3f}",
+                         "yes" if g["detection"] > f["detection"] else "no",
+                         f"{fb['j']:.3f}" if fb else "–", f"{gb['j']:.3f}" if gb else "–",
+                         f"{fu['detection']:.3f} / {fu['fp']:.3f}" if fu else "–"])
+        B += [("h3", "Does geometry-only beat the model at matched FP? (paper: 0.800 vs 0.234, FP 0.093)"),
+              ("table", ["model", "matched FP (full / geometry)", "full det", "geometry-only det", "geometry wins",
+                         "full best J", "geometry best J", "fused (deployed) det / FP"], rows)]
     B.append(("img", _fig_roc(ev, figdir / "roc.png"), "θ sweep (ROC) per score variant"))
     B.append(("img", _fig_reliability(ev, figdir / "reliability.png"), "Reliability diagram of the intent model"))
     # ablation on the fault-injection corpus
@@ -328,7 +347,7 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
             rows.append([v, e, _f(s["gate_detection_rate"], pct=True), _f(s["gate_before_exit_rate"], pct=True),
                          _f(s["median_lead_to_exit_ms"], 0), f"{s['before_onset']}/{s['with_onset']}",
                          _f(s["containment_rate"], pct=True), _f(s["median_red_clear_ms"], 0),
-                         _f(s["uninjected_false_trigger_rate"], pct=True),
+                         _f(s["uninjected_false_trigger_rate"], pct=True) if s["controls"] else "–",
                          "–" if ftr is None else f"{ftr['per_minute']:.3f}"])
     B += [("h2", f"Ablation ({PRIMARY_CONFIG} gate): fault injection and nominal set"),
           ("table", ["variant", "eligibility", "gate", "before exit", "lead to exit ms", "before onset", "contained",

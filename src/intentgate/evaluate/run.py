@@ -235,6 +235,45 @@ def prereg_verdicts(ft: list[dict[str, Any]], cases: Sequence[CaseResult], main:
     return out
 
 
+def compare_models(tables: Any, names: Sequence[str], split: str, ec: EvalConfig, cache: Path,
+                   quiet: bool = False) -> dict[str, dict[str, Any]]:
+    """Anticipation rows (and the fused fit) for other intent models, cached per model id under ``cache``."""
+    import json
+
+    from ..intent import create_model
+    from .replay import MemoIntent
+
+    out: dict[str, dict[str, Any]] = {}
+    base = get_config(PRIMARY_CONFIG)
+    for name in names:
+        t = time.perf_counter()
+        model = MemoIntent(create_model(name))
+        key = content_hash((model.model_id, tables.config_hash, ec.content_hash(), split))
+        path = Path(cache) / "anticipation" / f"{key}.json"
+        try:
+            blob = json.loads(path.read_text())
+            if blob.get("key") == key:
+                out[model.model_id] = blob["payload"]
+                continue
+        except (OSError, ValueError, AttributeError):
+            pass
+        if not quiet:
+            import sys
+
+            print(f"anticipation with {model.model_id} ...", file=sys.stderr)
+        tr = track_set(tables.windows, model, "train", ec.sweep.conflict_labels)
+        va = track_set(tables.windows, model, "val", ec.sweep.conflict_labels)
+        fused = fit_fused(tr, va, base, ec.sweep, ec.fused.lams, ec.fused.weights)
+        ts = va if split == "val" else track_set(tables.windows, model, "all", ec.sweep.conflict_labels)
+        rows, _ = anticipation_table(ts, base, ec.sweep, ec.variants, ec.eligibilities, fused)
+        payload = {"rows": [asdict(r) for r in rows], "fused": asdict(fused), "seconds": time.perf_counter() - t,
+                   "model_s": model.seconds}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"key": key, "payload": payload}))
+        out[model.model_id] = payload
+    return out
+
+
 def reliability(windows: Any, model: Any, split: str, bins: int = 10) -> dict[str, list[float]]:
     """Confidence-bin reliability of the intent model on the split's windows (for the diagram)."""
     from ..types import LABELS
@@ -266,7 +305,7 @@ def reliability(windows: Any, model: Any, split: str, bins: int = 10) -> dict[st
 def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapter: str | None = None,
                    split: str = "val", engine: str = "local", workers: int | None = None, data: Path | None = None,
                    main_replays: int = 10, quiet: bool = False, ec: EvalConfig | None = None,
-                   max_files: int | None = None) -> Evaluation:
+                   max_files: int | None = None, compare: Sequence[str] = ()) -> Evaluation:
     """Run every experiment of the report; per-case results are cached under ``out/cache``."""
     import os
 
@@ -307,6 +346,10 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     rows, sweeps = anticipation_table(ts, base, ec.sweep, ec.variants, ec.eligibilities, fused)
     rel = reliability(tables.windows, model, "val")
     timings["anticipation_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    others = compare_models(tables, [m for m in compare if m != model_name], split, ec, out / "cache", quiet)
+    others[model.model_id] = {"rows": [asdict(r) for r in rows], "fused": asdict(fused)}
+    timings["compare_models_s"] = time.perf_counter() - t
     # replays + open-loop scoring per data file
     specs = run_specs(ec.configs, ec.ablation_config, ec.variants, ec.eligibilities, fused.gate_changes())
     gspecs = _gate_specs(ec, fused)
@@ -349,7 +392,8 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     ev = Evaluation(model.model_id, chash, split, engine, ft, rows, sweeps, fault_block(cases, skipped), verdicts,
                     cases, skipped, nominal, fused, main, rel, timings,
                     [(o.item, o.error) for o in outputs if o.error], cache, scene_items, str(root))
-    ev.extra.update(eval_config_hash=ec.content_hash(), model=model, interactions=interactions_by_scene(tables),
+    ev.extra.update(eval_config_hash=ec.content_hash(), model=model, compare=others,
+                    interactions=interactions_by_scene(tables),
                     configs=ec.configs, variants=ec.variants, eligibilities=ec.eligibilities,
                     injection=f"{ec.injection.offset_m():.2f} m toward the interaction side for "
                               f"{ec.injection.duration_s} s from {ec.injection.delay_frames} frame(s) after t0")
