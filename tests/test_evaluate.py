@@ -239,6 +239,14 @@ def test_cache_resume_and_corrupt_file(corpus_dir, shared_data, tmp_path):
     c = run_evaluation(corpus_dir, tmp_path, **kw)
     assert c.cache["from_cache"] >= 1 and c.cache["recomputed_corrupt"] == 0
     assert _comparable(a.contract()) == _comparable(c.contract())
+    from intentgate.evaluate.report import write_report
+
+    paths = write_report(c, tmp_path)
+    page = paths["html"].read_text()
+    assert "data:image/png;base64," in page and "src='fig/" not in page  # self-contained
+    md = paths["md"].read_text()
+    for section in ("Main case", "Fault-injection", "False triggers", "Anticipation", "Ablation", "Preregistered"):
+        assert section in md
 
 
 @pytest.mark.slow
@@ -250,3 +258,18 @@ def test_local_and_ray_identical(corpus_dir, shared_data, tmp_path):
     loc = run_evaluation(corpus_dir, tmp_path / "local", engine="local", **kw)
     ray_ = run_evaluation(corpus_dir, tmp_path / "ray", engine="ray", **kw)
     assert _comparable(loc.contract()) == _comparable(ray_.contract())
+
+
+def test_cli_bad_input_one_line_errors(tmp_path, capsys):
+    from intentgate.cli import main
+
+    rc = main(["report", "--corpus", str(tmp_path / "missing"), "--out", str(tmp_path / "rep"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "does not exist" in err[0]
+    p = tmp_path / "rep" / "prereg.json"  # registered before anything ran
+    blob = json.loads(p.read_text())
+    blob["criteria"]["a1_max_triggers_per_min"] = 9.9
+    p.write_text(json.dumps(blob))
+    rc = main(["report", "--corpus", str(tmp_path / "missing"), "--out", str(tmp_path / "rep"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 3 and len(err) == 1 and "edited" in err[0]

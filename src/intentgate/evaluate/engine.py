@@ -151,9 +151,9 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
     eval_hash = ec.injection.content_hash()
     for sc in scenes:
         f = scene_features(sc, cfg)
-        cases, skipped = build_cases(sc, f, job.interactions.get(sc.scene_id, []), cfg, ec.injection)
+        built, skipped = build_cases(sc, f, job.interactions.get(sc.scene_id, []), cfg, ec.injection)
         out.skipped.extend(skipped)
-        for case in cases:
+        for case in built:
             cpath = root / "cases" / f"{_key(jh, 'case', case.name)}.json"
             try:
                 cached = _read(cpath, jh)

@@ -110,7 +110,7 @@ def run_specs(configs: Sequence[str], ablation_config: str, variants: Sequence[s
     """Every arm × config, then the ablation variants (Full arm) of ``ablation_config``."""
     from ..replay.harness import ARMS
 
-    specs = []
+    specs: list[RunSpec] = []
     for arm in ARMS:
         if arm in GATED_ARMS:
             specs.extend(RunSpec(name, arm, "full", "deployed", get_config(name)) for name in configs)

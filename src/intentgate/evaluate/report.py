@@ -154,14 +154,9 @@ def _case_figs(ev: Evaluation, figdir: Path) -> list[Block]:
         if sc is None:
             continue
         f = scene_features(sc, ccfg)
-        from ..data.mining import Interaction
-
-        it = Interaction(res.source, res.scene_id, res.agent_id, res.kind,
-                         round(res.t0_s + 0.0, 6))  # placeholder, replaced below
         cases, _ = build_cases(sc, f, [i for i in ev.extra.get("interactions", {}).get(res.scene_id, [])
                                        if f"{i.scene_id}|{i.agent_id}|{i.kind}|{int(round(i.t0 * 1000))}" == res.key],
                                ccfg, ec.injection)
-        del it
         if not cases:
             continue
         case = cases[0] if injected else uninjected(cases[0])
@@ -279,9 +274,9 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     for r in ft0:
         base_cfg = r["config"].split("/")[0]
         elig = "pure" if r["config"].endswith("/pure") else "deployed"
-        p = paper.FALSE_TRIGGERS.get(base_cfg) if r["variant"] == "full" and elig == "deployed" else None
+        pf = paper.FALSE_TRIGGERS.get(base_cfg) if r["variant"] == "full" and elig == "deployed" else None
         pa = paper.FALSE_TRIGGER_ABLATION.get((r["variant"], elig)) if base_cfg == PRIMARY_CONFIG else None
-        ptxt = f"{p[0]}, {p[1]}/min, Y {p[2]}%, R {p[3]}%" if p else (f"{pa} triggers" if pa is not None else "–")
+        ptxt = f"{pf[0]}, {pf[1]}/min, Y {pf[2]}%, R {pf[3]}%" if pf else (f"{pa} triggers" if pa is not None else "–")
         rows.append([r["config"], r["variant"], r["triggers"], f"{r['minutes']:.2f}", f"{r['per_minute']:.3f}",
                      _f(r["yellow_frac"], pct=True), _f(r["red_frac"], pct=True), ptxt])
     B.append(("table", ["config", "variant", "triggers", "minutes", "per min", "Yellow", "Red", "paper"], rows))
@@ -306,11 +301,11 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
                    "row's θ comes from val."))
     rows = []
     for r in ev.anticipation:
-        p = paper.ANTICIPATION.get((r.variant, r.matched_fp)) \
+        pp = paper.ANTICIPATION.get((r.variant, r.matched_fp)) \
             if paper.ANTICIPATION_ELIGIBILITY.get(r.variant) == r.eligibility else None
         rows.append([r.variant, r.eligibility, "matched FP" if r.matched_fp else "best J", f"{r.theta:.2f}",
                      f"{r.detection:.3f}", f"{r.fp:.3f}", f"{r.j:.3f}", r.anticipated, _f(r.lead_s, 1),
-                     "–" if p is None else f"θ {p[0]}, det {p[1]}, FP {p[2]}, {p[3]}, {p[4]} s"])
+                     "–" if pp is None else f"θ {pp[0]}, det {pp[1]}, FP {pp[2]}, {pp[3]}, {pp[4]} s"])
     B.append(("table", ["variant", "eligibility", "row", "θ", "det", "FP", "J", "anticipated", "lead s", "paper"],
               rows))
     det = {(r.variant, r.eligibility, r.matched_fp): r.detection for r in ev.anticipation}
