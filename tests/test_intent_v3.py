@@ -134,3 +134,24 @@ def test_checkpoint_from_another_corpus_is_refused(tmp_path, tiny_dir, corpus) -
         export_checkpoint(latest_checkpoint(run), tmp_path / "x", other, base=tiny_dir)
     out = export_checkpoint(latest_checkpoint(run), tmp_path / "ok", corpus, base=tiny_dir)
     assert json.loads((out / "intentgate_adapter.json").read_text())["steps_done"] == 3
+
+
+def test_training_prefix_sharing_gives_the_same_loss_and_gradients(tokenizer) -> None:  # noqa: F811
+    from intentgate.intent.lm import encode_prefix, encode_records, label_token_ids
+    from intentgate.intent.train import answer_logits, build_lora_model
+    from test_intent_lm import _tiny
+
+    pm, tok, _, _ = build_lora_model(TINY_V3, model=_tiny(tokenizer), tokenizer=tokenizer)
+    pm.eval()  # no dropout: both paths see the same function
+    enc = encode_records(tok, _cycle_v3(4), TINY_V3.prompt)
+    pre, ids = encode_prefix(tok, TINY_V3.prompt), label_token_ids(tok, TINY_V3.prompt).ids
+    y = torch.tensor([0, 1, 3, 4])
+    grads = []
+    for share in (True, False):
+        pm.zero_grad()
+        z = answer_logits(pm, pre, enc, ids, 0, share_prefix=share)
+        torch.nn.functional.cross_entropy(z, y).backward()
+        grads.append({n: p.grad.clone() for n, p in pm.named_parameters() if p.requires_grad})
+        grads[-1]["z"] = z.detach()
+    for k in grads[0]:
+        torch.testing.assert_close(grads[0][k], grads[1][k], atol=1e-5, rtol=1e-4)  # fp32

@@ -180,19 +180,37 @@ def build_lora_model(cfg: TrainConfig, base: str | os.PathLike[str] | None = Non
 
 
 def answer_logits(peft_model: Any, prefix_ids: Sequence[int], enc: Sequence[Sequence[int]],
-                  label_ids: Sequence[int] | None, pad_id: int) -> Any:
+                  label_ids: Sequence[int] | None, pad_id: int, share_prefix: bool = True) -> Any:
     """(n, 5) label-token logits (or (n, vocab) when ``label_ids`` is None) with gradients.
 
     Sequences are ``prefix + record + cue``, right-padded; the logits are read at each last token.
+    With ``share_prefix`` the fixed prefix runs once (batch 1, with gradients) and its KV cache is
+    expanded to the batch: the same logits as the unshared forward, for ~40 % fewer tokens on v3 records.
     """
     import torch
+    from transformers import DynamicCache
 
-    seqs = [list(prefix_ids) + list(e) for e in enc]
-    ids, mask, last = pad_right(seqs, pad_id)
+    from .lm import _out_cache, cache_kwarg
+
     dev = next(peft_model.parameters()).device
-    out = backbone(peft_model)(input_ids=torch.from_numpy(ids).to(dev),
-                               attention_mask=torch.from_numpy(mask).to(dev), use_cache=False)
-    h = out.last_hidden_state[torch.arange(len(seqs), device=dev), torch.from_numpy(last).to(dev)]
+    bb = backbone(peft_model)
+    n = len(enc)
+    if share_prefix and len(prefix_ids) > 0:
+        p = len(prefix_ids)
+        pre = bb(input_ids=torch.tensor([list(prefix_ids)], device=dev), use_cache=True)
+        cache = DynamicCache()
+        for i, layer in enumerate(_out_cache(pre).layers):
+            cache.update(layer.keys.expand(n, -1, -1, -1), layer.values.expand(n, -1, -1, -1), i)
+        ids, mask, last = pad_right(enc, pad_id)
+        full_mask = torch.cat([torch.ones((n, p), dtype=torch.long), torch.from_numpy(mask)], 1).to(dev)
+        pos = torch.arange(p, p + ids.shape[1], device=dev).unsqueeze(0).expand(n, -1)
+        out = bb(input_ids=torch.from_numpy(ids).to(dev), attention_mask=full_mask, position_ids=pos,
+                 use_cache=False, **{cache_kwarg(bb): cache})
+    else:
+        ids, mask, last = pad_right([list(prefix_ids) + list(e) for e in enc], pad_id)
+        out = bb(input_ids=torch.from_numpy(ids).to(dev), attention_mask=torch.from_numpy(mask).to(dev),
+                 use_cache=False)
+    h = out.last_hidden_state[torch.arange(n, device=dev), torch.from_numpy(last).to(dev)]
     w = peft_model.get_output_embeddings().weight
     w = w if label_ids is None else w[list(label_ids)]
     return h.float() @ w.float().T
