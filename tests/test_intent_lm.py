@@ -34,7 +34,7 @@ from intentgate.intent.train import (  # noqa: E402
 from intentgate.types import LABELS  # noqa: E402
 from test_intent_synth import make_corpus  # noqa: E402
 
-FP32 = LMOptions(dtype="float32", threads=2)
+FP32 = LMOptions(dtype="float32", threads=2, runtime="torch")
 REC = ("ego speed=+20.0m/s offset=+0.00m lat_rate=+0.00m/s | agent lon=+25.0m lat=+0.1m "
        "closing=+0.2m/s heading=+0deg lane=ego occluded=0 phase=pre | pi_pred=closes_gap")
 

@@ -32,6 +32,7 @@ def register(subparsers: Any) -> None:
     t.add_argument("--record-column", default=None, help="record_v1, record_v2 or record_v3")
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--warmup-steps", type=int, default=None)
+    t.add_argument("--lora-layers", type=int, default=None, help="LoRA on the top N decoder layers only (0: all)")
     t.add_argument("--checkpoint-every", type=int, default=None, help="steps between resumable checkpoints")
     t.add_argument("--eval-every", type=int, default=0, help="steps between val-loss lines in train_log.jsonl")
     t.add_argument("--eval-windows", type=int, default=0, help="val windows per evaluation (0: all)")
@@ -143,7 +144,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     changes: dict[str, Any] = {}
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
-                      ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every")):
+                      ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
+                      ("lora_layers", "lora_layers")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v

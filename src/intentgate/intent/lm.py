@@ -288,9 +288,9 @@ def read_adapter_meta(adapter: str | os.PathLike[str]) -> dict[str, Any]:
         if key not in meta:
             raise AdapterError(f"adapter metadata {meta_p} lacks {key!r}")
     cfg = TrainConfig.from_dict(meta["config"])
-    if content_hash(cfg) != meta["config_hash"]:
+    if cfg.content_hash() != meta["config_hash"]:
         raise AdapterError(f"adapter {p.name}: config hash {meta['config_hash']} does not match its stored "
-                           f"configuration ({content_hash(cfg)}); the adapter was edited or is corrupt")
+                           f"configuration ({cfg.content_hash()}); the adapter was edited or is corrupt")
     if not (p / "adapter_model.safetensors").is_file():
         raise AdapterError(f"adapter {str(adapter)!r} has no adapter_model.safetensors")
     ser = cfg.serializer
@@ -316,6 +316,13 @@ class LMOptions:
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda"
     merge_lora: bool = True  # fold the adapter into the base weights for inference
     reencode: bool = True  # records in another serializer layout are re-encoded (False: AdapterError)
+    runtime: str = "auto"  # "auto" (ONNX Runtime int8 on CPU, else torch), "torch", "ort" (fp32), "ort-int8"
+
+    def __post_init__(self) -> None:
+        from .fastpath import RUNTIMES
+
+        if self.runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {RUNTIMES}, got {self.runtime!r}")
 
 
 class LMIntentModel:
@@ -378,10 +385,28 @@ class LMIntentModel:
             model = attach_adapter(model, Path(adapter), merge=self.options.merge_lora)  # type: ignore[arg-type]
             self.adapter_name = Path(adapter).resolve().name  # type: ignore[arg-type]
             self.config_hash = self.meta["config_hash"]
-            self.tau = float(self.meta.get("tau", 1.0))
+        model.eval()
+        self.runtime = "torch"
+        self.fallback_reason: str | None = None
+        self._ort: Any = None
+        if self.options.runtime != "torch" and self.device == "cpu" and not self.options.int8:
+            try:
+                self._ort = self._load_fast_path(model, base_dir, adapter)
+                self.runtime = "ort-int8" if self.options.runtime == "auto" else self.options.runtime
+            except Exception as exc:  # the fast path is an optimisation: say why, keep the torch path
+                from .fastpath import ExportError
+
+                if not isinstance(exc, ExportError) and self.options.runtime != "auto":
+                    raise
+                self.fallback_reason = f"{type(exc).__name__}: {exc}"
+                import sys
+
+                print(f"intentgate: ONNX fast path unavailable, using torch ({self.fallback_reason})", file=sys.stderr)
+        if self.meta is not None:
+            taus = self.meta.get("tau_by_runtime") or {}
+            self.tau = float(taus.get(self.runtime, self.meta.get("tau", 1.0)))
             if not (self.tau > 0 and np.isfinite(self.tau)):
                 raise AdapterError(f"adapter {self.adapter_name}: stored tau {self.tau} is not positive")
-        model.eval()
         head_w = model.get_output_embeddings().weight
         self._label_w = head_w[list(self.tokens.ids)].detach().to(self.device, self.dtype).clone()  # (5, hidden)
         if self.options.int8:
@@ -397,11 +422,46 @@ class LMIntentModel:
         self.pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else 0
         self._prefix_ids = encode_prefix(self.tokenizer, self.prompt)
         self._prefix_kv: Any = None
-        self.load_s = time.perf_counter() - t0
+        self._ort_prefix: Any = None
         self._prepare_prefix()
+        self.load_s = time.perf_counter() - t0
+
+    def _load_fast_path(self, model: Any, base_dir: Path, adapter: Any) -> Any:
+        """Export (once, cached) and open the ONNX decoder of the merged model; raises `ExportError`."""
+        from .fastpath import OrtDecoder, build_export_decoder, export_key, export_onnx, file_digest
+
+        if self.options.runtime == "auto" or self.options.runtime == "ort-int8":
+            want = "ort-int8"
+        else:
+            want = "ort"
+        stamp = base_dir / "intentgate_source.json"
+        base_files = [base_dir / "config.json"] + ([stamp] if stamp.is_file() else
+                                                   sorted(base_dir.glob("*.safetensors")))
+        parts = {"base": file_digest(base_files), "base_id": self.base_id, "label_ids": str(self.tokens.ids),
+                 "adapter": file_digest([Path(adapter) / "adapter_model.safetensors"]) if adapter else "none",
+                 "merged": str(self.options.merge_lora)}
+        out = cache_dir() / "onnx" / f"{self.base_id}-{export_key(parts)}"
+        paths = {"ort": out / "model.onnx", "ort-int8": out / "model.int8.onnx"}
+        cfg = model.config
+        n_kv = cfg.num_key_value_heads
+        hd = getattr(cfg, "head_dim", None) or cfg.hidden_size // cfg.num_attention_heads
+        if not ((out / "export.json").is_file() and paths[want].is_file()):
+            if not self.options.merge_lora and self.meta is not None:
+                from .fastpath import ExportError
+
+                raise ExportError("the ONNX path needs merge_lora=True")
+            dec = build_export_decoder(model, self.tokens.ids)
+            export_onnx(dec, out, int8=True)
+            del dec
+        self.onnx_path = paths[want]
+        threads = self.options.threads or int(os.environ.get("INTENTGATE_THREADS", "2"))
+        return OrtDecoder(paths[want], threads, cfg.num_hidden_layers, n_kv, hd)
 
     # -- scoring -------------------------------------------------------------------------------
     def _prepare_prefix(self) -> None:
+        if self._ort is not None:
+            _, self._ort_prefix = self._ort.run(np.array([self._prefix_ids], dtype=np.int64), self._ort.empty())
+            return
         torch, _ = _import_torch()
         with torch.inference_mode():
             ids = torch.tensor([self._prefix_ids], device=self.device)
@@ -477,12 +537,32 @@ class LMIntentModel:
         """(n, 5) float64 label-token logits, one batched forward for all records; n may be 0."""
         if len(records) == 0:
             return np.zeros((0, len(LABELS)), dtype=np.float64)
-        torch, _ = _import_torch()
         records = self.adapt_records(records)
+        if self._ort is not None:
+            return self._logits_ort(records)
+        torch, _ = _import_torch()
         with torch.inference_mode():
             h = self.hidden_at_answer(records)
             z = h.to(self._label_w.dtype) @ self._label_w.T
         return z.float().cpu().numpy().astype(np.float64)
+
+    def _logits_ort(self, records: Sequence[str]) -> np.ndarray:
+        """ONNX Runtime path: ego block (common token prefix) once, batch 1; the agents' rest in one batch."""
+        enc = encode_records(self.tokenizer, records, self.prompt)
+        kv = self._ort_prefix
+        c = common_prefix_len(enc) if len(enc) > 1 else 0
+        if c > 0:
+            _, kv = self._ort.run(np.array([enc[0][:c]], dtype=np.int64), kv)
+            enc = [e[c:] for e in enc]
+        ids, _, last = pad_right(enc, self.pad_id)
+        z, _ = self._ort.run(ids, kv, want_cache=False)
+        return z[np.arange(len(enc)), last].astype(np.float64)
+
+    def tokens_per_record(self, records: Sequence[str]) -> tuple[float, float]:
+        """(mean tokens of record + cue, mean tokens run per cycle after the cached instruction) of one cycle."""
+        enc = encode_records(self.tokenizer, self.adapt_records(records), self.prompt)
+        c = common_prefix_len(enc) if len(enc) > 1 else 0
+        return float(np.mean([len(e) for e in enc])), float(c + sum(len(e) - c for e in enc))
 
     def logits_naive(self, records: Sequence[str]) -> np.ndarray:
         """(n, 5) logits the plain way: one full ``model(**inputs)`` per record, no batching or cache.
@@ -505,6 +585,7 @@ class LMIntentModel:
     def describe(self) -> dict[str, Any]:
         return {"model": self.model_id, "base": self.base_id, "adapter": self.adapter_name,
                 "tau": self.tau, "dtype": str(self.dtype).replace("torch.", ""), "int8": self.options.int8,
+                "runtime": self.runtime, "fallback_reason": self.fallback_reason,
                 "device": self.device, "load_s": round(self.load_s, 3),
                 "label_single_token": dict(zip(self.prompt.label_words, self.tokens.single, strict=True))}
 

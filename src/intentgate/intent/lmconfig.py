@@ -13,10 +13,12 @@ importing each other. `RECORD_COLUMNS` maps a corpus record column to the serial
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..config import SerializerConfig, content_hash
+from ..config import SerializerConfig, _canonical, content_hash
 from ..types import LABELS
 
 #: Registered name of the embedded default base model.
@@ -87,8 +89,11 @@ class TrainConfig:
     checkpoint_every: int = 25  # steps between checkpoints
     autocast_bf16: bool = True  # bf16 autocast where supported (fp32 master weights)
     prompt: PromptConfig = field(default_factory=PromptConfig)
+    lora_layers: int = 0  # LoRA on the top N decoder layers only (0: every layer); backward stops below them
 
     def __post_init__(self) -> None:
+        if self.lora_layers < 0:
+            raise ValueError(f"lora_layers must be >= 0, got {self.lora_layers}")
         if self.loss not in ("label", "vocab"):
             raise ValueError(f"loss must be 'label' or 'vocab', got {self.loss!r}")
         if self.class_weighting not in ("none", "sqrt_inv"):
@@ -98,6 +103,16 @@ class TrainConfig:
         if not self.target_modules:
             raise ValueError("target_modules must name at least one projection")
         column_serializer(self.record_column)
+
+    def content_hash(self) -> str:
+        """Hash of the fields; a field added later (`ADDED_FIELDS`) counts only when off its default,
+        so adapters written before it keep their hash."""
+        d = _canonical(self)
+        for name, default in ADDED_FIELDS.items():
+            if getattr(self, name) == default:
+                del d[name]
+        blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
     @property
     def serializer(self) -> SerializerConfig:
@@ -123,6 +138,9 @@ class TrainConfig:
             d["prompt"] = prompt_from_dict(d["prompt"])
         return TrainConfig(**d)
 
+
+#: TrainConfig fields added after adapters were shipped, with the default that leaves old hashes unchanged.
+ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0}
 
 #: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")

@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-from ..config import content_hash
 from ..types import LABELS
 from .lm import (
     ADAPTER_META,
@@ -174,8 +173,13 @@ def build_lora_model(cfg: TrainConfig, base: str | os.PathLike[str] | None = Non
     else:
         base_id = cfg.base
     torch.manual_seed(cfg.seed)
+    n_layers = int(model.config.num_hidden_layers)
+    if cfg.lora_layers > n_layers:
+        raise ValueError(f"lora_layers={cfg.lora_layers} but the base has {n_layers} layers")
+    layers = list(range(n_layers - cfg.lora_layers, n_layers)) if cfg.lora_layers else None
     lcfg = LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
-                      target_modules=list(cfg.target_modules), bias="none", task_type="CAUSAL_LM")
+                      target_modules=list(cfg.target_modules), bias="none", task_type="CAUSAL_LM",
+                      layers_to_transform=layers)
     return get_peft_model(model, lcfg), tokenizer, base_id, base_dir
 
 
@@ -373,7 +377,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
 
     set_threads()
     out = Path(out)
-    cfg_hash = content_hash(cfg)
+    cfg_hash = cfg.content_hash()
     c_hash = corpus_hash(corpus) if corpus is not None else None
     split = train_split if train_split is not None else load_split(corpus, "train", cfg.record_column)  # type: ignore[arg-type]
     if corpus is not None and corpus_hash(corpus) != c_hash:
@@ -517,9 +521,9 @@ def export_checkpoint(ckpt: str | os.PathLike[str], out: str | os.PathLike[str],
         if "config" not in state:
             raise CheckpointError(f"checkpoint {ck} stores no configuration; pass cfg")
         cfg = TrainConfig.from_dict(state["config"])
-    if content_hash(cfg) != state["config_hash"]:
+    if cfg.content_hash() != state["config_hash"]:
         raise CheckpointError(f"checkpoint {ck} was written under config {state['config_hash']}, "
-                              f"not {content_hash(cfg)}")
+                              f"not {cfg.content_hash()}")
     c_hash = corpus_hash(corpus) if corpus is not None else None
     check_checkpoint_corpus(ck, state, c_hash)
     if c_hash is None:
@@ -559,7 +563,7 @@ def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_i
         "base_id": base_id,
         "base_fingerprint": base_fingerprint(base_model.config, tokens),
         "base_path_hint": str(base_dir) if base_dir is not None and base_id != DEFAULT_BASE else None,
-        "config_hash": content_hash(cfg),
+        "config_hash": cfg.content_hash(),
         "serializer": {"version": cfg.serializer.version, "record_column": cfg.record_column},
         "serializer_hash": cfg.serializer.content_hash(),
         "prompt_hash": cfg.prompt.content_hash(),

@@ -1,0 +1,262 @@
+"""Fast CPU inference of the LM intent module: merged LoRA → ONNX (cached) → int8 weights → ONNX Runtime.
+
+At first load the merged model (base + LoRA folded into the weights) is rewritten as `ExportDecoder`, a
+plain-tensor Llama decoder whose inputs are the new token ids and the stacked KV cache of everything
+before them, and whose outputs are the five label-token logits at every new position and the updated
+KV cache. It is exported once with ``torch.onnx.export`` and its MatMul weights quantized to int8 with
+``onnxruntime.quantization.quantize_dynamic``; both files are cached beside the dequantized base under
+``cache_dir()/onnx/<key>``, where the key hashes the base weights, the adapter weights, the label token
+ids and `EXPORT_VERSION` (never committed; a half-written export is never used).
+
+One cycle then costs two graph runs: the ego block of the cycle's records (their common token prefix)
+on top of the cached instruction prefix, batch 1; then every agent's remainder in one batch on top of
+that cache. Right padding needs no attention mask: a causal query never sees the pads after it.
+
+>>> export_key({"a": "1"}) == export_key({"a": "1"})
+True
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Bumped whenever `ExportDecoder` or the export settings change (part of the cache key).
+EXPORT_VERSION = 1
+ONNX_OPSET = 17
+#: Runtimes of `LMOptions.runtime`.
+RUNTIMES: tuple[str, ...] = ("auto", "torch", "ort", "ort-int8")
+
+
+class ExportError(RuntimeError):
+    """The model cannot take the ONNX path (architecture, missing package, export or check failure)."""
+
+
+def export_key(parts: dict[str, str]) -> str:
+    """16-hex SHA-256 of the identity parts of an export (base, adapter, label ids, version)."""
+    blob = json.dumps(parts | {"export_version": str(EXPORT_VERSION)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def file_digest(paths: Sequence[Path]) -> str:
+    """12-hex SHA-256 over the bytes of ``paths`` (in order)."""
+    h = hashlib.sha256()
+    for p in paths:
+        with Path(p).open("rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()[:12]
+
+
+def _rope(config: Any) -> float:
+    rp = getattr(config, "rope_parameters", None) or getattr(config, "rope_scaling", None) or {}
+    kind = rp.get("rope_type", rp.get("type", "default")) if isinstance(rp, dict) else "default"
+    if kind != "default":
+        raise ExportError(f"rope type {kind!r} is not supported by the ONNX path")
+    theta = rp.get("rope_theta") if isinstance(rp, dict) else None
+    return float(theta if theta is not None else getattr(config, "rope_theta", 10000.0))
+
+
+def check_exportable(model: Any) -> None:
+    """Raise `ExportError` unless ``model`` is a bias-free Llama decoder `ExportDecoder` reproduces."""
+    cfg = model.config
+    if cfg.model_type != "llama":
+        raise ExportError(f"model type {cfg.model_type!r}: the ONNX path implements llama only")
+    if getattr(cfg, "attention_bias", False) or getattr(cfg, "mlp_bias", False):
+        raise ExportError("attention/MLP biases are not supported by the ONNX path")
+    if getattr(cfg, "hidden_act", "silu") != "silu":
+        raise ExportError(f"activation {cfg.hidden_act!r} is not supported by the ONNX path")
+    _rope(cfg)
+
+
+def _decoder_class() -> Any:
+    import torch
+
+    class ExportDecoder(torch.nn.Module):
+        """Llama decoder on plain tensors (weights copied from a merged HF model; fp32).
+
+        forward(ids (n, S) int64, past_k, past_v (L, b, kvh, P, hd) with b in {1, n})
+        → (z (n, S, 5) label logits, present_k, present_v (L, n, kvh, P + S, hd)).
+        """
+
+        def __init__(self, model: Any, label_ids: Sequence[int]) -> None:
+            super().__init__()
+            cfg = model.config
+            dec = model.get_decoder() if hasattr(model, "get_decoder") else model.model
+            self.n_layers = cfg.num_hidden_layers
+            self.n_heads = cfg.num_attention_heads
+            self.n_kv = cfg.num_key_value_heads
+            self.head_dim = getattr(cfg, "head_dim", None) or cfg.hidden_size // cfg.num_attention_heads
+            self.eps = float(cfg.rms_norm_eps)
+            theta = _rope(cfg)
+            inv = 1.0 / (theta ** (torch.arange(0, self.head_dim, 2, dtype=torch.float32) / self.head_dim))
+            self.register_buffer("inv_freq", inv, persistent=False)
+            p = torch.nn.Parameter
+
+            def t(w: Any) -> Any:  # (out, in) Linear weight → (in, out) MatMul initializer
+                return p(w.detach().float().T.contiguous(), requires_grad=False)
+
+            self.embed = p(dec.embed_tokens.weight.detach().float().clone(), requires_grad=False)
+            self.wq = torch.nn.ParameterList([t(ly.self_attn.q_proj.weight) for ly in dec.layers])
+            self.wk = torch.nn.ParameterList([t(ly.self_attn.k_proj.weight) for ly in dec.layers])
+            self.wv = torch.nn.ParameterList([t(ly.self_attn.v_proj.weight) for ly in dec.layers])
+            self.wo = torch.nn.ParameterList([t(ly.self_attn.o_proj.weight) for ly in dec.layers])
+            self.wg = torch.nn.ParameterList([t(ly.mlp.gate_proj.weight) for ly in dec.layers])
+            self.wu = torch.nn.ParameterList([t(ly.mlp.up_proj.weight) for ly in dec.layers])
+            self.wd = torch.nn.ParameterList([t(ly.mlp.down_proj.weight) for ly in dec.layers])
+            self.n_in = torch.nn.ParameterList([p(ly.input_layernorm.weight.detach().float().clone(),
+                                                  requires_grad=False) for ly in dec.layers])
+            self.n_post = torch.nn.ParameterList([p(ly.post_attention_layernorm.weight.detach().float().clone(),
+                                                    requires_grad=False) for ly in dec.layers])
+            self.n_final = p(dec.norm.weight.detach().float().clone(), requires_grad=False)
+            head = model.get_output_embeddings().weight.detach().float()
+            self.w_label = p(head[list(label_ids)].T.contiguous(), requires_grad=False)  # (hidden, 5)
+
+        def _norm(self, x: Any, w: Any) -> Any:
+            return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * w
+
+        @staticmethod
+        def _rot(x: Any) -> Any:
+            h = x.shape[-1] // 2
+            return torch.cat([-x[..., h:], x[..., :h]], dim=-1)
+
+        def forward(self, ids: Any, past_k: Any, past_v: Any) -> tuple[Any, Any, Any]:
+            n, s = ids.shape[0], ids.shape[1]
+            p0 = past_k.shape[3]
+            pos = (torch.arange(s, dtype=torch.float32) + p0).unsqueeze(1) * self.inv_freq.unsqueeze(0)
+            emb = torch.cat([pos, pos], dim=-1)  # (S, hd)
+            cos, sin = emb.cos(), emb.sin()
+            q_pos = torch.arange(s, dtype=torch.int64) + p0  # (S,) absolute positions of the new tokens
+            k_pos = torch.arange(p0 + s, dtype=torch.int64)  # (P + S,)
+            mask = torch.where(k_pos.unsqueeze(0) > q_pos.unsqueeze(1), torch.tensor(float("-inf")),
+                               torch.tensor(0.0))  # (S, P + S) causal
+            h = self.embed[ids]  # (n, S, hidden)
+            rep = self.n_heads // self.n_kv
+            scale = 1.0 / float(self.head_dim) ** 0.5
+            pk, pv = [], []
+            for i in range(self.n_layers):
+                x = self._norm(h, self.n_in[i])
+                q = (x @ self.wq[i]).view(n, s, self.n_heads, self.head_dim).transpose(1, 2)
+                k = (x @ self.wk[i]).view(n, s, self.n_kv, self.head_dim).transpose(1, 2)
+                v = (x @ self.wv[i]).view(n, s, self.n_kv, self.head_dim).transpose(1, 2)
+                q = q * cos + self._rot(q) * sin
+                k = k * cos + self._rot(k) * sin
+                past_ki = past_k[i].expand(n, -1, -1, -1)
+                past_vi = past_v[i].expand(n, -1, -1, -1)
+                k = torch.cat([past_ki, k], dim=2)  # (n, kvh, P + S, hd)
+                v = torch.cat([past_vi, v], dim=2)
+                pk.append(k)
+                pv.append(v)
+                kr = k.repeat_interleave(rep, dim=1) if rep > 1 else k
+                vr = v.repeat_interleave(rep, dim=1) if rep > 1 else v
+                att = torch.softmax((q @ kr.transpose(2, 3)) * scale + mask, dim=-1)
+                o = (att @ vr).transpose(1, 2).reshape(n, s, self.n_heads * self.head_dim)
+                h = h + o @ self.wo[i]
+                x = self._norm(h, self.n_post[i])
+                h = h + (torch.nn.functional.silu(x @ self.wg[i]) * (x @ self.wu[i])) @ self.wd[i]
+            z = self._norm(h, self.n_final) @ self.w_label
+            return z, torch.stack(pk), torch.stack(pv)
+
+    return ExportDecoder
+
+
+def build_export_decoder(model: Any, label_ids: Sequence[int]) -> Any:
+    """`ExportDecoder` (eval, fp32) holding a copy of the merged HF model's weights."""
+    check_exportable(model)
+    return _decoder_class()(model, label_ids).eval()
+
+
+def empty_past(dec: Any, batch: int = 1) -> np.ndarray:
+    """(L, batch, kvh, 0, hd) float32 zero-length KV cache."""
+    return np.zeros((dec.n_layers, batch, dec.n_kv, 0, dec.head_dim), dtype=np.float32)
+
+
+def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True) -> dict[str, Path]:
+    """Write ``model.onnx`` (fp32) and, with ``int8``, ``model.int8.onnx`` into ``out_dir``, atomically.
+
+    Returns the paths by runtime name (``ort``, ``ort-int8``). Raises `ExportError` on any failure.
+    """
+    import torch
+
+    try:
+        import onnx  # noqa: F401  (the exporter and the quantizer need it)
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+    except ImportError as exc:
+        raise ExportError(f"the ONNX path needs onnx and onnxruntime ({exc}); pip install 'intentgate[lm]'") from exc
+    out_dir = Path(out_dir)
+    tmp = out_dir.with_name(out_dir.name + f".tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    t0 = time.perf_counter()
+    ids = torch.zeros((2, 3), dtype=torch.int64)
+    past = torch.zeros((dec.n_layers, 1, dec.n_kv, 4, dec.head_dim))
+    try:
+        import warnings
+
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(dec, (ids, past, past.clone()), str(tmp / "model.onnx"), dynamo=False,
+                              input_names=["ids", "past_k", "past_v"], output_names=["z", "present_k", "present_v"],
+                              dynamic_axes={"ids": {0: "n", 1: "s"}, "past_k": {1: "b", 3: "p"},
+                                            "past_v": {1: "b", 3: "p"}, "z": {0: "n", 1: "s"},
+                                            "present_k": {1: "n", 3: "ps"}, "present_v": {1: "n", 3: "ps"}},
+                              opset_version=ONNX_OPSET, do_constant_folding=True)
+        if int8:
+            quantize_dynamic(str(tmp / "model.onnx"), str(tmp / "model.int8.onnx"), weight_type=QuantType.QInt8,
+                             op_types_to_quantize=["MatMul"])
+    except Exception as exc:  # exporter / quantizer failures → one clear reason, torch fallback upstream
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportError(f"ONNX export failed ({type(exc).__name__}: {str(exc)[:300]})") from exc
+    (tmp / "export.json").write_text(json.dumps({"export_version": EXPORT_VERSION, "opset": ONNX_OPSET,
+                                                 "seconds": round(time.perf_counter() - t0, 1),
+                                                 "int8": int8, "layers": dec.n_layers}))
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    tmp.rename(out_dir)
+    if verbose:
+        print(f"intentgate: exported the intent model to ONNX in {time.perf_counter() - t0:.1f} s → {out_dir}")
+    paths = {"ort": out_dir / "model.onnx"}
+    if int8:
+        paths["ort-int8"] = out_dir / "model.int8.onnx"
+    return paths
+
+
+class OrtDecoder:
+    """An exported `ExportDecoder` in an ONNX Runtime session (CPU, ``threads`` intra-op threads)."""
+
+    def __init__(self, path: Path, threads: int, n_layers: int, n_kv: int, head_dim: int) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError as exc:  # pragma: no cover
+            raise ExportError("onnxruntime is not installed") from exc
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        except Exception as exc:
+            raise ExportError(f"ONNX Runtime cannot load {path.name} ({type(exc).__name__}: {exc})") from exc
+        self.n_layers, self.n_kv, self.head_dim = n_layers, n_kv, head_dim
+
+    def empty(self) -> tuple[np.ndarray, np.ndarray]:
+        e = np.zeros((self.n_layers, 1, self.n_kv, 0, self.head_dim), dtype=np.float32)
+        return e, e.copy()
+
+    def run(self, ids: np.ndarray, past: tuple[np.ndarray, np.ndarray],
+            want_cache: bool = True) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+        """``(z (n, S, 5), (present_k, present_v) or None)`` for ids (n, S) on top of ``past``."""
+        names = ["z", "present_k", "present_v"] if want_cache else ["z"]
+        out = self.session.run(names, {"ids": np.ascontiguousarray(ids, dtype=np.int64),
+                                       "past_k": past[0], "past_v": past[1]})
+        return out[0], ((out[1], out[2]) if want_cache else None)

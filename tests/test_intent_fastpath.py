@@ -1,0 +1,94 @@
+"""ONNX Runtime fast path of the LM intent module on the tiny random Llama (export, cache, int8, fallback)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("transformers")
+pytest.importorskip("peft")
+pytest.importorskip("onnx")
+pytest.importorskip("onnxruntime")
+
+from intentgate.intent.lm import LMIntentModel, LMOptions  # noqa: E402
+from test_intent_lm import corpus, tiny_dir, tokenizer  # noqa: E402, F401
+from test_intent_v3 import _cycle_v3, adapter_v3  # noqa: E402, F401
+
+TORCH = LMOptions(dtype="float32", threads=2, runtime="torch")
+ORT = dataclasses.replace(TORCH, runtime="ort")
+INT8 = dataclasses.replace(TORCH, runtime="ort-int8")
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def test_export_decoder_matches_the_hf_model(adapter_v3, tiny_dir, tokenizer) -> None:  # noqa: F811
+    from intentgate.intent.fastpath import build_export_decoder, empty_past
+    from intentgate.intent.lm import encode_prefix, encode_records
+
+    m = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=TORCH)
+    dec = build_export_decoder(m.model, m.tokens.ids)
+    recs = _cycle_v3(3)
+    ids = [encode_prefix(m.tokenizer, m.prompt) + e for e in encode_records(m.tokenizer, recs, m.prompt)]
+    z_ref = m.logits_naive(recs)
+    for i, seq in enumerate(ids):
+        e = torch.from_numpy(empty_past(dec))
+        z, k, v = dec(torch.tensor([seq]), e, e.clone())
+        np.testing.assert_allclose(z[0, -1].numpy(), z_ref[i], atol=1e-4)  # fp32
+        assert k.shape == (dec.n_layers, 1, dec.n_kv, len(seq), dec.head_dim)
+
+
+def test_ort_fp32_equals_torch_and_int8_is_close(cache, adapter_v3, tiny_dir) -> None:  # noqa: F811
+    ref = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=TORCH)
+    fast = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=ORT)
+    assert fast.runtime == "ort" and fast.fallback_reason is None
+    assert fast.onnx_path.is_relative_to(cache / "onnx")
+    for n in (1, 2, 4):
+        recs = _cycle_v3(n)
+        np.testing.assert_allclose(fast.logits(recs), ref.logits(recs), atol=1e-4)  # fp32, shared ego prefix
+    assert fast.logits([]).shape == (0, 5)
+    q = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=INT8)
+    assert q.runtime == "ort-int8"
+    recs = _cycle_v3(4)
+    zq, zr = q.logits(recs), ref.logits(recs)
+    assert np.abs(zq - zr).max() < 0.1 * (np.abs(zr).max() + 1e-3) + 0.05  # int8 weights: close, not equal
+    auto = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=dataclasses.replace(TORCH, runtime="auto"))
+    assert auto.runtime == "ort-int8"
+
+
+def test_export_is_cached_and_keyed_by_the_adapter(cache, adapter_v3, tiny_dir, tmp_path) -> None:  # noqa: F811
+    import shutil
+
+    a = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=ORT)
+    stamp = (a.onnx_path.parent / "export.json").stat().st_mtime_ns
+    b = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=ORT)
+    assert b.onnx_path == a.onnx_path and (a.onnx_path.parent / "export.json").stat().st_mtime_ns == stamp
+    other = tmp_path / "tiny-v3"
+    shutil.copytree(adapter_v3, other)
+    from safetensors.torch import load_file, save_file
+
+    w = load_file(str(other / "adapter_model.safetensors"))
+    save_file({k: v + 0.01 for k, v in w.items()}, str(other / "adapter_model.safetensors"))
+    c = LMIntentModel(adapter=other, base=tiny_dir, options=ORT)
+    assert c.onnx_path != a.onnx_path
+
+
+def test_export_failure_falls_back_to_torch_with_a_reason(cache, adapter_v3, tiny_dir,  # noqa: F811
+                                                          monkeypatch, capsys) -> None:
+    from intentgate.intent import fastpath
+
+    def broken(*a, **k):
+        raise fastpath.ExportError("simulated exporter failure")
+
+    monkeypatch.setattr(fastpath, "export_onnx", broken)
+    m = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=dataclasses.replace(TORCH, runtime="auto"))
+    assert m.runtime == "torch" and "simulated exporter failure" in m.fallback_reason
+    assert "simulated exporter failure" in capsys.readouterr().err
+    assert m.describe()["fallback_reason"] == m.fallback_reason
+    assert m.logits(_cycle_v3(2)).shape == (2, 5)
