@@ -50,6 +50,8 @@ def register(subparsers: Any) -> None:
                    help=f"record_v1, record_v2 or record_v3 (default: the preset's, {tc.record_column} for v1)")
     t.add_argument("--seed", type=int, default=None, help=f"data order, LoRA init, dropout (default: {tc.seed})")
     t.add_argument("--warmup-steps", type=int, default=None, help=f"LR warm-up steps (default: {tc.warmup_steps})")
+    t.add_argument("--lora-layers", type=int, default=None,
+                   help=f"LoRA on the top N decoder layers only, 0 = all (default: {tc.lora_layers})")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
     t.add_argument("--eval-every", type=int, default=0,
@@ -217,7 +219,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     changes: dict[str, Any] = {}
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
-                      ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every")):
+                      ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
+                      ("lora_layers", "lora_layers")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v
