@@ -63,7 +63,7 @@ def test_cli_contract(tmp_path, capsys):
     keys = {"config", "arm", "replays", "exits", "repaired", "identical_decisions", "gate_cycle",
             "latency_ms_mean", "latency_ms_std", "gate_after_onset_ms", "gate_before_exit_ms", "config_hash",
             "triggers", "triggers_per_min", "yellow_frac", "red_frac"}
-    assert len(r["rows"]) == 12 and all(set(row) == keys for row in r["rows"])
+    assert len(r["rows"]) == 12 and all(set(row) >= keys for row in r["rows"])  # later fields may be added
     assert (tmp_path / "figs" / "timeline.png").stat().st_size > 10_000
     assert (tmp_path / "figs" / "birdseye.png").stat().st_size > 10_000
     assert len(list((tmp_path / "figs" / "logs").glob("*.jsonl"))) == 24

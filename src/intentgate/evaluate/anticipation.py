@@ -1,4 +1,4 @@
-"""Anticipation on tracks (SPEC §9) and the fused-score fit (SPEC §10.3).
+"""Anticipation on tracks (docs/spec.md §9) and the fused-score fit (docs/spec.md §10.3).
 
 A track is one (scene, agent) sequence of corpus windows (every 0.5 s, the paper's 2 Hz protocol);
 it is positive when any window is labelled block or merge. Each score variant runs through the gate's

@@ -1,4 +1,4 @@
-"""Fault-injection replay cases from mined real interactions (SPEC §10.2).
+"""Fault-injection replay cases from mined real interactions (docs/spec.md §10.2).
 
 A case is the recorded traffic of one scene around one mined interaction's t0: the real agents, as
 the corpus describes them in the recorded ego's frame at every 100 ms cycle, in a window

@@ -1,4 +1,4 @@
-"""``intentgate report``: the evidence engine's one command (SPEC §8–§10)."""
+"""``intentgate report``: the evidence engine's one command (docs/spec.md §8–§10)."""
 
 from __future__ import annotations
 
@@ -16,10 +16,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", default="classical", help="intent model: lm, classical (default), heuristic")
     p.add_argument("--adapter", default=None, help="adapter / model folder for lm or classical")
     p.add_argument("--split", default="val", choices=("val", "all"), help="tracks of the anticipation tables")
-    p.add_argument("--engine", default="local", choices=("local", "ray"))
+    p.add_argument("--engine", default="local", choices=("local", "ray"),
+                   help="fault-injection replays in a local process pool or as Ray tasks (default: %(default)s)")
     p.add_argument("--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores; lm: 1)")
     p.add_argument("--data", default=None, help="data root the corpus was built from (default: found)")
-    p.add_argument("--main-replays", type=int, default=10, help="replays of the main case (SPEC §8: 10)")
+    p.add_argument("--main-replays", type=int, default=10, help="replays of the main case (docs/spec.md §8: 10)")
     p.add_argument("--compare-models", default="classical,heuristic",
                    help="comma-separated intent models whose anticipation rows are added (e.g. lm,classical,heuristic)")
     p.add_argument("--max-files", type=int, default=None, help="only the first N data files (a quick look)")

@@ -1,4 +1,4 @@
-"""Frozen, hashed configuration of the evidence engine (SPEC §8–§10).
+"""Frozen, hashed configuration of the evidence engine (docs/spec.md §8–§10).
 
 Every number a metric or a case construction uses is a named field here, with its unit; the whole
 `EvalConfig` has a content hash that is written into every per-case result and the report.
@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 from ..config import SCORE_VARIANTS, content_hash
 
-#: Replay configurations run on every fault-injection case (SPEC §8).
+#: Replay configurations run on every fault-injection case (docs/spec.md §8).
 REPLAY_CONFIGS: tuple[str, ...] = ("v1", "v2a", "v2b")
-#: The primary configuration (SPEC §6: v2b is primary); the JSON's fault_injection block reports it.
+#: The primary configuration (docs/spec.md §6: v2b is primary); the JSON's fault_injection block reports it.
 PRIMARY_CONFIG = "v2b"
 #: The arm the fault_injection block reports (the whole decision layer).
 PRIMARY_ARM = "full"
@@ -30,7 +30,7 @@ class _Hashable:
 
 @dataclass(frozen=True, slots=True)
 class InjectionConfig(_Hashable):
-    """Post-interaction perception disturbance (SPEC §10.2); defaults reproduce the main case.
+    """Post-interaction perception disturbance (docs/spec.md §10.2); defaults reproduce the main case.
 
     The perceived lane centre is displaced by ``offset_lanes`` lane widths toward the interaction side
     (the side the agent passed on; for a merge, the side it came from) for ``duration_s``, starting
@@ -67,7 +67,7 @@ class InjectionConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class SweepConfig(_Hashable):
-    """θ sweep and operating points of the anticipation evaluation (SPEC §9)."""
+    """θ sweep and operating points of the anticipation evaluation (docs/spec.md §9)."""
 
     theta_min: float = 0.05  # lowest θ_on of the sweep
     theta_max: float = 2.00  # highest θ_on of the sweep
@@ -92,7 +92,7 @@ class FusedFitConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class NominalConfig(_Hashable):
-    """Nominal segments for false triggers (SPEC §9): cycles outside every block/merge/yield window."""
+    """Nominal segments for false triggers (docs/spec.md §9): cycles outside every block/merge/yield window."""
 
     excluded_labels: tuple[str, ...] = ("block", "merge", "yield")  # windows that make a cycle non-nominal
     min_segment_s: float = 3.0  # s, shorter nominal runs are not scored (the EWMA restarts per segment)
@@ -102,7 +102,7 @@ class NominalConfig(_Hashable):
 
 @dataclass(frozen=True, slots=True)
 class PreregConfig(_Hashable):
-    """Preregistered acceptance thresholds (SPEC §9), frozen before any run."""
+    """Preregistered acceptance thresholds (docs/spec.md §9), frozen before any run."""
 
     a1_max_triggers_per_min: float = 0.5  # A1: v2b false triggers per minute must not exceed this
     a2_all_cases: bool = True  # A2: the flag must precede the drift onset in every replay case

@@ -1,7 +1,7 @@
 """Closed-loop fault-injection replays of one case: every arm × configuration, plus the ablation.
 
 Each run goes through the replay's own cycle step (`replay_case`); this module only picks the runs and
-turns their per-cycle decisions into the per-case metrics of SPEC §8/§10.2. Timings use cycle offsets
+turns their per-cycle decisions into the per-case metrics of docs/spec.md §8/§10.2. Timings use cycle offsets
 only (decision-level, deterministic), so every engine gives identical numbers; the measured wall clock
 of each run is kept separately (``compute_ms_median``) and never enters a rate or a verdict.
 """

@@ -1,4 +1,4 @@
-"""Metric functions of the evidence engine (SPEC §8–§9), pure and hand-checkable.
+"""Metric functions of the evidence engine (docs/spec.md §8–§9), pure and hand-checkable.
 
 >>> rising_edges(["green", "red", "red", "yellow", "red"])
 2

@@ -1,4 +1,4 @@
-"""Preregistered acceptance criteria A1–A4 (SPEC §9) as a frozen, hashed file.
+"""Preregistered acceptance criteria A1–A4 (docs/spec.md §9) as a frozen, hashed file.
 
 `register(path, cfg)` writes the thresholds with their content hash before anything runs; every later
 run re-reads the file and refuses to go on (`PreregError`) when the file was edited (its hash no longer

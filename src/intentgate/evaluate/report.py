@@ -213,7 +213,7 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
           ("table", ["cfg", "arm", "exit", "repaired", "latency after t0 ms", "paper exit, repaired, latency",
                      "gate vs onset ms", "before exit ms", "paper +after onset / before exit", "identical"], rows)]
     # fault injection
-    B.append(("h2", "Fault-injection replays on real interactions (SPEC §10.2; no paper counterpart)"))
+    B.append(("h2", "Fault-injection replays on real interactions (docs/spec.md §10.2; no paper counterpart)"))
     weak = fi["baseline_exit_rate"] < 0.5
     B.append(("p", f"{fi['cases']} cases from {len(fi['by_source'])} sources ({fi['by_source']}), {fi['skipped']} "
                    f"skipped. Disturbance: perceived lane centre displaced by {ev.extra.get('injection')}. "

@@ -32,6 +32,13 @@ RISK_STYLE: dict[str, tuple[tuple[int, int, int], str]] = {
 }
 
 
+def _have_av() -> bool:
+    """True when PyAV (FFmpeg with libx264) is importable."""
+    import importlib.util
+
+    return importlib.util.find_spec("av") is not None
+
+
 class VideoWriter:
     """Write BGR frames to an MP4: H.264 through PyAV, else MPEG-4 Part 2 through OpenCV.
 
@@ -49,11 +56,9 @@ class VideoWriter:
         self.frames = 0
         self._cv: Any = None
         self._container: Any = None
-        try:
+        if _have_av():
             import av
-        except ImportError:
-            av = None
-        if av is not None:
+
             w, h = size
             self._container = av.open(str(self.path), mode="w")
             rate = Fraction(fps).limit_denominator(1001) if fps > 0 and math.isfinite(fps) else Fraction(30)
@@ -111,11 +116,9 @@ def probe_codec(path: str | Path) -> str:
 
 def read_frames(path: str | Path) -> Any:
     """Yield the BGR frames ``(H, W, 3) uint8`` of a video file (PyAV, else OpenCV)."""
-    try:
+    if _have_av():
         import av
-    except ImportError:
-        av = None
-    if av is not None:
+
         with av.open(str(path)) as c:
             for frame in c.decode(video=0):
                 yield frame.to_ndarray(format="bgr24")
