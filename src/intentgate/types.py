@@ -28,7 +28,7 @@ class ForecastMode(StrEnum):
 MODES: tuple[str, ...] = tuple(m.value for m in ForecastMode)
 LANES: tuple[str, ...] = ("ego", "left", "right", "oncoming", "offroad", "unknown")
 PHASES: tuple[str, ...] = ("pre", "during", "post")
-#: s, phase ``post`` lasts this long after t0 (SPEC §2); the one definition every describer uses.
+#: s, phase ``post`` lasts this long after t0 (docs/spec.md §2); the one definition every describer uses.
 POST_WINDOW_S = 3.0
 
 

@@ -5,7 +5,7 @@ identity test iterates this registry, so a new variant is one `register_score` c
 automatically. The built-in variants are single expressions valid for floats and numpy arrays alike,
 so their two halves are the same function and bit-identical by construction.
 
-Score terms (SPEC §6): ``conf`` = 1 − c_t, ``d`` = d(π_pred, label), ``geo`` = 1 if π_pred is
+Score terms (docs/spec.md §6): ``conf`` = 1 − c_t, ``d`` = d(π_pred, label), ``geo`` = 1 if π_pred is
 ``crosses_lane`` else 0.
 
 >>> round(get_score("full").scalar(0.49, 0.8, 1.0, 1.0, 0.5), 6)
