@@ -133,6 +133,10 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
             out.skipped = [Skipped(**s) for s in manifest["skipped"]]
             out.error = manifest.get("error")
             out.from_cache = len(cases) + len(nominal)
+            # the computing run's costs, so that a resumed report still says what the work cost
+            out.seconds = float(manifest.get("seconds", 0.0))
+            out.replay_s = float(manifest.get("replay_s", 0.0))
+            out.model_s = float(manifest.get("model_s", 0.0))
             return out
         except (ValueError, KeyError, TypeError):
             out.recomputed_corrupt += 1
@@ -180,7 +184,8 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
     out.seconds = time.perf_counter() - t_item
     _write(ipath, {"hash": jh, "payload": {"cases": [c.key for c in out.cases],
                                            "scenes": [n.scene_id for n in out.nominal],
-                                           "skipped": [_asdict(s) for s in out.skipped], "error": None}})
+                                           "skipped": [_asdict(s) for s in out.skipped], "error": None,
+                                           "seconds": out.seconds, "replay_s": out.replay_s, "model_s": out.model_s}})
     return out
 
 

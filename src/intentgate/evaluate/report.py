@@ -130,7 +130,8 @@ def _case_figs(ev: Evaluation, figdir: Path) -> list[Block]:
         r, b = c.run(PRIMARY_CONFIG, "full", True), c.run(GATE_FREE, "baseline", True)
         if r is None or b is None or r.gate_cycle is None or b.exit_cycle is None:
             return -1e9
-        return (b.exit_cycle - r.gate_cycle) * dt * 1e3 - (1e6 if r.exited else 0.0)
+        pre_existing = r.gate_cycle == int(round(c.t0_s / dt))  # Red already up: not a detection
+        return (b.exit_cycle - r.gate_cycle) * dt * 1e3 - (1e6 if r.exited else 0.0) - (1e5 if pre_existing else 0.0)
 
     if exits:
         ranked = sorted(exits, key=lambda c: (lead(c), c.key))
@@ -178,10 +179,12 @@ def _speed(ev: Evaluation) -> list[Block]:
     tm = ev.timings
     cpu, rep_s, mod = tm.get("items_cpu_s", 0.0), tm.get("items_replay_s", 0.0), tm.get("items_model_s", 0.0)
     rows = [[k, f"{v:.1f}"] for k, v in tm.items()]
+    if ev.cache.get("from_cache"):
+        rows.append(["(per-case results loaded from the cache)", str(ev.cache["from_cache"])])
     share = (f"Inside the data-file work ({cpu:.0f} CPU-s summed over workers), fault-injection replays took "
              f"{rep_s:.0f} s ({rep_s / cpu:.0%}) and the intent model {mod:.0f} s ({mod / cpu:.0%}; logits are "
              f"memoised by record text: {ev.cache.get('model_hits', 0)} hits in the main process). "
-             if cpu else "All per-case results came from the cache. ")
+             if cpu else "All per-case results came from a cache written before the costs were recorded. ")
     return [("h2", "Speed"),
             ("p", share + f"Median wall clock per Full cycle {ev.extra.get('stats_median_compute_ms', 0.0):.2f} ms. "
                   "What is not the model is the per-cycle Python step (planner rollout, ego-relative descriptor "
