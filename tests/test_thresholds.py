@@ -147,8 +147,9 @@ def test_forecast_reach_condition_is_inclusive():
 
 
 def _fk(speed, rng, lane="left", x=(20.0, 20.0, 20.0)):
-    return FutureKinematics.build(x=list(x), road_lat=[3.5] * 3, lane=[lane] * 3, rng=list(rng), speed=list(speed),
-                                  dt=1.0)
+    """Three 1 s steps of an agent in the left lane (|lat| 3.5 m) or the ego lane (lat 0)."""
+    lat = 0.0 if lane == "ego" else 3.5
+    return FutureKinematics.build(x=list(x), lat=lat, rng=list(rng), speed=list(speed), dt=1.0)
 
 
 def test_yield_gap_tolerance_and_deceleration_boundaries():
