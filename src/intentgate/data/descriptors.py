@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -36,7 +37,7 @@ class LaneIndex:
     points: np.ndarray  # (N, 2) float, m
     dirs: np.ndarray  # (N, 2) float, unit driving direction
     widths: np.ndarray  # (N,) float, m
-    tree: object  # scipy.spatial.cKDTree over points
+    tree: Any  # scipy.spatial.cKDTree over points
     lane_of: np.ndarray  # (N,) int, index into Scene.lanes of the lane each point belongs to
 
     @staticmethod

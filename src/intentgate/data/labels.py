@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import random
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -234,7 +234,7 @@ def find_duplicates(fingerprints: dict[str, tuple[str, np.ndarray, np.ndarray]],
     return out
 
 
-def split_scenes(scenes_by_source: dict[str, Sequence[str]], cfg: LabelConfig) -> dict[str, str]:
+def split_scenes(scenes_by_source: Mapping[str, Sequence[str]], cfg: LabelConfig) -> dict[str, str]:
     """scene_id → "train" | "val": per source, the sorted scenes are shuffled with ``cfg.seed`` and
     ``round(val_fraction · n)`` (at least 1 where a source has 2+ scenes) go to validation.
 
@@ -263,9 +263,9 @@ def cap_majority(labels: Sequence[str], keys: Sequence[str], cfg: LabelConfig) -
     >>> cap_majority(["u"] * 5 + ["p"], [str(i) for i in range(6)], LabelConfig()).sum()
     np.int64(3)
     """
-    labels = np.asarray(labels, dtype=object)
-    keep = np.ones(len(labels), bool)
-    counts = {lab: int((labels == lab).sum()) for lab in sorted(set(labels.tolist()))}
+    arr = np.asarray(labels, dtype=object)
+    keep = np.ones(len(arr), bool)
+    counts = {lab: int((arr == lab).sum()) for lab in sorted(set(arr.tolist()))}
     if len(counts) < 2:
         return keep
     ranked = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
@@ -273,7 +273,7 @@ def cap_majority(labels: Sequence[str], keys: Sequence[str], cfg: LabelConfig) -
     limit = int(cfg.majority_cap * n_second)
     if n_major <= limit:
         return keep
-    idx = np.flatnonzero(labels == major)
+    idx = np.flatnonzero(arr == major)
     order = sorted(idx.tolist(), key=lambda i: _key(cfg.seed, keys[i]))
     keep[order[limit:]] = False
     return keep

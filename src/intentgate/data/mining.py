@@ -14,7 +14,7 @@ nominal scenes (no block / merge / yield window).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,7 +88,7 @@ def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list
     return sorted(out, key=lambda r: (r.agent_id, r.t0, r.kind))
 
 
-def nominal_scenes(labels_by_scene: dict[str, Iterable[str]], cfg: CorpusConfig) -> list[str]:
+def nominal_scenes(labels_by_scene: Mapping[str, Iterable[str]], cfg: CorpusConfig) -> list[str]:
     """Scenes none of whose windows carries a ``MiningConfig.nominal_labels`` label (sorted)."""
     bad = set(cfg.mining.nominal_labels)
     return sorted(s for s, labs in labels_by_scene.items() if not bad & set(labs))
