@@ -103,6 +103,18 @@ def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, paths:
                             cfg.scene.dt)
 
 
+def window_kinematics(scene: Scene, f: SceneFeatures, paths: EgoLanePaths, i: int, k: int,
+                      cfg: CorpusConfig) -> FutureKinematics:
+    """The labelling future of described agent ``i`` (index into ``f.agent_ids``) from cycle ``k``, exactly
+    as `label_windows` builds it (for explanations and galleries; the caller checks the window exists)."""
+    H = int(round(cfg.label.horizon_s / cfg.scene.dt))
+    tr = next(a for a in scene.agents if a.track_id == f.agent_ids[i])
+    xy, _, _, _ = held_state(tr, cfg.scene.dt, cfg.descriptors.hold_s)
+    obs = f.observed[i, k:k + H + 1].copy()
+    obs[0] = True
+    return _window_kinematics(f, i, k, obs, paths, xy, position_speed(tr, cfg.scene), cfg)
+
+
 def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
                                                                                  dict[str, int]]:
     """Labelled windows of one scene (docs/spec.md §3): every ``window_step_s`` for every described agent.
@@ -504,4 +516,4 @@ def windows_per_second(report: BuildReport) -> float:
 
 
 __all__ = ["WINDOW_COLUMNS", "BuildReport", "CorpusError", "build_corpus", "corpus_stats", "format_table",
-           "np"]
+           "label_windows", "np", "window_kinematics"]

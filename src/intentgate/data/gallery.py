@@ -162,8 +162,7 @@ class WindowExplainer:
 
     def explain(self, agent_id: str, t: float) -> tuple[dict[str, Any], Any] | None:
         """(``label_window_explain`` of the window, the ego-lane path at t) or None where it has no window."""
-        from .corpus import _window_kinematics
-        from .descriptors import held_state
+        from .corpus import window_kinematics
         from .labels import label_window_explain
 
         scene, cfg, f = self.scene, self.cfg, self.f
@@ -175,11 +174,7 @@ class WindowExplainer:
         H = int(round(cfg.label.horizon_s / dt))
         if k + H >= len(scene.t) or not f.present[i, k]:
             return None
-        tr = next(a for a in scene.agents if a.track_id == agent_id)
-        xy, heading, _, _ = held_state(tr, dt, cfg.descriptors.hold_s)
-        obs = f.observed[i, k:k + H + 1].copy()
-        obs[0] = True
-        fk = _window_kinematics(scene, f, self.paths, i, xy, heading, k, obs, cfg)
+        fk = window_kinematics(scene, f, self.paths, i, k, cfg)
         return label_window_explain(fk, cfg.label), self.paths.path(k)
 
 
