@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-from ..config import content_hash
 from ..types import LABELS
 from .lm import (
     ADAPTER_META,
@@ -144,15 +143,6 @@ def load_split(corpus: str | os.PathLike[str], split: str = "train", column: str
                  tuple(cols["source"][i] for i in keep), tuple(str(cols["scene_id"][i]) for i in keep))
 
 
-def corpus_sources(corpus: str | os.PathLike[str]) -> dict[str, int]:
-    """Windows per data source."""
-    import pyarrow.parquet as pq
-
-    src = pq.read_table(corpus_file(corpus), columns=["source"]).column("source").to_pylist()
-    vals, counts = np.unique(np.array(src, dtype=object), return_counts=True)
-    return {str(v): int(c) for v, c in zip(vals, counts, strict=True)}
-
-
 # -- model -------------------------------------------------------------------------------------
 def build_lora_model(cfg: TrainConfig, base: str | os.PathLike[str] | None = None,
                      model: Any = None, tokenizer: Any = None) -> tuple[Any, Any, str, Path | None]:
@@ -172,25 +162,48 @@ def build_lora_model(cfg: TrainConfig, base: str | os.PathLike[str] | None = Non
     else:
         base_id = cfg.base
     torch.manual_seed(cfg.seed)
+    n_layers = int(model.config.num_hidden_layers)
+    if cfg.lora_layers > n_layers:
+        raise ValueError(f"lora_layers={cfg.lora_layers} but the base has {n_layers} layers")
+    layers = list(range(n_layers - cfg.lora_layers, n_layers)) if cfg.lora_layers else None
     lcfg = LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
-                      target_modules=list(cfg.target_modules), bias="none", task_type="CAUSAL_LM")
+                      target_modules=list(cfg.target_modules), bias="none", task_type="CAUSAL_LM",
+                      layers_to_transform=layers)
     return get_peft_model(model, lcfg), tokenizer, base_id, base_dir
 
 
 def answer_logits(peft_model: Any, prefix_ids: Sequence[int], enc: Sequence[Sequence[int]],
-                  label_ids: Sequence[int] | None, pad_id: int) -> Any:
+                  label_ids: Sequence[int] | None, pad_id: int, share_prefix: bool = True) -> Any:
     """(n, 5) label-token logits (or (n, vocab) when ``label_ids`` is None) with gradients.
 
     Sequences are ``prefix + record + cue``, right-padded; the logits are read at each last token.
+    With ``share_prefix`` the fixed prefix runs once (batch 1, with gradients) and its KV cache is
+    expanded to the batch: the same logits as the unshared forward, for ~40 % fewer tokens on v3 records.
     """
     import torch
+    from transformers import DynamicCache
 
-    seqs = [list(prefix_ids) + list(e) for e in enc]
-    ids, mask, last = pad_right(seqs, pad_id)
+    from .lm import _out_cache, cache_kwarg
+
     dev = next(peft_model.parameters()).device
-    out = backbone(peft_model)(input_ids=torch.from_numpy(ids).to(dev),
-                               attention_mask=torch.from_numpy(mask).to(dev), use_cache=False)
-    h = out.last_hidden_state[torch.arange(len(seqs), device=dev), torch.from_numpy(last).to(dev)]
+    bb = backbone(peft_model)
+    n = len(enc)
+    if share_prefix and len(prefix_ids) > 0:
+        p = len(prefix_ids)
+        pre = bb(input_ids=torch.tensor([list(prefix_ids)], device=dev), use_cache=True)
+        cache = DynamicCache()
+        for i, layer in enumerate(_out_cache(pre).layers):
+            cache.update(layer.keys.expand(n, -1, -1, -1), layer.values.expand(n, -1, -1, -1), i)
+        ids, mask, last = pad_right(enc, pad_id)
+        full_mask = torch.cat([torch.ones((n, p), dtype=torch.long), torch.from_numpy(mask)], 1).to(dev)
+        pos = torch.arange(p, p + ids.shape[1], device=dev).unsqueeze(0).expand(n, -1)
+        out = bb(input_ids=torch.from_numpy(ids).to(dev), attention_mask=full_mask, position_ids=pos,
+                 use_cache=False, **{cache_kwarg(bb): cache})
+    else:
+        ids, mask, last = pad_right([list(prefix_ids) + list(e) for e in enc], pad_id)
+        out = bb(input_ids=torch.from_numpy(ids).to(dev), attention_mask=torch.from_numpy(mask).to(dev),
+                 use_cache=False)
+    h = out.last_hidden_state[torch.arange(n, device=dev), torch.from_numpy(last).to(dev)]
     w = peft_model.get_output_embeddings().weight
     w = w if label_ids is None else w[list(label_ids)]
     return h.float() @ w.float().T
@@ -353,7 +366,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
 
     set_threads()
     out = Path(out)
-    cfg_hash = content_hash(cfg)
+    cfg_hash = cfg.content_hash()
     c_hash = corpus_hash(corpus) if corpus is not None else None
     split = train_split if train_split is not None else load_split(corpus, "train", cfg.record_column)  # type: ignore[arg-type]
     if corpus is not None and corpus_hash(corpus) != c_hash:
@@ -497,9 +510,9 @@ def export_checkpoint(ckpt: str | os.PathLike[str], out: str | os.PathLike[str],
         if "config" not in state:
             raise CheckpointError(f"checkpoint {ck} stores no configuration; pass cfg")
         cfg = TrainConfig.from_dict(state["config"])
-    if content_hash(cfg) != state["config_hash"]:
+    if cfg.content_hash() != state["config_hash"]:
         raise CheckpointError(f"checkpoint {ck} was written under config {state['config_hash']}, "
-                              f"not {content_hash(cfg)}")
+                              f"not {cfg.content_hash()}")
     c_hash = corpus_hash(corpus) if corpus is not None else None
     check_checkpoint_corpus(ck, state, c_hash)
     if c_hash is None:
@@ -539,7 +552,7 @@ def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_i
         "base_id": base_id,
         "base_fingerprint": base_fingerprint(base_model.config, tokens),
         "base_path_hint": str(base_dir) if base_dir is not None and base_id != DEFAULT_BASE else None,
-        "config_hash": content_hash(cfg),
+        "config_hash": cfg.content_hash(),
         "serializer": {"version": cfg.serializer.version, "record_column": cfg.record_column},
         "serializer_hash": cfg.serializer.content_hash(),
         "prompt_hash": cfg.prompt.content_hash(),

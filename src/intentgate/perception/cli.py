@@ -101,19 +101,19 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     result = perceive(source, detector, cfg, args.out, figures=not args.no_figures, video=not args.no_video,
                       figure_frames=_parse_frames(args.figure_frames), progress=progress,
                       max_frames=args.max_frames)
-    if result.get("truncated"):
-        print(f"intentgate: warning: {args.video}: decoding stopped after {result['frames']} of "
-              f"{result.get('frames_expected') or '?'} frames (truncated or damaged file); the descriptors cover "
+    if result.truncated:
+        print(f"intentgate: warning: {args.video}: decoding stopped after {result.frames} of "
+              f"{result.frames_expected or '?'} frames (truncated or damaged file); the descriptors cover "
               f"those frames only", file=sys.stderr)
-    if result.get("unreadable_frames"):
-        print(f"intentgate: warning: {args.video}: {result['unreadable_frames']} image(s) could not be decoded "
+    if result.unreadable_frames:
+        print(f"intentgate: warning: {args.video}: {result.unreadable_frames} image(s) could not be decoded "
               f"(kept as frames without detections)", file=sys.stderr)
-    text = json.dumps(result, indent=2, allow_nan=False)
+    text = json.dumps(result.to_json(), indent=2, allow_nan=False)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text + "\n")
     if not args.quiet:
-        print(format_summary(result))
+        print(format_summary(result.to_json()))
     return 0
 
 
