@@ -231,7 +231,7 @@ class ReferenceLabeller:
         p, h = np.asarray(ego.xy[k], float), float(ego.heading[k])
         hv = np.array([math.cos(h), math.sin(h)])
         near = np.flatnonzero(((p >= self.box_lo - 10.0) & (p <= self.box_hi + 10.0)).all(1)) if self.lanes else []
-        candidates = []  # lanes the ego is on at k, heading-compatible: (ego hits, -distance, index)
+        candidates = []  # heading-compatible lanes the ego is on: (contains it, ego hits, -distance, -index)
         for i in near:
             ln = self.lanes[i]
             d, _, half, direction = ln.project(p)
@@ -239,9 +239,10 @@ class ReferenceLabeller:
                 continue
             if float(direction @ hv) < math.cos(math.radians(self.lane_heading_deg)):
                 continue
-            candidates.append((self._ego_hits(int(i)), -d, -int(i)))
-        # overlapping lanes (a connector starting inside another lane): the one the ego drives along
-        best = -max(candidates)[2] if candidates else None
+            candidates.append((d <= half, self._ego_hits(int(i)), -d, -int(i)))
+        # a lane that contains the ego beats one it is only near; among overlapping lanes that contain it (a
+        # connector starting inside another lane) the one its recorded path runs along most, then the nearest
+        best = -max(candidates)[3] if candidates else None
         if best is not None:
             ids = self._chain(best, self.predecessors, False)[::-1] + [best] + self._chain(best, self.successors, True)
             self.lane_ids[k] = [self.lanes[i].name for i in ids]

@@ -216,7 +216,7 @@ def explain_text(e: dict[str, Any]) -> str:
              f"x {_fmt(e.get('x0'), '.0f')}→{_fmt(e.get('x_end'), '.0f')} m  in-lane {e.get('in_lane_steps')} steps",
              f"v {_fmt(e.get('speed0'))}→{_fmt(e.get('speed_end'))} m/s  |Δv|max {_fmt(e.get('dv_max'))}  "
              f"Δgap {_fmt(e.get('dgap'), '+.1f')} m"]
-    if e.get("entry_step") is not None:
+    if e.get("entry_step") is not None and not e.get("in_lane0"):  # it entered the ego lane after t
         lines.append(f"entry +{e['entry_step'] / 10:.1f} s  lat rate {_fmt(e.get('lateral_rate'))} m/s  "
                      f"head {_fmt(e.get('heading_off_entry'), '.0f')}°  v {_fmt(e.get('speed_entry'))}")
     if e.get("lane_known") is False:
