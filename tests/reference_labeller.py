@@ -5,8 +5,8 @@ nothing with the fast path (``intentgate.data.descriptors`` / ``labels`` / ``cor
 `Scene` from the readers (world-frame positions only), and for one agent at one time t
 
 - recomputes the ego frame at every future step from the ego's own pose at that step;
-- takes speeds as SPEC §3 says: the annotated speed unless it contradicts the position differences by
-  more than ``velocity_check_tol`` (then the positions), or, with ``speed_source="positions"``, always the positions;
+- takes every speed from position differences (``speed_source="spec"``: the annotated speed unless it
+  contradicts the positions by more than ``velocity_check_tol``);
 - decides lane membership against the ego lane at t, world-anchored for the whole window (never the
   ego frame): the map lane the ego is on at t and the lanes that continue it forward and backward (joined
   by shared end points; at a fork the lane the ego drives along, else the straightest), or, where a scene
@@ -134,10 +134,12 @@ class ReferenceLabeller:
         scene: a `Scene` from the project's readers.
         cfg: the frozen `LabelConfig` (only its documented constants are read).
         lane_width: m, width of the ego-path band (default: ``SceneConfig.default_lane_width``).
-        speed_source: "spec" (annotated speed unless the positions contradict it) or "positions".
+        speed_source: "positions" (default: every speed from position differences) or "spec" (the annotated
+            speed unless the positions contradict it by more than ``velocity_check_tol``).
     """
 
-    def __init__(self, scene: Any, cfg: Any, lane_width: float | None = None, speed_source: str = "spec") -> None:
+    def __init__(self, scene: Any, cfg: Any, lane_width: float | None = None,
+                 speed_source: str = "positions") -> None:
         from intentgate.data.config import DescriptorConfig, SceneConfig
 
         self.lane_width = SceneConfig().default_lane_width if lane_width is None else lane_width  # m, path band
@@ -201,11 +203,9 @@ class ReferenceLabeller:
         return self._hits[i]
 
     def _turn(self, i: int, j: int, forward: bool) -> float:
-        """How far (deg) lane ``j`` turns away from lane ``i``: the angle between ``i``'s direction where
-        they meet and ``j``'s direction at its far end (a turning connector scores high)."""
-        a, b = self.lanes[i].pts, self.lanes[j].pts
-        d1 = a[-1] - a[-2] if forward else a[1] - a[0]
-        d2 = b[-1] - b[-2] if forward else b[1] - b[0]
+        """Heading change (deg) where lane ``j`` joins lane ``i`` (``j`` after ``i`` when ``forward``)."""
+        a, b = (self.lanes[i], self.lanes[j]) if forward else (self.lanes[j], self.lanes[i])
+        d1, d2 = a.pts[-1] - a.pts[-2], b.pts[1] - b.pts[0]
         return abs(wrap_deg(math.degrees(math.atan2(d2[1], d2[0]) - math.atan2(d1[1], d1[0]))))
 
     def _chain(self, start: int, graph: dict[int, list[int]], forward: bool) -> list[int]:
@@ -215,7 +215,8 @@ class ReferenceLabeller:
         out: list[int] = []
         i, dist = start, 0.0
         while dist < self.cfg.lane_path_reach:
-            options = [j for j in graph[i] if j != start and j not in out]
+            options = [j for j in graph[i] if j != start and j not in out
+                       and self._turn(i, j, forward) <= self.cfg.lane_chain_heading_deg]
             if not options:
                 break
             i = max(options, key=lambda j: (self._ego_hits(j), -self._turn(i, j, forward), -j))
@@ -231,7 +232,7 @@ class ReferenceLabeller:
         p, h = np.asarray(ego.xy[k], float), float(ego.heading[k])
         hv = np.array([math.cos(h), math.sin(h)])
         near = np.flatnonzero(((p >= self.box_lo - 10.0) & (p <= self.box_hi + 10.0)).all(1)) if self.lanes else []
-        candidates = []  # heading-compatible lanes the ego is on: (contains it, ego hits, -distance, -index)
+        candidates = []  # heading-compatible lanes the ego is on: (-distance, -index)
         for i in near:
             ln = self.lanes[i]
             d, _, half, direction = ln.project(p)
@@ -239,10 +240,9 @@ class ReferenceLabeller:
                 continue
             if float(direction @ hv) < math.cos(math.radians(self.lane_heading_deg)):
                 continue
-            candidates.append((d <= half, self._ego_hits(int(i)), -d, -int(i)))
-        # a lane that contains the ego beats one it is only near; among overlapping lanes that contain it (a
-        # connector starting inside another lane) the one its recorded path runs along most, then the nearest
-        best = -max(candidates)[3] if candidates else None
+            candidates.append((-d, -int(i)))
+        # the nearest; ties (overlapping lanes): the lowest index
+        best = -max(candidates)[1] if candidates else None
         if best is not None:
             ids = self._chain(best, self.predecessors, False)[::-1] + [best] + self._chain(best, self.successors, True)
             self.lane_ids[k] = [self.lanes[i].name for i in ids]
@@ -441,7 +441,8 @@ def read_scenes(data_root: Any, files: Any, cfg: Any) -> dict[str, Any]:
 
 
 def compare_corpus(corpus_dir: Any, data_root: Any, cfg: Any = None, sources: Any = None,
-                   speed_source: str = "spec") -> tuple[dict[tuple[str, str], tuple[int, int]], list[Disagreement]]:
+                   speed_source: str = "positions",
+                   ) -> tuple[dict[tuple[str, str], tuple[int, int]], list[Disagreement]]:
     """Re-derive every window label of a built corpus with the reference labeller.
 
     Returns:
@@ -501,7 +502,7 @@ if __name__ == "__main__":  # python tests/reference_labeller.py CORPUS DATA [OU
     import sys
     from collections import Counter
 
-    counts, bad = compare_corpus(sys.argv[1], sys.argv[2], speed_source=os.environ.get("REF_SPEED", "spec"))
+    counts, bad = compare_corpus(sys.argv[1], sys.argv[2], speed_source=os.environ.get("REF_SPEED", "positions"))
     table = agreement_table(counts)
     kinds = Counter((d.source, d.corpus, d.reference) for d in bad)
     text = ["## Agreement (share of corpus-labelled windows the reference reproduces)", "", table, "",

@@ -183,13 +183,13 @@ def test_reference_agrees_with_the_corpus_on_every_source(shared_data: Path, tmp
     _check(counts, bad)
 
 
-def test_speed_follows_the_annotation_unless_the_positions_contradict_it():
+def test_speed_from_positions_or_from_the_annotation_unless_contradicted():
     xy = np.c_[20.0 + 10.0 * T, np.zeros(len(T))]  # 10 m/s by the positions
     near = track("a", xy, velocity=np.c_[np.full(len(T), 10.6), np.zeros(len(T))])  # within the tolerance
     far = track("b", xy, velocity=np.c_[np.full(len(T), 12.5), np.zeros(len(T))])  # contradicts the positions
     sc = make_scene([near, far], T)
-    lab = ReferenceLabeller(sc, CFG)
+    lab = ReferenceLabeller(sc, CFG, speed_source="spec")
     assert lab.speed(near, 15) == pytest.approx(10.6) and lab.speed(far, 15) == pytest.approx(10.0)
-    assert ReferenceLabeller(sc, CFG, speed_source="positions").speed(near, 15) == pytest.approx(10.0)
+    assert ReferenceLabeller(sc, CFG).speed(near, 15) == pytest.approx(10.0)  # default: positions only
     with pytest.raises(ValueError, match="speed_source"):
         ReferenceLabeller(sc, CFG, speed_source="annotated")
