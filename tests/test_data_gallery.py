@@ -64,7 +64,9 @@ def test_gallery_writes_one_grid_per_source_and_label(tiny: tuple[Path, Path], t
     root, corpus = tiny
     labels = set(pq.read_table(corpus / "windows.parquet", columns=["label"]).column("label").to_pylist())
     assert {"merge", "pass", "block"} <= labels
-    paths = build_gallery(corpus, tmp_path / "g", root, GalleryConfig(per_cell=4, seed=3))
+    log: list[str] = []
+    paths = build_gallery(corpus, tmp_path / "g", root, GalleryConfig(per_cell=4, seed=3), log=log.append)
+    assert log and not any("not reproducible" in line for line in log)  # every window re-explained
     assert sorted(p.name for p in paths) == sorted(f"scenarionet-nuscenes__{lab}.png" for lab in labels)
     for p in paths:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size < 200_000

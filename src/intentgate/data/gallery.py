@@ -167,6 +167,7 @@ class WindowExplainer:
         from .corpus import _window_kinematics
         from .descriptors import held_state
         from .labels import label_window_explain
+        from .scene import position_speed
 
         scene, cfg, f = self.scene, self.cfg, self.f
         if agent_id not in f.agent_ids:
@@ -181,7 +182,7 @@ class WindowExplainer:
         xy, _, _, _ = held_state(tr, dt, cfg.descriptors.hold_s)
         obs = f.observed[i, k:k + H + 1].copy()
         obs[0] = True
-        fk = _window_kinematics(f, i, k, obs, self.paths, xy, cfg)
+        fk = _window_kinematics(f, i, k, obs, self.paths, xy, position_speed(tr, cfg.scene), cfg)
         return label_window_explain(fk, cfg.label), self.paths.path(k)
 
 
