@@ -40,7 +40,7 @@ def _numpy_globals() -> dict[tuple[str, str], Any]:
     for mod in ("numpy.core", "numpy._core"):  # numpy 1.x and 2.x spell the pickled module differently
         out[(f"{mod}.multiarray", "_reconstruct")] = multiarray._reconstruct
         out[(f"{mod}.multiarray", "scalar")] = multiarray.scalar
-        out[(f"{mod}.numeric", "_frombuffer")] = numeric._frombuffer
+        out[(f"{mod}.numeric", "_frombuffer")] = numeric._frombuffer  # type: ignore[attr-defined]  # private
     return out
 
 
