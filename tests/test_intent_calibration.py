@@ -47,7 +47,7 @@ def test_temperature_never_raises_nll_on_its_fit_set(seed: int) -> None:
     n = int(rng.integers(1, 60))
     z = rng.normal(0, rng.uniform(0.1, 10), size=(n, 5))
     y = rng.integers(0, 5, size=n)
-    fit = fit_temperature(z, y)
+    fit = fit_temperature(z, y, refuse_bound=False)  # random logits: the search itself, bounds allowed
     assert fit.tau > 0
     lo, hi = CalibrationConfig().tau_bounds
     assert lo <= fit.tau <= hi or fit.tau == 1.0
@@ -72,10 +72,18 @@ def test_tau_invariant_to_label_relabelling_and_shift() -> None:
 
 
 def test_separable_overconfident_and_degenerate_cases() -> None:
+    from intentgate.intent.calibration import DegenerateFitError
+
     z = np.array([[10.0, 0, 0, 0, 0]] * 10)
-    y = np.zeros(10, dtype=int)  # always right: sharpen to the bound, never below zero
-    fit = fit_temperature(z, y)
+    y = np.zeros(10, dtype=int)  # always right: sharpens to the lower bound → refused
+    with pytest.raises(DegenerateFitError, match="lower bound.*accuracy 1.000"):
+        fit_temperature(z, y)
+    fit = fit_temperature(z, y, refuse_bound=False)
     assert 0 < fit.tau <= 1.0 and fit.nll <= fit.nll_at_1
+    rng = np.random.default_rng(0)  # confident logits unrelated to the labels: flattens to the upper bound
+    zu, yu = rng.normal(0, 3, (400, 5)), rng.integers(0, 5, 400)
+    with pytest.raises(DegenerateFitError, match="upper bound.*accuracy 0.2.*NLL"):
+        fit_temperature(zu, yu)
     e = fit_temperature(np.zeros((0, 5)), np.zeros(0, dtype=int))
     assert e.tau == 1.0 and e.n == 0
     with pytest.raises(ValueError):

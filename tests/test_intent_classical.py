@@ -56,3 +56,46 @@ def test_registered_and_loadable_by_name(tmp_path, corpus) -> None:
     (tmp_path / "c" / "classical.json").write_text("{broken")
     with pytest.raises(ValueError, match="corrupt"):
         ClassicalIntentModel.load(tmp_path / "c")
+
+
+def test_gbm_is_registered_and_conforms(tmp_path, corpus) -> None:
+    """``gbm``: the IntentModel contract (shape, finite logits, tau > 0, model_id), fitted or loaded."""
+    from intentgate.intent import IntentModel
+
+    m = create_model("gbm", corpus=corpus)
+    assert isinstance(m, IntentModel) and m.model_id.startswith("classical-hgb+gbm@") and m.tau > 0
+    val = load_split(corpus, "val")
+    z = m.logits(val.records)
+    assert z.shape == (len(val.records), 5) and np.all(np.isfinite(z)) and m.logits([]).shape == (0, 5)
+    majority = np.bincount(val.labels, minlength=5).max() / len(val.labels)
+    assert evaluate_logits(z, val.labels, m.tau).accuracy > majority + 0.05
+    m.save(tmp_path / "g")
+    np.testing.assert_allclose(create_model("gbm", path=tmp_path / "g").logits(val.records[:5]), z[:5])
+    ClassicalIntentModel.fit(val.records, val.labels).save(tmp_path / "lr")
+    with pytest.raises(ValueError, match="not gradient boosting"):
+        create_model("gbm", path=tmp_path / "lr")
+
+
+def test_eval_prints_several_models_side_by_side(tmp_path, corpus, capsys) -> None:
+    import json
+
+    from intentgate.cli import main
+
+    ClassicalIntentModel.fit(*_train(corpus)).save(tmp_path / "lr")
+    out = tmp_path / "eval.json"
+    assert main(["intent", "eval", "--corpus", str(corpus), "--model", "gbm", "--model", "classical",
+                 "--classical", str(tmp_path / "lr"), "--model", "heuristic", "--json", str(out)]) == 0
+    cap = capsys.readouterr()
+    table = cap.out.splitlines()
+    assert table[0].split()[:6] == ["model", "n", "acc", "NLL", "ECE", "tau"]
+    assert [ln.split()[0] for ln in table[2:5]] == ["gbm", "classical", "heuristic"] and "paper" in table[5]
+    assert "accuracy" in cap.err and "NLL" in cap.err and "ECE" in cap.err
+    blob = json.loads(out.read_text())
+    assert set(blob["models"]) == {"gbm", "classical", "heuristic"}
+    for v in blob["models"].values():
+        assert {"model", "n", "accuracy", "ece", "nll", "tau", "per_label", "confusion"} <= set(v)
+
+
+def _train(corpus):
+    tr = load_split(corpus, "train")
+    return tr.records, tr.labels

@@ -161,7 +161,7 @@ def test_training_lowers_loss_and_adapter_loads(adapter, tiny_dir, corpus) -> No
     recs, y = list(split.records[:48]), split.labels[:48]
     assert nll(tuned.logits(recs), y) < nll(base.logits(recs), y)
     # the registry factory builds the same model
-    z = create_model("lm", adapter=adapter, base=tiny_dir, dtype="float32").logits(recs[:3])
+    z = create_model("lm", adapter=adapter, base=tiny_dir, dtype="float32", runtime="torch").logits(recs[:3])
     np.testing.assert_allclose(z, tuned.logits(recs[:3]), atol=1e-4)
 
 
@@ -213,7 +213,8 @@ def test_missing_or_mismatched_adapter(tmp_path, adapter, tokenizer) -> None:
         LMIntentModel(adapter=edited, options=FP32)
 
 
-def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus) -> None:
+def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus, monkeypatch) -> None:
+    monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
     import shutil
 
     from intentgate.cli import main
@@ -229,7 +230,9 @@ def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus) ->
                  "--json", str(out)]) == 0
     ev = json.loads(out.read_text())
     assert {"model", "adapter", "n", "accuracy", "ece", "tau", "nll", "per_label", "confusion"} <= set(ev)
-    assert ev["tau"] == pytest.approx(meta["tau"]) and ev["n"] == sum(v["n"] for v in ev["per_label"].values())
+    assert set(meta["tau_by_runtime"]) == {"torch", "ort-int8"} and meta["tau"] == meta["tau_by_runtime"]["torch"]
+    assert ev["tau"] == pytest.approx(meta["tau_by_runtime"][ev["runtime"]])
+    assert ev["n"] == sum(v["n"] for v in ev["per_label"].values())
     assert len(ev["confusion"]) == 5 and sum(map(sum, ev["confusion"])) == ev["n"]
 
 
@@ -245,14 +248,16 @@ def test_real_default_model_scores_a_record() -> None:
     assert all(m.tokens.single)
 
 
-def test_cli_train_and_bench_contract(tmp_path, tiny_dir, corpus) -> None:
+def test_cli_train_and_bench_contract(tmp_path, tiny_dir, corpus, capsys, monkeypatch) -> None:
+    monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
     from intentgate.cli import main
 
     out = tmp_path / "ad"
     assert main(["intent", "train", "--corpus", str(corpus), "--out", str(out), "--base", str(tiny_dir),
                  "--max-steps", "2", "--batch-size", "4"]) == 0
     meta = json.loads((out / "intentgate_adapter.json").read_text())
-    assert meta["config"]["max_steps"] == 2 and meta["base_id"] == "tiny-llama" and "nll" in meta["metrics"]
+    assert meta["config"]["max_steps"] == 2 and meta["base_id"] == "tiny-llama"
+    assert "nll" in meta["metrics"] or "not calibrated" in capsys.readouterr().err  # a degenerate τ is refused
     bench = tmp_path / "bench.json"
     assert main(["bench", "intent", "--adapter", str(out), "--base", str(tiny_dir), "--calls", "6", "--agents", "3",
                  "--naive-calls", "2", "--dtype", "float32", "--json", str(bench)]) == 0

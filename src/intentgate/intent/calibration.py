@@ -74,8 +74,18 @@ class TemperatureFit:
     n: int  # fit-set size
 
 
-def fit_temperature(z: np.ndarray, y: np.ndarray, cfg: CalibrationConfig | None = None) -> TemperatureFit:
+class DegenerateFitError(ValueError):
+    """The NLL-optimal τ lies on a bound: the logits carry no usable confidence; refused, not reported."""
+
+
+def fit_temperature(z: np.ndarray, y: np.ndarray, cfg: CalibrationConfig | None = None,
+                    refuse_bound: bool = True) -> TemperatureFit:
     """Bounded NLL minimisation over log τ; never worse than τ = 1 on ``(z, y)``.
+
+    A τ on (within 0.1 % of) a bound of ``cfg.tau_bounds`` is degenerate: at the upper bound the model
+    is near-uniform (an untrained model's ECE looks excellent there), at the lower one (or wherever the
+    fit-set NLL reaches 0) the fit set is separable. With ``refuse_bound`` that raises
+    `DegenerateFitError` naming accuracy and NLL.
 
     Args:
         z: (n, 5) logits. y: (n,) int labels.
@@ -104,6 +114,16 @@ def fit_temperature(z: np.ndarray, y: np.ndarray, cfg: CalibrationConfig | None 
             tau, best = float(cand), v
     if not best < base:
         tau, best = 1.0, base
+    lo_b, hi_b = cfg.tau_bounds
+    separable = best <= 1e-9  # NLL ~ 0 on a whole interval of small τ: the search stops anywhere in it
+    if refuse_bound and (tau <= lo_b * 1.001 or tau >= hi_b * 0.999 or separable):
+        acc = float((z.argmax(axis=1) == y).mean())
+        side = "upper" if tau >= hi_b * 0.999 else "lower"
+        why = ("the logits are near-uniform (untrained or collapsed model)" if side == "upper"
+               else "the fit set is separable (too few or duplicated windows)")
+        raise DegenerateFitError(f"temperature fit is degenerate: tau={tau:.4g} lies on the {side} bound of "
+                                 f"{cfg.tau_bounds} ({why}); accuracy {acc:.3f}, NLL {best:.4f} at tau, "
+                                 f"{base:.4f} at tau=1, n={len(y)}; not calibrated")
     return TemperatureFit(tau, best, base, len(y))
 
 

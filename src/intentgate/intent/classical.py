@@ -4,6 +4,8 @@ Reads exactly what the language model reads (the serialized record, via `parse_r
 fixed numeric vector (`features`), and fits multinomial logistic regression (``kind="logreg"``, default;
 stored as JSON, inference in numpy) or gradient boosting (``kind="hgb"``, stored as a pickle next to the
 JSON; needs scikit-learn at inference). Logits are log-probabilities, so `tau` applies as for the LM.
+Registered as ``classical`` (the shipped logistic regression) and ``gbm`` (gradient boosting: a saved
+model, or one fitted on a corpus's train split when created with ``corpus=``).
 
 >>> rec = ("ego speed=+20.0m/s offset=+0.00m lat_rate=+0.00m/s | agent lon=+25.0m lat=+0.1m "
 ...        "closing=+0.2m/s heading=+0deg lane=ego occluded=0 phase=pre | pi_pred=closes_gap")
@@ -198,4 +200,99 @@ def _factory(path: str | os.PathLike[str] | None = None) -> ClassicalIntentModel
     return ClassicalIntentModel.load(path)
 
 
+def fit_on_corpus(corpus: str | os.PathLike[str], config: ClassicalConfig,
+                  name: str = "fit") -> tuple[ClassicalIntentModel, dict[str, Any]]:
+    """Fit on the corpus train split, τ on its val split; returns ``(model, val metrics)``.
+
+    A degenerate τ (on its bound) raises `DegenerateFitError`; the metrics carry accuracy, NLL and ECE.
+    """
+    import time
+
+    from .calibration import evaluate_logits, fit_temperature
+    from .train import corpus_hash, load_split
+
+    tr = load_split(corpus, "train", config.record_column)
+    val = load_split(corpus, "val", config.record_column)
+    if len(tr.records) == 0 or len(val.records) == 0:
+        raise ValueError(f"corpus {corpus}: the train or val split is empty")
+    t0 = time.perf_counter()
+    m = ClassicalIntentModel.fit(tr.records, tr.labels, config)
+    fit_s = time.perf_counter() - t0
+    zv = m.logits(val.records)
+    fit = fit_temperature(zv, val.labels)
+    m.tau = fit.tau
+    m.name = name
+    m.model_id = f"classical-{config.kind}+{name}@{content_hash(config)}"
+    metrics = evaluate_logits(zv, val.labels, fit.tau).to_dict() | {
+        "split": "val", "nll_at_tau1": fit.nll_at_1, "fit_s": round(fit_s, 2),
+        "corpus_hash": corpus_hash(corpus), "train_windows": len(tr.records)}
+    return m, metrics
+
+
+def grouped_cv(corpus: str | os.PathLike[str], config: ClassicalConfig, by: str = "scene",
+               folds: int = 5, seed: int = 0) -> list[dict[str, Any]]:
+    """Cross-validation over all windows with groups kept whole: ``by="scene"`` (``folds`` folds of
+    scenes) or ``by="source"`` (leave one dataset out). τ is fitted on each training fold.
+
+    Returns one row per fold: held-out group(s), n, accuracy, NLL, ECE, per-label accuracy.
+    """
+    from .calibration import DegenerateFitError, evaluate_logits, fit_temperature
+    from .train import load_split
+
+    if by not in ("scene", "source"):
+        raise ValueError(f"by must be 'scene' or 'source', got {by!r}")
+    sp = load_split(corpus, "all", config.record_column)
+    keys = np.array(sp.scenes if by == "scene" else sp.sources, dtype=object)
+    uniq = sorted(set(keys.tolist()))
+    if by == "scene":
+        perm = np.random.default_rng(seed).permutation(len(uniq))
+        groups = [[uniq[i] for i in perm[f::folds]] for f in range(min(folds, len(uniq)))]
+    else:
+        groups = [[u] for u in uniq]
+    rows = []
+    for held in groups:
+        test = np.isin(keys, held)
+        tr = sp.subset(np.flatnonzero(~test))
+        te = sp.subset(np.flatnonzero(test))
+        if len(set(tr.labels.tolist())) < 2 or len(te.records) == 0:
+            continue
+        m = ClassicalIntentModel.fit(tr.records, tr.labels, config)
+        try:
+            tau = fit_temperature(m.logits(tr.records), tr.labels).tau
+        except DegenerateFitError:
+            tau = 1.0
+        met = evaluate_logits(m.logits(te.records), te.labels, tau)
+        rows.append({"held_out": held if by == "source" else f"{len(held)} scenes", "n": met.n,
+                     "accuracy": met.accuracy, "nll": met.nll, "ece": met.ece, "tau": tau,
+                     "per_label": met.per_label})
+    return rows
+
+
+#: The gradient-boosting comparison model (``--model gbm``): HistGradientBoosting on the same features.
+GBM_CONFIG = ClassicalConfig(kind="hgb")
+
+
+def default_gbm_path() -> Path | None:
+    """A shipped gradient-boosting model (``intentgate/adapters/gbm``), or None (none is shipped)."""
+    p = Path(__file__).resolve().parent.parent / "adapters" / "gbm"
+    return p if (p / MODEL_JSON).is_file() else None
+
+
+def _gbm_factory(path: str | os.PathLike[str] | None = None,
+                 corpus: str | os.PathLike[str] | None = None) -> ClassicalIntentModel:
+    """``gbm``: a saved hgb model (``path``), else one fitted now on ``corpus`` (train; τ on val)."""
+    if path is None and corpus is None:
+        path = default_gbm_path()
+    if path is not None:
+        m = ClassicalIntentModel.load(path)
+        if m.config.kind != "hgb":
+            raise ValueError(f"{path}: a {m.config.kind!r} model, not gradient boosting (hgb)")
+        return m
+    if corpus is None:
+        raise FileNotFoundError("no gradient-boosting model shipped: pass corpus= to fit one, or save one with "
+                                "`intentgate intent classical --kind hgb --corpus C --out DIR`")
+    return fit_on_corpus(corpus, GBM_CONFIG, name="gbm")[0]
+
+
 register_model("classical", _factory)
+register_model("gbm", _gbm_factory)

@@ -52,11 +52,19 @@ def register(subparsers: Any) -> None:
     c.add_argument("--corpus", required=True)
     c.add_argument("--base", default=None)
     c.add_argument("--max-windows", type=int, default=0, help="subsample val (0: all)")
+    c.add_argument("--runtime", action="append", default=None, choices=("torch", "ort", "ort-int8"),
+                   help="runtime(s) to fit τ for, side by side (default: torch and ort-int8)")
     c.set_defaults(func=cmd_calibrate)
 
     e = sub.add_parser("eval", help="accuracy, ECE, NLL, per-label accuracy and confusion on a split")
-    e.add_argument("--adapter", default=None, help="adapter dir (default: the shipped default)")
-    e.add_argument("--model", default="lm", help="registered intent model: lm (default), classical, heuristic")
+    e.add_argument("--adapter", default=None, help="LM adapter dir (default: the shipped default)")
+    e.add_argument("--model", action="append", default=None,
+                   help="registered intent model, repeatable for a side-by-side table: lm (default), gbm, "
+                        "classical, heuristic")
+    e.add_argument("--classical", default=None, help="classical model dir (default: the shipped logreg)")
+    e.add_argument("--gbm", default=None, help="saved gbm dir (default: fitted now on the corpus train split)")
+    e.add_argument("--runtime", default="auto", choices=("auto", "torch", "ort", "ort-int8"),
+                   help="LM runtime (auto: ONNX Runtime int8 on CPU)")
     e.add_argument("--corpus", required=True)
     e.add_argument("--split", default="val", choices=("val", "train", "all"))
     e.add_argument("--base", default=None)
@@ -64,6 +72,16 @@ def register(subparsers: Any) -> None:
     e.add_argument("--json", default=None, help="write the metrics JSON here")
     e.add_argument("--png", default=None, help="write a reliability diagram here")
     e.set_defaults(func=cmd_eval)
+
+    v = sub.add_parser("cv", help="grouped cross-validation of the cheap models (by scene, or leave one dataset out)")
+    v.add_argument("--corpus", required=True)
+    v.add_argument("--model", action="append", default=None, choices=("gbm", "classical"),
+                   help="repeatable (default: gbm and classical)")
+    v.add_argument("--by", default="scene", choices=("scene", "source"))
+    v.add_argument("--folds", type=int, default=5, help="scene folds (by scene)")
+    v.add_argument("--json", default=None)
+    v.add_argument("--png", default=None, help="bar chart of per-fold accuracy")
+    v.set_defaults(func=cmd_cv)
 
     k = sub.add_parser("classical", help="fit the classical comparison model (train split, τ on val)")
     k.add_argument("--corpus", required=True)
@@ -83,7 +101,9 @@ def register_bench(bench_subparsers: Any) -> None:
     b.add_argument("--naive-calls", type=int, default=30, help="calls of the naive baseline")
     b.add_argument("--corpus", default=None, help="draw records from this corpus (default: synthetic)")
     b.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"))
-    b.add_argument("--int8", action="store_true")
+    b.add_argument("--int8", action="store_true", help="torch dynamic int8 (runtime torch only)")
+    b.add_argument("--runtime", default="auto", choices=("auto", "torch", "ort", "ort-int8"),
+                   help="auto: ONNX Runtime int8 on CPU (exported once, cached), torch where that fails")
     b.add_argument("--json", default=None)
     b.set_defaults(func=cmd_bench)
 
@@ -114,9 +134,23 @@ def _dump(obj: dict[str, Any], path: str | None) -> None:
     print(text)
 
 
-def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows: int) -> dict[str, Any]:
+def summary_line(name: str, m: dict[str, Any]) -> str:
+    """One line: accuracy and NLL beside ECE (ECE alone rewards a near-uniform model)."""
+    return (f"{name}: accuracy {m['accuracy']:.3f}  NLL {m['nll']:.4f}  ECE {m['ece']:.4f}  tau {m['tau']:.3f}"
+            f"  (n={m['n']})")
+
+
+def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows: int,
+                       runtimes: Sequence[str] = ("torch", "ort-int8")) -> dict[str, Any]:
+    """Fit τ on val for each runtime (fp torch, int8 ONNX, ...); store them; metrics side by side.
+
+    The adapter's ``tau``/``metrics`` are the first runtime's; ``tau_by_runtime`` and
+    ``metrics_by_runtime`` hold every runtime's (the model picks the τ of the runtime it runs).
+    """
+    import sys
+
     from .calibration import evaluate_logits, fit_temperature, reliability_diagram
-    from .lm import LMIntentModel, read_adapter_meta
+    from .lm import LMIntentModel, LMOptions, read_adapter_meta
     from .train import corpus_hash, load_split, update_adapter_meta
 
     meta = read_adapter_meta(adapter)
@@ -124,17 +158,34 @@ def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows
     val = _subsample(load_split(corpus, "val", col), max_windows)
     if len(val.records) == 0:
         raise ValueError(f"corpus {corpus}: the val split is empty")
-    model = LMIntentModel(adapter=adapter, base=base)
-    z = score(model, val.records)
-    fit = fit_temperature(z, val.labels)
-    m = evaluate_logits(z, val.labels, fit.tau)
-    m1 = evaluate_logits(z, val.labels, 1.0)
-    metrics = m.to_dict() | {"split": "val", "nll_at_tau1": fit.nll_at_1, "ece_at_tau1": m1.ece,
-                             "accuracy_at_tau1": m1.accuracy, "corpus_hash": corpus_hash(corpus)}
-    update_adapter_meta(adapter, tau=fit.tau, metrics=metrics)
-    reliability_diagram(z, val.labels, fit.tau, adapter / "reliability.png",
-                        title=f"{adapter.name}: τ={fit.tau:.3f} ECE={m.ece:.3f} acc={m.accuracy:.3f}")
-    return {"model": model.model_id, "adapter": str(adapter)} | metrics
+    c_hash = corpus_hash(corpus)
+    taus: dict[str, float] = dict(meta.get("tau_by_runtime") or {})
+    by_rt: dict[str, Any] = dict(meta.get("metrics_by_runtime") or {})
+    first: dict[str, Any] | None = None
+    model_id = ""
+    for rt in runtimes:
+        model = LMIntentModel(adapter=adapter, base=base, options=LMOptions(runtime=rt))
+        if model.runtime != rt:
+            print(f"intentgate: runtime {rt} unavailable ({model.fallback_reason}); skipped", file=sys.stderr)
+            continue
+        z = score(model, val.records)
+        fit = fit_temperature(z, val.labels)
+        m = evaluate_logits(z, val.labels, fit.tau)
+        m1 = evaluate_logits(z, val.labels, 1.0)
+        metrics = m.to_dict() | {"split": "val", "nll_at_tau1": fit.nll_at_1, "ece_at_tau1": m1.ece,
+                                 "accuracy_at_tau1": m1.accuracy, "corpus_hash": c_hash, "runtime": rt}
+        taus[rt], by_rt[rt] = fit.tau, metrics
+        print(summary_line(f"{adapter.name} [{rt}]", metrics), file=sys.stderr)
+        if first is None:
+            first, model_id = metrics, model.model_id
+            reliability_diagram(z, val.labels, fit.tau, adapter / "reliability.png",
+                                title=f"{adapter.name} [{rt}]: τ={fit.tau:.3f} ECE={m.ece:.3f} acc={m.accuracy:.3f}")
+    if first is None:
+        raise ValueError(f"none of the runtimes {list(runtimes)} could run")
+    update_adapter_meta(adapter, tau=taus[first["runtime"]], metrics=first, tau_by_runtime=taus,
+                        metrics_by_runtime=by_rt)
+    return {"model": model_id, "adapter": str(adapter)} | first | {
+        "by_runtime": {rt: {k: v[k] for k in ("accuracy", "nll", "ece", "tau")} for rt, v in by_rt.items()}}
 
 
 # -- commands ----------------------------------------------------------------------------------
@@ -157,7 +208,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"intentgate: trained {res.steps} steps ({res.s_per_step:.2f} s/step, resumed from {res.resumed_from})"
           f", final loss {res.final_loss:.4f} → {res.out}")
     if res.steps >= cfg.max_steps and not args.no_calibrate:
-        _dump(_calibrate_adapter(Path(args.out), args.corpus, args.base, 0), None)
+        from .calibration import DegenerateFitError
+
+        try:
+            _dump(_calibrate_adapter(Path(args.out), args.corpus, args.base, 0, ("torch",)), None)
+        except DegenerateFitError as exc:  # the adapter is trained; its τ fit is refused, not reported
+            import sys
+
+            print(f"intentgate: adapter written but not calibrated: {exc}", file=sys.stderr)
     return 0
 
 
@@ -176,25 +234,32 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    _dump(_calibrate_adapter(Path(args.adapter), args.corpus, args.base, args.max_windows), None)
+    _dump(_calibrate_adapter(Path(args.adapter), args.corpus, args.base, args.max_windows,
+                             args.runtime or ("torch", "ort-int8")), None)
     return 0
 
 
-def _make_model(name: str, adapter: str | None, base: str | None) -> tuple[Any, str, str]:
+def _make_model(name: str, args: argparse.Namespace) -> tuple[Any, str, str]:
+    """``(model, where it came from, record column it reads)`` for one ``--model`` of `cmd_eval`."""
     from . import create_model
 
     if name == "lm":
         from .lm import default_adapter_path, read_adapter_meta
 
-        path = Path(adapter) if adapter else (default_adapter_path() if base is None else None)
-        if path is None and base is None:
+        path = Path(args.adapter) if args.adapter else (default_adapter_path() if args.base is None else None)
+        if path is None and args.base is None:
             raise FileNotFoundError("no adapter given and no default adapter shipped; pass --adapter")
         col = read_adapter_meta(path)["config"]["record_column"] if path else "record_v1"
-        return create_model("lm", adapter=path, base=base), str(path) if path else "none", col
-    if name == "classical":
+        model = create_model("lm", adapter=path, base=args.base, runtime=getattr(args, "runtime", "auto"))
+        return model, str(path) if path else "none", col
+    if name in ("classical", "gbm"):
         from .classical import ClassicalIntentModel, default_classical_path
 
-        path = Path(adapter) if adapter else default_classical_path()
+        given = args.classical if name == "classical" else args.gbm
+        if name == "gbm":
+            m = create_model("gbm", path=given) if given else create_model("gbm", corpus=args.corpus)
+            return m, str(given) if given else f"fitted on the train split of {args.corpus}", m.config.record_column
+        path = Path(given) if given else default_classical_path()
         if path is None:
             raise FileNotFoundError("no classical model given or shipped; fit one with `intent classical`")
         m = ClassicalIntentModel.load(path)
@@ -202,38 +267,106 @@ def _make_model(name: str, adapter: str | None, base: str | None) -> tuple[Any, 
     return create_model(name), "none", "record_v1"
 
 
+#: Per-label LM accuracies the paper reports (yield, merge), printed beside ours.
+PAPER_PER_LABEL = {"yield": 0.05, "merge": 0.23}
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
+    import sys
+
     from .calibration import evaluate_logits, reliability_diagram
     from .train import load_split
 
-    model, adapter, col = _make_model(args.model, args.adapter, args.base)
-    split = _subsample(load_split(args.corpus, args.split, col), args.max_windows)
-    z = score(model, split.records)
-    m = evaluate_logits(z, split.labels, model.tau)
-    out = {"model": model.model_id, "adapter": adapter} | m.to_dict() | {"split": args.split}
-    if args.png:
-        reliability_diagram(z, split.labels, model.tau, args.png)
-    _dump(out, args.json)
+    names = args.model or ["lm"]
+    rows = []
+    for name in names:
+        model, adapter, col = _make_model(name, args)
+        split = _subsample(load_split(args.corpus, args.split, col), args.max_windows)
+        z = score(model, split.records)
+        m = evaluate_logits(z, split.labels, model.tau)
+        out = {"model": model.model_id, "adapter": adapter} | m.to_dict() | {"split": args.split}
+        if name == "lm":
+            out["runtime"] = getattr(model, "runtime", None)
+        if args.png and len(names) == 1:
+            reliability_diagram(z, split.labels, model.tau, args.png)
+        print(summary_line(name, out), file=sys.stderr)
+        rows.append((name, out))
+    if len(rows) == 1:
+        _dump(rows[0][1], args.json)
+        return 0
+    print(side_by_side(rows))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        blob = {"split": args.split, "models": {n: o for n, o in rows}}
+        Path(args.json).write_text(json.dumps(blob, indent=1) + "\n")
     return 0
 
 
+def side_by_side(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
+    """A text table of several models' metrics on the same split (accuracy, NLL, ECE, τ, per label)."""
+    head = f"{'model':<10} {'n':>5} {'acc':>6} {'NLL':>7} {'ECE':>6} {'tau':>6} " + \
+        " ".join(f"{lab:>9}" for lab in LABELS)
+    lines = [head, "-" * len(head)]
+    for name, o in rows:
+        per = " ".join(f"{o['per_label'][lab]['accuracy']:>9.3f}" for lab in LABELS)
+        lines.append(f"{name:<10} {o['n']:>5} {o['accuracy']:>6.3f} {o['nll']:>7.4f} {o['ece']:>6.3f} "
+                     f"{o['tau']:>6.3f} {per}")
+    paper = " ".join(f"{PAPER_PER_LABEL[lab]:>9.2f}" if lab in PAPER_PER_LABEL else f"{'':>9}" for lab in LABELS)
+    lines.append(f"{'paper LM':<10} {'':>5} {'':>6} {'':>7} {'':>6} {'':>6} {paper}")
+    return "\n".join(lines)
+
+
+def cmd_cv(args: argparse.Namespace) -> int:
+    from .classical import GBM_CONFIG, ClassicalConfig, grouped_cv
+
+    cfgs = {"gbm": GBM_CONFIG, "classical": ClassicalConfig()}
+    res = {name: grouped_cv(args.corpus, cfgs[name], by=args.by, folds=args.folds)
+           for name in (args.model or ["gbm", "classical"])}
+    for name, rows in res.items():
+        accs = [r["accuracy"] for r in rows]
+        n = sum(r["n"] for r in rows)
+        pooled = sum(r["accuracy"] * r["n"] for r in rows) / max(n, 1)
+        print(f"{name}: grouped-by-{args.by} CV accuracy {pooled:.3f} pooled, {np.mean(accs):.3f} ± "
+              f"{np.std(accs):.3f} over {len(rows)} folds; " +
+              ", ".join(f"{r['held_out'] if args.by == 'source' else i}: {r['accuracy']:.3f}"
+                        for i, r in enumerate(rows)))
+    if args.png:
+        _cv_figure(res, args.by, args.png)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"by": args.by, "folds": res}, indent=1, default=str) + "\n")
+    return 0
+
+
+def _cv_figure(res: dict[str, list[dict[str, Any]]], by: str, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    width = 0.8 / max(1, len(res))
+    for j, (name, rows) in enumerate(res.items()):
+        x = np.arange(len(rows)) + j * width
+        ax.bar(x, [r["accuracy"] for r in rows], width=width, label=name)
+    names = [str(r["held_out"][0]) if by == "source" else f"fold {i}" for i, r in
+             enumerate(next(iter(res.values())))]
+    ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, rotation=20, fontsize=7)
+    ax.set_ylabel("held-out accuracy")
+    ax.set_ylim(0, 1)
+    ax.set_title("leave one dataset out" if by == "source" else "grouped-by-scene CV")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def cmd_classical(args: argparse.Namespace) -> int:
-    from .calibration import evaluate_logits, fit_temperature
-    from .classical import ClassicalConfig, ClassicalIntentModel
-    from .train import corpus_hash, load_split
+    from .classical import ClassicalConfig, ClassicalIntentModel, fit_on_corpus
 
     cfg = ClassicalConfig(kind=args.kind, class_weight=args.class_weight, record_column=args.record_column)
-    tr = load_split(args.corpus, "train", cfg.record_column)
-    val = load_split(args.corpus, "val", cfg.record_column)
-    t0 = time.perf_counter()
-    m = ClassicalIntentModel.fit(tr.records, tr.labels, cfg)
-    fit_s = time.perf_counter() - t0
-    zv = m.logits(val.records)
-    fit = fit_temperature(zv, val.labels)
-    m.tau = fit.tau
-    metrics = evaluate_logits(zv, val.labels, fit.tau).to_dict() | {
-        "split": "val", "nll_at_tau1": fit.nll_at_1, "fit_s": round(fit_s, 2),
-        "corpus_hash": corpus_hash(args.corpus), "train_windows": len(tr.records)}
+    m, metrics = fit_on_corpus(args.corpus, cfg, name=Path(args.out).name)
     m.save(args.out, metrics)
     loaded = ClassicalIntentModel.load(args.out)
     _dump({"model": loaded.model_id, "adapter": str(args.out)} | metrics, None)
@@ -278,9 +411,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     adapter = Path(args.adapter) if args.adapter else (default_adapter_path() if args.base is None else None)
     t0 = time.perf_counter()
-    model = LMIntentModel(adapter=adapter, base=args.base, options=LMOptions(dtype=args.dtype, int8=args.int8))
+    model = LMIntentModel(adapter=adapter, base=args.base,
+                          options=LMOptions(dtype=args.dtype, int8=args.int8, runtime=args.runtime))
     load_s = time.perf_counter() - t0
     cycles = _bench_records(args.corpus, args.agents, args.calls)
+    per_rec, per_cycle = zip(*(model.tokens_per_record(c) for c in cycles), strict=True)
+    from .lm import encode_records
+
+    naive_tokens = float(np.mean([len(e) + len(model._prefix_ids)
+                                  for e in encode_records(model.tokenizer, cycles[0], model.prompt, check=False)]))
     for c in cycles[:3]:  # warm-up
         model.logits(c)
     ms = []
@@ -300,9 +439,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
            "speedup_vs_naive": naive_med / med if med > 0 else float("nan"), "cycle_median_ms": cycle_ms,
            "naive_calls": len(naive), "load_s": round(load_s, 3), "dtype": str(model.dtype).replace("torch.", ""),
            "int8": args.int8, "threads": _threads(), "records": "corpus" if args.corpus else "synthetic",
-           "cycle_note": note}
+           "cycle_note": note, "runtime": model.runtime, "fallback_reason": model.fallback_reason,
+           "tokens_per_record": float(np.mean(per_rec)), "tokens_per_cycle": float(np.mean(per_cycle)),
+           "naive_tokens_per_record": naive_tokens,
+           "naive": "per-agent torch forward of prefix + v1 record + cue, no batching or cache",
+           "load_avg_1min": _loadavg()}
     _dump(out, args.json)
     return 0
+
+
+def _loadavg() -> float | None:
+    try:
+        import os
+
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
 
 
 def _threads() -> int:
