@@ -221,8 +221,11 @@ def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True
     if out_dir.exists():
         shutil.rmtree(out_dir)
     tmp.rename(out_dir)
-    if verbose:
-        print(f"intentgate: exported the intent model to ONNX in {time.perf_counter() - t0:.1f} s → {out_dir}")
+    if verbose:  # stderr: commands print their JSON on stdout
+        import sys
+
+        print(f"intentgate: exported the intent model to ONNX in {time.perf_counter() - t0:.1f} s → {out_dir}",
+              file=sys.stderr)
     paths = {"ort": out_dir / "model.onnx"}
     if int8:
         paths["ort-int8"] = out_dir / "model.int8.onnx"
