@@ -73,9 +73,9 @@ def register(subparsers: Any) -> None:
     x.set_defaults(func=cmd_export)
 
     c = sub.add_parser("calibrate", help="fit τ on the val split, store it with the adapter")
-    c.add_argument("--adapter", required=True)
-    c.add_argument("--corpus", required=True)
-    c.add_argument("--base", default=None)
+    c.add_argument("--adapter", required=True, help="adapter directory (from `intent train` or `intent export`)")
+    c.add_argument("--corpus", required=True, help="corpus directory")
+    c.add_argument("--base", default=None, help="base model directory (default: the one the adapter names)")
     c.add_argument("--max-windows", type=int, default=0, help="subsample val (0: all)")
     c.add_argument("--runtime", action="append", default=None, choices=("torch", "ort", "ort-int8"),
                    help="runtime(s) to fit τ for, side by side (default: torch and ort-int8)")
@@ -90,30 +90,30 @@ def register(subparsers: Any) -> None:
     e.add_argument("--gbm", default=None, help="saved gbm dir (default: fitted now on the corpus train split)")
     e.add_argument("--runtime", default="auto", choices=("auto", "torch", "ort", "ort-int8"),
                    help="LM runtime (auto: ONNX Runtime int8 on CPU)")
-    e.add_argument("--corpus", required=True)
-    e.add_argument("--split", default="val", choices=("val", "train", "all"))
-    e.add_argument("--base", default=None)
+    e.add_argument("--corpus", required=True, help="corpus directory")
+    e.add_argument("--split", default="val", choices=("val", "train", "all"), help="split to score")
+    e.add_argument("--base", default=None, help="base model directory (default: the one the adapter names)")
     e.add_argument("--max-windows", type=int, default=0, help="subsample the split (0: all)")
     e.add_argument("--json", default=None, help="write the metrics JSON here")
     e.add_argument("--png", default=None, help="write a reliability diagram here")
     e.set_defaults(func=cmd_eval)
 
     v = sub.add_parser("cv", help="grouped cross-validation of the cheap models (by scene, or leave one dataset out)")
-    v.add_argument("--corpus", required=True)
+    v.add_argument("--corpus", required=True, help="corpus directory")
     v.add_argument("--model", action="append", default=None, choices=("gbm", "classical"),
                    help="repeatable (default: gbm and classical)")
-    v.add_argument("--by", default="scene", choices=("scene", "source"))
+    v.add_argument("--by", default="scene", choices=("scene", "source"), help="group folds by scene or by dataset")
     v.add_argument("--folds", type=int, default=5, help="scene folds (by scene)")
-    v.add_argument("--json", default=None)
+    v.add_argument("--json", default=None, help="write the CV metrics JSON here")
     v.add_argument("--png", default=None, help="bar chart of per-fold accuracy")
     v.set_defaults(func=cmd_cv)
 
     k = sub.add_parser("classical", help="fit the classical comparison model (train split, τ on val)")
-    k.add_argument("--corpus", required=True)
-    k.add_argument("--out", required=True)
-    k.add_argument("--kind", default="logreg", choices=("logreg", "hgb"))
-    k.add_argument("--class-weight", default="none", choices=("none", "balanced"))
-    k.add_argument("--record-column", default="record_v1")
+    k.add_argument("--corpus", required=True, help="corpus directory")
+    k.add_argument("--out", required=True, help="model output directory")
+    k.add_argument("--kind", default="logreg", choices=("logreg", "hgb"), help="logreg or gradient boosting")
+    k.add_argument("--class-weight", default="none", choices=("none", "balanced"), help="class weighting")
+    k.add_argument("--record-column", default="record_v1", help="corpus record column")
     k.set_defaults(func=cmd_classical)
 
 
@@ -127,11 +127,11 @@ def register_bench(bench_subparsers: Any) -> None:
     b.add_argument("--agents", type=int, default=4, help="agents per call, one cycle (default: %(default)s)")
     b.add_argument("--naive-calls", type=int, default=30, help="calls of the naive baseline (default: %(default)s)")
     b.add_argument("--corpus", default=None, help="draw records from this corpus (default: synthetic)")
-    b.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"))
+    b.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"), help="torch dtype of the LM")
     b.add_argument("--int8", action="store_true", help="torch dynamic int8 (runtime torch only)")
     b.add_argument("--runtime", default="auto", choices=("auto", "torch", "ort", "ort-int8"),
                    help="auto: ONNX Runtime int8 on CPU (exported once, cached), torch where that fails")
-    b.add_argument("--json", default=None)
+    b.add_argument("--json", default=None, help="write the benchmark JSON here")
     b.set_defaults(func=cmd_bench)
 
 
