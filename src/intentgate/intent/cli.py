@@ -114,6 +114,7 @@ def register(subparsers: Any) -> None:
     k.add_argument("--kind", default="logreg", choices=("logreg", "hgb"), help="logreg or gradient boosting")
     k.add_argument("--class-weight", default="none", choices=("none", "balanced"), help="class weighting")
     k.add_argument("--record-column", default="record_v1", help="corpus record column")
+    k.add_argument("--json", default=None, help="write the metrics JSON here")
     k.set_defaults(func=cmd_classical)
 
 
