@@ -7,7 +7,8 @@ Which commands run (the rule, also stated in the README's "Test" section):
 
 - skipped: set-up and test runners (``pip install``, ``venv``, ``pytest``, ``.ci/run``);
 - skipped: anything that loads the language model or runs for minutes — ``intent train``,
-  ``intent calibrate``, ``bench intent``, ``bench corpus``, ``--replays 10``, ``--model lm``, a
+  ``intent calibrate``, ``bench intent``, ``bench corpus``, ``report``, ``corpus gallery``, ``--replays 10``,
+  ``--model lm``, a
   ``replay`` or ``intent eval`` without ``--model heuristic`` / ``--model classical`` (they default to
   the LM), and ``perceive`` / ``bench perception`` without ``--max-frames``;
 - skipped: a command that names the ``--out`` folder of a skipped command (it needs its output);
@@ -40,7 +41,8 @@ DATA_FILES: tuple[str, ...] = (
     "av2/forecasting", "video", "weights",
 )
 SETUP = ("pip install", "python3 -m venv", "pytest", ".ci/run")
-SLOW = ("intent train", "intent calibrate", "bench intent", "bench corpus", "--replays 10", "--model lm")
+SLOW = ("intent train", "intent calibrate", "bench intent", "bench corpus", "--replays 10", "--model lm",
+        "intentgate report", "corpus gallery")
 HEURISTIC = ("--model heuristic", "--model classical")
 
 
