@@ -320,7 +320,8 @@ def _make_model(name: str, args: argparse.Namespace) -> tuple[Any, str, str]:
         given = args.classical if name == "classical" else args.gbm
         if name == "gbm":
             m = create_model("gbm", path=given) if given else create_model("gbm", corpus=args.corpus)
-            return m, str(given) if given else f"fitted on the train split of {args.corpus}", m.config.record_column
+            col = m.config.record_column  # type: ignore[attr-defined]
+            return m, str(given) if given else f"fitted on the train split of {args.corpus}", col
         path = Path(given) if given else default_classical_path()
         if path is None:
             raise FileNotFoundError("no classical model given or shipped; fit one with `intent classical`")

@@ -131,7 +131,7 @@ def _decoder_class() -> Any:
         def forward(self, ids: Any, past_k: Any, past_v: Any) -> tuple[Any, Any, Any]:
             n, s = ids.shape[0], ids.shape[1]
             p0 = past_k.shape[3]
-            pos = (torch.arange(s, dtype=torch.float32) + p0).unsqueeze(1) * self.inv_freq.unsqueeze(0)
+            pos = (torch.arange(s, dtype=torch.float32) + p0).unsqueeze(1) * self.inv_freq.unsqueeze(0)  # type: ignore[operator]
             emb = torch.cat([pos, pos], dim=-1)  # (S, hd)
             cos, sin = emb.cos(), emb.sin()
             q_pos = torch.arange(s, dtype=torch.int64) + p0  # (S,) absolute positions of the new tokens
