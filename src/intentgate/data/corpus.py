@@ -33,6 +33,7 @@ from intentgate.config import SerializerConfig
 from intentgate.serialize import serialize
 from intentgate.types import LABELS, LANES, PHASES
 
+from ..parallel import pool_map
 from .config import SCHEMA_VERSION, CorpusConfig
 from .descriptors import SceneFeatures, describe, held_state, scene_features
 from .labels import FutureKinematics, cap_majority, find_duplicates, label_future, scene_fingerprint, split_scenes
@@ -214,24 +215,7 @@ def _progress(total: int, quiet: bool) -> Any:
 def run_local(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
               quiet: bool) -> list[ItemResult]:
     """Process items with a multiprocessing pool (in-process when ``workers`` ≤ 1), in item order."""
-    args = [(r, it, cfg) for r, it in items]
-    bar = _progress(len(args), quiet)
-    results: list[ItemResult] = []
-    try:
-        if workers <= 1 or len(args) <= 1:
-            for a in args:
-                results.append(_process_star(a))
-                bar.update(1)
-        else:
-            import multiprocessing as mp
-
-            with mp.get_context("spawn").Pool(workers) as pool:
-                for res in pool.imap(_process_star, args, chunksize=1):
-                    results.append(res)
-                    bar.update(1)
-    finally:
-        bar.close()
-    return results
+    return pool_map(_process_star, [(r, it, cfg) for r, it in items], workers, quiet, "corpus")
 
 
 def run_ray(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,

@@ -24,6 +24,7 @@ from typing import Any
 
 from ..data.config import CorpusConfig
 from ..data.mining import Interaction
+from ..parallel import pool_map
 from .cases import Skipped, build_cases, uninjected
 from .config import EvalConfig
 from .faults import CaseResult, RunSpec, evaluate_case
@@ -214,24 +215,7 @@ def _bar(total: int, quiet: bool) -> Any:
 
 def run_local(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet: bool) -> list[ItemOutput]:
     """Items on a spawn process pool (in-process when ``workers`` ≤ 1), results in item order."""
-    args = [(job, r, it) for r, it in items]
-    bar = _bar(len(args), quiet)
-    res: list[ItemOutput] = []
-    try:
-        if workers <= 1 or len(args) <= 1:
-            for a in args:
-                res.append(_star(a))
-                bar.update(1)
-        else:
-            import multiprocessing as mp
-
-            with mp.get_context("spawn").Pool(workers) as pool:
-                for r in pool.imap(_star, args, chunksize=1):
-                    res.append(r)
-                    bar.update(1)
-    finally:
-        bar.close()
-    return res
+    return pool_map(_star, [(job, r, it) for r, it in items], workers, quiet, "evaluate")
 
 
 def run_ray(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet: bool) -> list[ItemOutput]:
