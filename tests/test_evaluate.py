@@ -273,3 +273,47 @@ def test_cli_bad_input_one_line_errors(tmp_path, capsys):
     rc = main(["report", "--corpus", str(tmp_path / "missing"), "--out", str(tmp_path / "rep"), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 3 and len(err) == 1 and "edited" in err[0]
+
+
+def test_step_memo_gives_the_unmemoised_decisions_bit_for_bit():
+    """Runs of one case sharing a StepMemo decide exactly what independent runs decide."""
+    from intentgate.cycle.memo import StepMemo
+    from intentgate.data.descriptors import scene_features
+    from intentgate.data.mining import mine_interactions
+    from intentgate.evaluate.cases import build_cases, uninjected
+    from intentgate.evaluate.faults import run_specs
+    from intentgate.intent import create_model
+    from intentgate.replay.harness import run_replay
+
+    scene, cfg = _synthetic_scene()
+    f = scene_features(scene, cfg)
+    (case,), _ = build_cases(scene, f, mine_interactions(scene, f, cfg), cfg, InjectionConfig())
+    specs = run_specs(("v1", "v2a", "v2b"), "v2b", ("full", "d_only", "geometry_only"), ("deployed", "pure"), None)
+    model = create_model("classical")
+    memo = StepMemo()
+    fields = ("exited", "exit_cycle", "gate_cycle", "env_cycle", "decisions", "executed_y", "s_bar", "risk",
+              "committed")
+    for c in (case, uninjected(case)):
+        for spec in specs:
+            a = run_replay(c, spec.cfg, spec.arm, model)
+            b = run_replay(c, spec.cfg, spec.arm, model, memo=memo)
+            assert [getattr(a, k) for k in fields] == [getattr(b, k) for k in fields], spec.label
+    st = memo.stats()
+    assert st["perceive"]["hits"] > st["perceive"]["misses"] > 0  # the runs did share cycles
+    assert st["plan"]["hits"] > 0 and st["frame"]["hits"] > 0
+
+
+def test_result_json_is_standard_json(tmp_path):
+    """A metric with no value (no gated case: no lead) is written as null, never as NaN."""
+    from intentgate.replay.harness import write_json_atomic
+
+    p = tmp_path / "r.json"
+    write_json_atomic(p, {"fault_injection": {"median_lead_to_exit_ms": float("nan"), "rate": 0.5},
+                          "anticipation": [{"lead_s": None}, {"lead_s": float("inf")}]})
+
+    def refuse(name: str) -> None:
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    d = json.loads(p.read_text(), parse_constant=refuse)
+    assert d == {"fault_injection": {"median_lead_to_exit_ms": None, "rate": 0.5},
+                 "anticipation": [{"lead_s": None}, {"lead_s": None}]}

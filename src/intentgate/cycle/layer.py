@@ -38,6 +38,7 @@ from ..types import (
     GateState,
     IntentDistribution,
 )
+from .memo import StepMemo
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,16 +146,23 @@ def _geometry_mode(modes: tuple[ForecastMode, ...], inp: CycleInput, cfg: Experi
     return ForecastMode.CROSSES_LANE if ForecastMode.CROSSES_LANE in modes else modes[0]
 
 
-def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: ExperimentConfig
-               ) -> tuple[LayerState, LayerOutput]:
-    """Advance the decision layer by one cycle."""
+@dataclass(frozen=True, slots=True)
+class Perception:
+    """The gate-independent part of one layer cycle: who is scored, with which forecast and intent."""
+
+    agents: tuple[AgentDescriptor, ...]
+    memory: tuple[tuple[AgentDescriptor, float], ...]
+    notes: tuple[str, ...]
+    modes: tuple[ForecastMode, ...]
+    records: tuple[str, ...]
+    call: IntentCall | None
+    fallback: FallbackReason | None
+    dists: tuple[IntentDistribution, ...]
+
+
+def perceive(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: ExperimentConfig) -> Perception:
+    """Carry → forecast → serialize → intent → calibrated distributions (no gate: the same for every gate)."""
     notes: list[str] = []
-    if state.last_t is not None and not inp.t > state.last_t:
-        dec = state.last_decision
-        if dec is None:  # nothing decided yet: report the memory as is, never a silent Green
-            dec = gate_step(state.gate, GateInput(0.0, None, ForecastMode.AMBIGUOUS), cfg.gate)[1]
-        return state, LayerOutput(dec, (), (), (), (), None, None,
-                                  (f"skipped:out_of_order t={inp.t} last={state.last_t}",), True)
     if state.last_t is not None and inp.t - state.last_t > cfg.runtime.late_factor * cfg.planner.dt:
         notes.append(f"late:{(inp.t - state.last_t) * 1e3:.0f}ms")
     agents, memory, carry_notes = _carry(state, inp, cfg.runtime.agent_hold_s)
@@ -177,10 +185,37 @@ def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: 
         tau = getattr(intent.model, "tau", cfg.tau) or cfg.tau
         dists = tuple(IntentDistribution.from_logits(a.agent_id, tuple(map(float, z)), tau)
                       for a, z in zip(agents, call.logits, strict=True))
-        k = focal_index(dists, modes, cfg)
-        ginp = GateInput(dists[k].confidence, dists[k].label, modes[k], agents[k].agent_id)
+    return Perception(agents, memory, tuple(notes), modes, records, call, fallback, dists)
+
+
+def _perceive_key(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: ExperimentConfig) -> tuple[object, ...]:
+    """Everything `perceive` reads (the model by identity: one memo serves one model)."""
+    return (state.last_t, state.memory, inp.t, inp.ego, inp.agents, id(intent.model), intent.budget_ms,
+            cfg.forecast, cfg.serializer, cfg.runtime, cfg.planner.dt, cfg.tau)
+
+
+def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: ExperimentConfig,
+               memo: StepMemo | None = None) -> tuple[LayerState, LayerOutput]:
+    """Advance the decision layer by one cycle.
+
+    ``memo`` (batch evaluation only; see `intentgate.cycle.memo`) shares the gate-independent part
+    between runs of one case; a realtime ``intent`` never uses it.
+    """
+    if state.last_t is not None and not inp.t > state.last_t:
+        dec = state.last_decision
+        if dec is None:  # nothing decided yet: report the memory as is, never a silent Green
+            dec = gate_step(state.gate, GateInput(0.0, None, ForecastMode.AMBIGUOUS), cfg.gate)[1]
+        return state, LayerOutput(dec, (), (), (), (), None, None,
+                                  (f"skipped:out_of_order t={inp.t} last={state.last_t}",), True)
+    if memo is None or intent.realtime:
+        p = perceive(state, inp, intent, cfg)
     else:
-        ginp = GateInput(0.0, None, _geometry_mode(modes, inp, cfg), None)
+        p = memo.get("perceive", _perceive_key(state, inp, intent, cfg), lambda: perceive(state, inp, intent, cfg))
+    if p.dists:
+        k = focal_index(p.dists, p.modes, cfg)
+        ginp = GateInput(p.dists[k].confidence, p.dists[k].label, p.modes[k], p.agents[k].agent_id)
+    else:
+        ginp = GateInput(0.0, None, _geometry_mode(p.modes, inp, cfg), None)
     gstate, decision = gate_step(state.gate, ginp, cfg.gate)
-    new = LayerState(gstate, inp.t, memory, decision)
-    return new, LayerOutput(decision, agents, records, modes, dists, call, fallback, tuple(notes))
+    new = LayerState(gstate, inp.t, p.memory, decision)
+    return new, LayerOutput(decision, p.agents, p.records, p.modes, p.dists, p.call, p.fallback, p.notes)

@@ -26,10 +26,11 @@ from collections.abc import Callable
 
 from ..config import ExperimentConfig
 from ..planner import plan
-from ..types import CycleInput, EgoSim, EgoState, PerceptionFrame, RiskState
+from ..types import CommittedTrajectory, CycleInput, EgoSim, EgoState, PerceptionFrame, RiskState
 from .arms import ArmSpec, get_arm
 from .envelope import envelope_check
 from .layer import DeadlineIntent, LayerOutput, layer_step
+from .memo import StepMemo
 from .records import CycleOutcome, CycleState, DecisionRecord, LogRisk
 
 
@@ -48,7 +49,8 @@ def frame_input(cycle: int, t: float, frame: PerceptionFrame, pose: EgoSim, stat
 
 def cycle_step(state: CycleState, inp: CycleInput, arm: str | ArmSpec, cfg: ExperimentConfig,
                intent: DeadlineIntent | None = None, *,
-               clock: Callable[[], float] = time.perf_counter) -> tuple[CycleState, CycleOutcome]:
+               clock: Callable[[], float] = time.perf_counter,
+               memo: StepMemo | None = None) -> tuple[CycleState, CycleOutcome]:
     """Advance the whole decision layer + planner + envelope by one cycle.
 
     Args:
@@ -58,6 +60,8 @@ def cycle_step(state: CycleState, inp: CycleInput, arm: str | ArmSpec, cfg: Expe
         cfg: the experiment configuration (its content hash identifies the decisions).
         intent: the deadline-wrapped intent model; required by arms that run the decision layer.
         clock: seconds, for the recorded compute / envelope durations.
+        memo: batch evaluation only (`intentgate.cycle.memo`): shares the pure, gate-independent parts
+            between runs of one case; decisions are unchanged, recorded durations become lookups.
 
     Raises:
         ValueError: unknown arm, missing pose, or missing intent model for a gated arm.
@@ -71,17 +75,27 @@ def cycle_step(state: CycleState, inp: CycleInput, arm: str | ArmSpec, cfg: Expe
     layer_state, out = state.layer, None
     if spec.decision_layer:
         assert intent is not None
-        layer_state, out = layer_step(state.layer, inp, intent, cfg)
+        layer_state, out = layer_step(state.layer, inp, intent, cfg, memo)
     gated = spec.gating and out is not None and out.decision.raised
-    traj = plan(inp.pose, inp.lane_center_offset, gated, cfg.planner)
+    pose = inp.pose
+    if memo is None:
+        traj, rounded = _plan(pose, inp.lane_center_offset, gated, cfg)
+    else:
+        traj, rounded = memo.get("plan", (pose, inp.lane_center_offset, gated, cfg.planner),
+                                 lambda: _plan(pose, inp.lane_center_offset, gated, cfg))
     compute_ms = (clock() - t_start) * 1e3
     t_env = clock()
     reject = spec.envelope and envelope_check(traj, _envelope_risk(spec, out), cfg.envelope)
     envelope_ms = (clock() - t_env) * 1e3
-    record = DecisionRecord(LogRisk.of(out.decision if out is not None else None), gated, reject,
-                            tuple(round(v, 6) for v in traj.y))
+    record = DecisionRecord(LogRisk.of(out.decision if out is not None else None), gated, reject, rounded)
     new = CycleState(layer_state, inp.lane_center_offset, traj.lateral_rate, state.cycles + 1)
     return new, CycleOutcome(inp.cycle, inp.t, spec.name, out, traj, record, compute_ms, envelope_ms)
+
+
+def _plan(pose: EgoSim, lane: float, gated: bool, cfg: ExperimentConfig
+          ) -> tuple[CommittedTrajectory, tuple[float, ...]]:
+    traj = plan(pose, lane, gated, cfg.planner)
+    return traj, tuple(round(v, 6) for v in traj.y)
 
 
 def _envelope_risk(spec: ArmSpec, out: LayerOutput | None) -> RiskState:

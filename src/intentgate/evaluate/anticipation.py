@@ -104,6 +104,12 @@ class FusedFit:
     theta: float
     train_j: float
     val_j: float
+    grid: tuple[tuple[float, float, float], ...] = ()  # (λ, w, best train J) of every grid point
+
+    @property
+    def is_full(self) -> bool:
+        """The fit chose no geometric weight and λ = 1: the fused score is then the full score itself."""
+        return self.weight == 0.0 and self.lam == 1.0
 
     def gate_changes(self) -> dict[str, float]:
         return {"lam": self.lam, "fused_weight": self.weight, "theta_on": self.theta}
@@ -114,10 +120,12 @@ def fit_fused(train: TrackSet, val: TrackSet, base: ExperimentConfig, sc: SweepC
     """Grid-search (λ, w) on train by best J, then θ by best J on val."""
     grid = sc.grid()
     best: tuple[float, float, float] | None = None
+    surface: list[tuple[float, float, float]] = []
     for lam in lams:
         for w in weights:
             cfg = sweep_gate(base, sc).with_gate(score="fused", lam=lam, fused_weight=w)
             j = best_youden(theta_sweep(gate_scores(train, cfg), grid)).j
+            surface.append((float(lam), float(w), round(float(j), 6)))
             if best is None or j > best[0] + 1e-12:
                 best = (j, lam, w)
     assert best is not None
@@ -125,7 +133,7 @@ def fit_fused(train: TrackSet, val: TrackSet, base: ExperimentConfig, sc: SweepC
     cfg = sweep_gate(base, sc).with_gate(score="fused", lam=lam, fused_weight=w)
     pt = best_youden(theta_sweep(gate_scores(val, cfg), grid))
     theta = max(pt.theta, cfg.gate.yellow_offset + 1e-6)
-    return FusedFit(lam, w, round(theta, 6), round(j_tr, 6), round(pt.j, 6))
+    return FusedFit(lam, w, round(theta, 6), round(j_tr, 6), round(pt.j, 6), tuple(surface))
 
 
 @dataclass(frozen=True, slots=True)

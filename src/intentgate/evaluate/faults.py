@@ -147,9 +147,11 @@ def _metrics(spec: RunSpec, res: Any, case: ReplayCase, injected: bool, dt: floa
 def evaluate_case(case: ReplayCase, control: ReplayCase, specs: Sequence[RunSpec], model: IntentModel,
                   eval_hash: str) -> CaseResult:
     """Run every spec on the injected case and on its uninjected control."""
+    from ..cycle.memo import StepMemo
     from ..replay.harness import compute_anchors
     from .replay import replay_case
 
+    memo = StepMemo()  # one per case: its runs share every cycle until their paths diverge
     runs: list[RunMetrics] = []
     onset = exit_s = None
     dt = specs[0].cfg.planner.dt
@@ -158,7 +160,7 @@ def evaluate_case(case: ReplayCase, control: ReplayCase, specs: Sequence[RunSpec
             if not injected and (spec.arm not in CONTROL_ARMS or spec.variant != "full" or
                                  spec.eligibility != "deployed"):
                 continue  # the control measures the configurations' false triggers (the nominal set the ablation's)
-            res = replay_case(c, spec.cfg, spec.arm, model)
+            res = replay_case(c, spec.cfg, spec.arm, model, memo)
             if injected and spec.arm == "baseline" and onset is None and exit_s is None:
                 a = compute_anchors(c, res, spec.cfg)
                 onset, exit_s = a.drift_onset_s, a.corridor_exit_s

@@ -48,8 +48,12 @@ class MemoIntent:
         return np.stack([self._cache[r] for r in records])
 
 
-def replay_case(case: Any, cfg: ExperimentConfig, arm: str, model: IntentModel) -> Any:
-    """One closed-loop replay of ``case`` under ``cfg`` and ``arm`` (the replay harness's step)."""
+def replay_case(case: Any, cfg: ExperimentConfig, arm: str, model: IntentModel, memo: Any = None) -> Any:
+    """One closed-loop replay of ``case`` under ``cfg`` and ``arm`` (the replay harness's step).
+
+    ``memo``: a `intentgate.cycle.memo.StepMemo` shared by the runs of one case (same decisions,
+    computed once per distinct input).
+    """
     from ..replay.harness import run_replay
 
-    return run_replay(case, cfg, arm, model)
+    return run_replay(case, cfg, arm, model, memo=memo)

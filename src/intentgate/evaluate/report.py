@@ -186,9 +186,11 @@ def _speed(ev: Evaluation) -> list[Block]:
              f"memoised by record text: {ev.cache.get('model_hits', 0)} hits in the main process). "
              if cpu else "All per-case results came from a cache written before the costs were recorded. ")
     return [("h2", "Speed"),
-            ("p", share + f"Median wall clock per Full cycle {ev.extra.get('stats_median_compute_ms', 0.0):.2f} ms. "
-                  "What is not the model is the per-cycle Python step (planner rollout, ego-relative descriptor "
-                  "copies, softmax per agent, serializer)."),
+            ("p", share + f"Median wall clock per Full cycle of the main case ({PRIMARY_CONFIG}, unmemoised): "
+                  f"{ev.extra.get('stats_median_compute_ms', 0.0):.2f} ms. The runs of one fault-injection case "
+                  "share a step memo (the ego-relative frame, the forecast → serializer → intent part and the "
+                  "planner rollout are computed once per distinct input; the gate runs per run), so what is not "
+                  "the model is the per-cycle Python step of the distinct cycles."),
             ("table", ["stage", "s"], rows)]
 
 
@@ -334,6 +336,20 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
         B += [("h3", "Does geometry-only beat the model at matched FP? (paper: 0.800 vs 0.234, FP 0.093)"),
               ("table", ["model", "matched FP (full / geometry)", "full det", "geometry-only det", "geometry wins",
                          "full best J", "geometry best J", "fused (deployed) det / FP"], rows)]
+    if ev.fused.grid:
+        lams = sorted({g[0] for g in ev.fused.grid})
+        ws = sorted({g[1] for g in ev.fused.grid})
+        jv = {(g[0], g[1]): g[2] for g in ev.fused.grid}
+        B += [("h3", "Fused score fit (ours, docs/spec.md §10.3): best Youden J on the train tracks per (λ, w)"),
+              ("p", f"s = (1 − c) + λ·d + w·geo under {PRIMARY_CONFIG} (deployed). Chosen λ = {ev.fused.lam}, "
+                    f"w = {ev.fused.weight} (train J {ev.fused.train_j:.3f}); θ_on = {ev.fused.theta} from val "
+                    f"(J {ev.fused.val_j:.3f})."
+                    + (" The fit chose the full score itself (λ = 1, w = 0): on the train tracks neither a "
+                       "geometric weight nor another λ separates conflict tracks better, so the fused rows repeat "
+                       "the full rows." if ev.fused.is_full else "")
+                    + " A flat surface means the geometric cue adds little beyond (1 − c) and d on train."),
+              ("table", ["λ \\ w", *[f"{w:g}" for w in ws]],
+               [[f"{lam:g}", *[f"{jv[(lam, w)]:.3f}" if (lam, w) in jv else "–" for w in ws]] for lam in lams])]
     B.append(("img", _fig_roc(ev, figdir / "roc.png"), "θ sweep (ROC) per score variant"))
     B.append(("img", _fig_reliability(ev, figdir / "reliability.png"), "Reliability diagram of the intent model"))
     # ablation on the fault-injection corpus

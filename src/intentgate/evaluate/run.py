@@ -60,8 +60,7 @@ class Evaluation:
     def contract(self) -> dict[str, Any]:
         return {"model": self.model_id, "config_hash": self.config_hash, "split": self.split,
                 "false_triggers": self.false_triggers,
-                "anticipation": [{k: (v if v is not None else float("nan")) if k == "lead_s" else v
-                                  for k, v in asdict(r).items()
+                "anticipation": [{k: v for k, v in asdict(r).items()
                                   if k in ("variant", "eligibility", "theta", "detection", "fp", "anticipated",
                                            "lead_s", "matched_fp")} for r in self.anticipation],
                 "fault_injection": self.fault_injection, "prereg": self.prereg}
@@ -174,13 +173,12 @@ def fault_block(cases: Sequence[CaseResult], skipped: Sequence[Skipped]) -> dict
     s = fi_summary(cases, PRIMARY_CONFIG, PRIMARY_ARM)
     n = len(cases)
     base_exit = sum(1 for c in cases if (b := c.run(GATE_FREE, "baseline", True)) is not None and b.exited)
-    nan = float("nan")
     return {"cases": n, "skipped": len(skipped), "by_source": dict(sorted(Counter(c.source for c in cases).items())),
             "baseline_exit_rate": round(rate(base_exit, n), 6), "gate_detection_rate": s["gate_detection_rate"],
             "gate_before_exit_rate": s["gate_before_exit_rate"],
-            "median_lead_to_exit_ms": s["median_lead_to_exit_ms"] if s["median_lead_to_exit_ms"] is not None else nan,
+            "median_lead_to_exit_ms": s["median_lead_to_exit_ms"],
             "containment_rate": s["containment_rate"],
-            "median_red_clear_ms": s["median_red_clear_ms"] if s["median_red_clear_ms"] is not None else nan,
+            "median_red_clear_ms": s["median_red_clear_ms"],
             "uninjected_false_trigger_rate": s["uninjected_false_trigger_rate"]}
 
 
@@ -397,6 +395,9 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
                     configs=ec.configs, variants=ec.variants, eligibilities=ec.eligibilities,
                     injection=f"{ec.injection.offset_m():.2f} m toward the interaction side for "
                               f"{ec.injection.duration_s} s from {ec.injection.delay_frames} frame(s) after t0")
+    # per-cycle compute from the main case's unmemoised Full replays (fault-injection runs share a
+    # StepMemo, so their recorded durations are lookups, not compute)
+    full_runs = main.results.get((PRIMARY_CONFIG, "full"), ())
     ev.extra["stats_median_compute_ms"] = statistics.median(
-        [r.compute_ms_median for c in cases for r in c.runs if r.arm == "full"] or [0.0])
+        [ms for r in full_runs for ms in r.compute_ms] or [0.0])
     return ev

@@ -40,6 +40,7 @@ from ..cycle import (
     frame_input,
     get_arm,
 )
+from ..cycle.memo import StepMemo
 from ..intent import IntentModel
 from ..scenarios import Case
 from ..types import PerceptionFrame
@@ -109,16 +110,24 @@ def n_cycles(case: Case, cfg: ExperimentConfig) -> int:
 
 
 def closed_loop(case: Case, cfg: ExperimentConfig, arm: str | ArmSpec, intent: DeadlineIntent, *,
-                clock: Callable[[], float] = time.perf_counter) -> Iterator[SimCycle]:
-    """Step the cycle over a case and execute each committed horizon (the ego starts on the trusted centre)."""
+                clock: Callable[[], float] = time.perf_counter, memo: StepMemo | None = None) -> Iterator[SimCycle]:
+    """Step the cycle over a case and execute each committed horizon (the ego starts on the trusted centre).
+
+    ``memo`` (batch evaluation; `intentgate.cycle.memo`) shares the pure parts between runs of the case.
+    """
     spec = get_arm(arm)
     pc = cfg.planner
     pose = EgoSim(0.0, 0.0, 0.0, case.ego_speed)
     state = CycleState()
     for k in range(n_cycles(case, cfg)):
         t = k * pc.dt
-        inp = frame_input(k, t, frame_at(case.frames, t), pose, state)
-        state, out = cycle_step(state, inp, spec, cfg, intent, clock=clock)
+        fr = frame_at(case.frames, t)
+        if memo is None:
+            inp = frame_input(k, t, fr, pose, state)
+        else:  # the frame is kept in the value so that its id cannot be reused while the memo lives
+            key = (id(fr), k, pose, state.lane_center, state.committed_rate)
+            inp = memo.get("frame", key, lambda: (fr, frame_input(k, t, fr, pose, state)))[1]  # noqa: B023
+        state, out = cycle_step(state, inp, spec, cfg, intent, clock=clock, memo=memo)
         pose_after, ys = execute(out.trajectory, pose, pc)
         yield SimCycle(inp, out, pose_after, tuple(ys))
         pose = pose_after
@@ -163,8 +172,11 @@ class _Collector:
 
 def run_replay(case: Case, cfg: ExperimentConfig, arm: str | ArmSpec, model: IntentModel, *,
                realtime: bool = False, log_path: Path | None = None,
-               clock: Callable[[], float] = time.perf_counter) -> ReplayResult:
+               clock: Callable[[], float] = time.perf_counter, memo: StepMemo | None = None) -> ReplayResult:
     """Replay one case under one config and arm; optionally write the per-cycle JSONL log.
+
+    ``memo``: share the pure parts of the cycle with other runs of the same case (batch evaluation
+    only: decisions are identical, the recorded compute times of memoised cycles are lookups).
 
     Raises:
         ValueError: unknown arm.
@@ -182,7 +194,7 @@ def run_replay(case: Case, cfg: ExperimentConfig, arm: str | ArmSpec, model: Int
                                   "realtime": realtime, "dt": pc.dt})
     acc = _Collector(k0, cfg.envelope.half_width, pc.step_s)
     try:
-        for c in closed_loop(case, cfg, spec, intent, clock=clock):
+        for c in closed_loop(case, cfg, spec, intent, clock=clock, memo=memo):
             acc.add(c)
             if log is not None:
                 log.write_row(cycle_log_row(c.inp, c.outcome, c.pose_after, cfg_hash, model.model_id))

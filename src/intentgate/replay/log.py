@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -81,13 +82,29 @@ class JsonlLog:
         self._fh.close()
 
 
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, ±inf: "no value") replaced by None, so that the file is
+    standard JSON (``null``) that every parser reads.
+
+    >>> json_safe({"a": float("nan"), "b": [1.0, float("inf")], "c": (2, "x")})
+    {'a': None, 'b': [1.0, None], 'c': [2, 'x']}
+    """
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON via a temp file + rename (never a truncated result)."""
+    """Write standard JSON (non-finite floats as ``null``) via a temp file + rename (never a truncated result)."""
     path = Path(path)
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, indent=2)
+        json.dump(json_safe(obj), fh, indent=2, allow_nan=False)
         fh.write("\n")
     os.replace(tmp, path)
