@@ -188,7 +188,8 @@ def perceive(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: Ex
     return Perception(agents, memory, tuple(notes), modes, records, call, fallback, dists)
 
 
-def _perceive_key(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: ExperimentConfig) -> tuple[object, ...]:
+def _perceive_key(state: LayerState, inp: CycleInput, intent: DeadlineIntent,
+                  cfg: ExperimentConfig) -> tuple[object, ...]:
     """Everything `perceive` reads (the model by identity: one memo serves one model)."""
     return (state.last_t, state.memory, inp.t, inp.ego, inp.agents, id(intent.model), intent.budget_ms,
             cfg.forecast, cfg.serializer, cfg.runtime, cfg.planner.dt, cfg.tau)
