@@ -21,7 +21,7 @@ from ..config import get_config
 from . import paper
 from .config import PRIMARY_CONFIG
 from .faults import GATE_FREE
-from .run import Evaluation, config_label, fi_summary, triggers_of
+from .run import Evaluation, clean_cases, config_label, fi_summary, triggers_of
 
 Block = tuple[Any, ...]
 
@@ -244,6 +244,20 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
                         "gate before onset", "median lead to onset ms", "env after t0 ms", "contained",
                         "Red ms", "Red clear ms", "Red never cleared", "control Red"], rows))
     rows = []
+    for cfg in ev.extra.get("configs", ("v1", "v2a", "v2b")):
+        clean = clean_cases(ev.cases, cfg)
+        s = fi_summary(clean, cfg, "full")
+        rows.append([cfg, f"{len(clean)}/{len(ev.cases)}", f"{s['baseline_exits']}/{len(clean)}",
+                     _f(s["gate_detection_rate"], pct=True), f"{s['gate_before_exit']}/{s['baseline_exits']}",
+                     _f(s["median_lead_to_exit_ms"], 0), f"{s['before_onset']}/{s['with_onset']}",
+                     _f(s["containment_rate"], pct=True), _f(s["median_red_clear_ms"], 0)])
+    B += [("h3", "Detections attributable to the disturbance (Full arm, clean cases)"),
+          ("p", "A clean case is one whose uninjected control never goes Red under that configuration and whose "
+                "injected run is not Red at t0: there every Red is a response to the disturbance, so these rows "
+                "measure detection without the pre-existing triggers counted above."),
+          ("table", ["cfg", "clean cases", "Baseline exits", "gate", "gate before exit", "median lead to exit ms",
+                     "gate before onset", "contained", "Red clear ms"], rows)]
+    rows = []
     for src in sorted(fi["by_source"]):
         cs = [x for x in ev.cases if x.source == src]
         s = fi_summary(cs, PRIMARY_CONFIG, "full")
@@ -443,6 +457,13 @@ def write_report(ev: Evaluation, out: Path) -> dict[str, Path]:
                 for t in cnt.anatomy:
                     w.writerow([cnt.config, cnt.variant, cnt.eligibility, t.scene_id, t.t, t.agent_id, t.label,
                                 t.confidence, t.pi_pred, t.s_bar, t.uncertain_before, t.routed_uncertain])
+    clean = {}
+    for cfg in ev.extra.get("configs", ("v1", "v2a", "v2b")):
+        cs = clean_cases(ev.cases, cfg)
+        summ = fi_summary(cs, cfg, "full")
+        clean[cfg] = {k: summ[k] for k in ("baseline_exits", "gate_detection_rate", "gate_before_exit_rate",
+                                          "median_lead_to_exit_ms", "containment_rate")} | {"cases": len(cs)}
     write_json_atomic(out / "results.json", {**ev.contract(), "fused": asdict(ev.fused), "timings": ev.timings,
-                                             "cache": ev.cache, "cases": [c.to_json() for c in ev.cases]})
+                                             "clean_cases": clean, "cache": ev.cache,
+                                             "cases": [c.to_json() for c in ev.cases]})
     return {"md": out / "index.md", "html": out / "index.html"}

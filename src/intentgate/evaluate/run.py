@@ -168,6 +168,21 @@ def fi_summary(cases: Sequence[CaseResult], config: str, arm: str, variant: str 
             "leads_exit_ms": leads_exit, "leads_onset_ms": leads_onset, "red_ms": reds, "red_clear": clears}
 
 
+def clean_cases(cases: Sequence[CaseResult], config: str, dt: float = 0.1) -> list[CaseResult]:
+    """Cases whose uninjected control (Full, ``config``) never goes Red and whose injected Full run is not
+    already Red at t0: every Red there answers the disturbance."""
+    out = []
+    for c in cases:
+        ctl = c.run(config, "full", False)
+        r = c.run(config, "full", True)
+        if ctl is None or r is None or ctl.any_red:
+            continue
+        if r.gate_cycle is not None and r.gate_cycle == int(round(c.t0_s / dt)):
+            continue
+        out.append(c)
+    return out
+
+
 def fault_block(cases: Sequence[CaseResult], skipped: Sequence[Skipped]) -> dict[str, Any]:
     """The contract's fault_injection block (primary config, Full arm)."""
     s = fi_summary(cases, PRIMARY_CONFIG, PRIMARY_ARM)
