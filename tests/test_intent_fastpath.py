@@ -92,3 +92,26 @@ def test_export_failure_falls_back_to_torch_with_a_reason(cache, adapter_v3, tin
     assert "simulated exporter failure" in capsys.readouterr().err
     assert m.describe()["fallback_reason"] == m.fallback_reason
     assert m.logits(_cycle_v3(2)).shape == (2, 5)
+
+
+def test_truncated_base_trains_loads_and_exports(cache, tmp_path, tiny_dir, corpus) -> None:  # noqa: F811
+    """An adapter trained on the bottom N layers runs on those only, in torch and in the ONNX export."""
+    from intentgate.intent.lm import read_adapter_meta
+    from intentgate.intent.train import train
+    from test_intent_v3 import TINY_V3
+
+    cfg = dataclasses.replace(TINY_V3, base_layers=1, max_steps=3)
+    assert cfg.content_hash() != TINY_V3.content_hash()  # a truncated adapter is another configuration
+    assert dataclasses.replace(TINY_V3, base_layers=0).content_hash() == TINY_V3.content_hash()  # old hashes kept
+    out = tmp_path / "trunc"
+    train(cfg, corpus, out, base=tiny_dir, progress=False)
+    assert read_adapter_meta(out)["config"]["base_layers"] == 1
+    ref = LMIntentModel(adapter=out, base=tiny_dir, options=TORCH)
+    assert len(ref.model.model.layers) == 1 and ref.model.config.num_hidden_layers == 1
+    fast = LMIntentModel(adapter=out, base=tiny_dir, options=ORT)
+    assert fast.runtime == "ort"
+    recs = _cycle_v3(3)
+    np.testing.assert_allclose(fast.logits(recs), ref.logits(recs), atol=1e-4)
+    np.testing.assert_allclose(ref.logits(recs), ref.logits_naive(recs), atol=1e-4)
+    with pytest.raises(ValueError, match="base_layers"):
+        dataclasses.replace(TINY_V3, base_layers=1, lora_layers=2)

@@ -52,6 +52,12 @@ def register(subparsers: Any) -> None:
     t.add_argument("--warmup-steps", type=int, default=None, help=f"LR warm-up steps (default: {tc.warmup_steps})")
     t.add_argument("--lora-layers", type=int, default=None,
                    help=f"LoRA on the top N decoder layers only, 0 = all (default: {tc.lora_layers})")
+    t.add_argument("--target-modules", default=None,
+                   help="comma-separated projections that get LoRA, e.g. q_proj,k_proj,v_proj,o_proj,gate_proj,"
+                        f"up_proj,down_proj (default: {','.join(tc.target_modules)})")
+    t.add_argument("--base-layers", type=int, default=None,
+                   help="keep only the bottom N decoder layers of the base, 0 = all; N/L of the compute per "
+                        f"token at train and inference time (default: {tc.base_layers})")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
     t.add_argument("--eval-every", type=int, default=0,
@@ -258,10 +264,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
                       ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
-                      ("lora_layers", "lora_layers")):
+                      ("lora_layers", "lora_layers"), ("base_layers", "base_layers")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v
+    if args.target_modules:
+        changes["target_modules"] = tuple(m.strip() for m in args.target_modules.split(",") if m.strip())
     if args.base is not None:
         changes["base"] = Path(args.base).name if Path(args.base).is_dir() else args.base
     cfg = dataclasses.replace(TRAIN_V3 if args.preset == "v3" else TrainConfig(), **changes)

@@ -213,6 +213,30 @@ def label_token_ids(tokenizer: Any, prompt: PromptConfig) -> LabelTokens:
     return LabelTokens(tuple(ids), tuple(single))
 
 
+def truncate_layers(model: Any, n: int) -> Any:
+    """Keep only the bottom ``n`` decoder layers of a causal LM in place (``n`` = 0: all); returns it.
+
+    The final norm and the head stay: the truncated model reads its answer from layer ``n``'s output,
+    and LoRA trained on it learns to. The config's ``num_hidden_layers`` (and per-layer lists such as
+    ``layer_types``) follow, so the fingerprint, the KV cache and the ONNX export all see ``n`` layers.
+    """
+    if n <= 0:
+        return model
+    dec = backbone(model)
+    have = len(dec.layers)
+    if n > have:
+        raise ValueError(f"base_layers={n} but the base has {have} decoder layers")
+    if n < have:
+        import torch
+
+        dec.layers = torch.nn.ModuleList(list(dec.layers)[:n])
+        model.config.num_hidden_layers = n
+        lt = getattr(model.config, "layer_types", None)
+        if isinstance(lt, list) and len(lt) >= n:
+            model.config.layer_types = lt[:n]
+    return model
+
+
 def base_fingerprint(model_config: Any, tokens: LabelTokens) -> str:
     """Identity of a base model for adapter matching: architecture fields + label token ids."""
     d = model_config.to_dict()
@@ -394,6 +418,8 @@ class LMIntentModel:
         self.dtype = torch.float32 if self.options.int8 else resolve_dtype(self.options.dtype)
         self.tokenizer = transformers.AutoTokenizer.from_pretrained(base_dir)
         model = transformers.AutoModelForCausalLM.from_pretrained(base_dir, dtype=torch.float32)
+        if self.meta is not None:  # an adapter trained on the bottom N layers runs on those only
+            truncate_layers(model, int(self.meta["config"].get("base_layers", 0)))
         self.tokens = label_token_ids(self.tokenizer, self.prompt)
         fp = base_fingerprint(model.config, self.tokens)
         self.adapter_name = "none"

@@ -90,10 +90,15 @@ class TrainConfig:
     autocast_bf16: bool = True  # bf16 autocast where supported (fp32 master weights)
     prompt: PromptConfig = field(default_factory=PromptConfig)
     lora_layers: int = 0  # LoRA on the top N decoder layers only (0: every layer); backward stops below them
+    base_layers: int = 0  # keep only the bottom N decoder layers of the base (0: all): N/L of the compute
 
     def __post_init__(self) -> None:
         if self.lora_layers < 0:
             raise ValueError(f"lora_layers must be >= 0, got {self.lora_layers}")
+        if self.base_layers < 0:
+            raise ValueError(f"base_layers must be >= 0, got {self.base_layers}")
+        if self.base_layers and self.lora_layers > self.base_layers:
+            raise ValueError(f"lora_layers={self.lora_layers} exceeds base_layers={self.base_layers}")
         if self.loss not in ("label", "vocab"):
             raise ValueError(f"loss must be 'label' or 'vocab', got {self.loss!r}")
         if self.class_weighting not in ("none", "sqrt_inv"):
@@ -140,7 +145,7 @@ class TrainConfig:
 
 
 #: TrainConfig fields added after adapters were shipped, with the default that leaves old hashes unchanged.
-ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0}
+ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0}
 
 #: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")

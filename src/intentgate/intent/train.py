@@ -39,6 +39,7 @@ from .lm import (
     pad_right,
     resolve_base,
     set_threads,
+    truncate_layers,
 )
 from .lmconfig import DEFAULT_BASE, TRAIN_V3, PromptConfig, TrainConfig, column_serializer
 
@@ -167,6 +168,7 @@ def build_lora_model(cfg: TrainConfig, base: str | os.PathLike[str] | None = Non
         model = transformers.AutoModelForCausalLM.from_pretrained(base_dir, dtype=torch.float32)
     else:
         base_id = cfg.base
+    truncate_layers(model, cfg.base_layers)
     torch.manual_seed(cfg.seed)
     n_layers = int(model.config.num_hidden_layers)
     if cfg.lora_layers > n_layers:
