@@ -21,8 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores; lm: 1)")
     p.add_argument("--data", default=None, help="data root the corpus was built from (default: found)")
     p.add_argument("--main-replays", type=int, default=10, help="replays of the main case (docs/spec.md §8: 10)")
-    p.add_argument("--compare-models", default="classical,heuristic",
-                   help="comma-separated intent models whose anticipation rows are added (e.g. lm,classical,heuristic)")
+    p.add_argument("--compare-models", default="classical,gbm,heuristic",
+                   help="comma-separated intent models whose anticipation rows are added: lm, classical, "
+                        "gbm (fitted on the corpus), heuristic (default: %(default)s)")
     p.add_argument("--max-files", type=int, default=None, help="only the first N data files (a quick look)")
     p.add_argument("--out", required=True, help="report folder (index.md, index.html, cache/)")
     p.add_argument("--json", default=None, help="write the contract JSON here")

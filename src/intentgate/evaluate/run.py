@@ -249,8 +249,11 @@ def prereg_verdicts(ft: list[dict[str, Any]], cases: Sequence[CaseResult], main:
 
 
 def compare_models(tables: Any, names: Sequence[str], split: str, ec: EvalConfig, cache: Path,
-                   quiet: bool = False) -> dict[str, dict[str, Any]]:
-    """Anticipation rows (and the fused fit) for other intent models, cached per model id under ``cache``."""
+                   quiet: bool = False, corpus: Path | None = None) -> dict[str, dict[str, Any]]:
+    """Anticipation rows (and the fused fit) for other intent models, cached per model id under ``cache``.
+
+    ``gbm`` (no model is shipped) is fitted on ``corpus``'s train split first.
+    """
     import json
 
     from ..intent import create_model
@@ -260,7 +263,8 @@ def compare_models(tables: Any, names: Sequence[str], split: str, ec: EvalConfig
     base = get_config(PRIMARY_CONFIG)
     for name in names:
         t = time.perf_counter()
-        model = MemoIntent(create_model(name))
+        kw = {"corpus": str(corpus)} if name == "gbm" and corpus is not None else {}
+        model = MemoIntent(create_model(name, **kw))
         key = content_hash((model.model_id, tables.config_hash, ec.content_hash(), split))
         path = Path(cache) / "anticipation" / f"{key}.json"
         try:
@@ -360,7 +364,8 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     rel = reliability(tables.windows, model, "val")
     timings["anticipation_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    others = compare_models(tables, [m for m in compare if m != model_name], split, ec, out / "cache", quiet)
+    others = compare_models(tables, [m for m in compare if m != model_name], split, ec, out / "cache", quiet,
+                            corpus=corpus)
     others[model.model_id] = {"rows": [asdict(r) for r in rows], "fused": asdict(fused)}
     timings["compare_models_s"] = time.perf_counter() - t
     # replays + open-loop scoring per data file
