@@ -618,6 +618,16 @@ def update_adapter_meta(out: Path, **changes: Any) -> dict[str, Any]:
     return meta
 
 
+def _depth(cfg: dict[str, Any]) -> str:
+    """Which decoder layers the adapter runs on and adapts (``base_layers`` / ``lora_layers``), as text."""
+    parts = []
+    if cfg.get("base_layers"):
+        parts.append(f"the base truncated to its bottom {cfg['base_layers']} decoder layers")
+    if cfg.get("lora_layers"):
+        parts.append(f"LoRA on the top {cfg['lora_layers']} " + ("of them" if parts else "decoder layers"))
+    return f" ({'; '.join(parts)})" if parts else ""
+
+
 def write_model_card(out: Path) -> None:
     """``model_card.json`` + ``README.md`` from the adapter metadata."""
     meta = json.loads((out / ADAPTER_META).read_text())
@@ -627,7 +637,7 @@ def write_model_card(out: Path) -> None:
         "base_model": meta["base_id"],
         "base_licence": BASE_LICENCES.get(meta["base_id"], "see the base model's own licence"),
         "adapter": "LoRA r={lora_r} alpha={lora_alpha} on {mods}".format(
-            mods="/".join(meta["config"]["target_modules"]), **meta["config"]),
+            mods="/".join(meta["config"]["target_modules"]), **meta["config"]) + _depth(meta["config"]),
         "config_hash": meta["config_hash"],
         "corpus_hash": meta.get("corpus_hash"),
         "record_column": meta["config"]["record_column"],
@@ -670,6 +680,8 @@ def write_model_card(out: Path) -> None:
                       for rt, v in card["metrics_by_runtime"].items()]
     else:
         lines.append("not calibrated yet (`intentgate intent calibrate`)")
+    if meta.get("notes"):
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in meta["notes"]]
     if curve:
         lines += ["", "## Training curve", "", f"![val loss](loss_curve.png) — {len(curve)} evaluations, last at "
                   f"step {curve[-1]['step']}: val loss {curve[-1]['val_loss']:.4f}, val accuracy "
