@@ -62,7 +62,7 @@ def test_cli_contract(tmp_path, capsys):
     assert set(r["anchors"]) == {"t0_s", "drift_onset_s", "corridor_exit_s"}
     keys = {"config", "arm", "replays", "exits", "repaired", "identical_decisions", "gate_cycle",
             "latency_ms_mean", "latency_ms_std", "gate_after_onset_ms", "gate_before_exit_ms", "config_hash",
-            "triggers", "triggers_per_min", "yellow_frac", "red_frac",
+            "triggers", "triggers_per_min", "yellow_frac", "red_frac", "deadline_misses", "cycles",
             "model_calls", "model_fallbacks", "model_fallback_rate"}  # per-row intent fallbacks (replay/cli.py)
     assert len(r["rows"]) == 12 and all(set(row) == keys for row in r["rows"])
     assert (tmp_path / "figs" / "timeline.png").stat().st_size > 10_000

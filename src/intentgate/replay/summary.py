@@ -34,6 +34,9 @@ class ArmRow:
     triggers_per_min: float | None
     yellow_frac: float | None  # fraction of cycles Yellow
     red_frac: float | None  # fraction of cycles Red
+    deadline_misses: int | None = None  # intent calls over budget, summed over replays (None: no model);
+    # under --realtime each one made its cycle fall back to the geometry-only cue
+    cycles: int = 0  # cycles, summed over replays
 
 
 def check_replay_determinism(results: Sequence[ReplayResult]) -> bool:
@@ -89,11 +92,17 @@ def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: Experiment
                   _rnd(mean), _rnd(std), _rnd(after), _rnd(before), cfg.content_hash(), trig,
                   round(trig / minutes, 3) if trig is not None and minutes else None,
                   round(r0.risk.count(LogRisk.YELLOW) / r0.cycles, 4) if has_gate else None,
-                  round(r0.risk.count(LogRisk.RED) / r0.cycles, 4) if has_gate else None)
+                  round(r0.risk.count(LogRisk.RED) / r0.cycles, 4) if has_gate else None,
+                  sum(r.deadline_misses for r in results) if has_gate else None, sum(r.cycles for r in results))
 
 
 def _opt(v: float | None, scale: float, width: int, digits: int) -> str:
     return f"{'-':>{width}}" if v is None else f"{v * scale:>{width}.{digits}f}"
+
+
+def _miss(r: ArmRow) -> str:
+    """Intent calls over the budget / cycles (under --realtime: geometry-only fallbacks)."""
+    return "-" if r.deadline_misses is None else f"{r.deadline_misses}/{r.cycles}"
 
 
 def format_table(exp: Experiment) -> str:
@@ -108,7 +117,8 @@ def format_table(exp: Experiment) -> str:
     lines = [f"scenario {exp.scenario}  model {exp.model_id}",
              f"anchors: t0 {a.t0_s} s | drift onset t0+{ms(onset)} | corridor exit t0+{ms(exit_)}",
              f"{'cfg':<5} {'arm':<14} {'exit':>6} {'repaired':>9} {'latency after t0':>20} "
-             f"{'vs onset':>10} {'before exit':>12} {'same':>5} {'trig/min':>8} {'Y%':>5} {'R%':>5}  hash"]
+             f"{'vs onset':>10} {'before exit':>12} {'same':>5} {'trig/min':>8} {'Y%':>5} {'R%':>5} {'over budget':>11}"
+             "  hash"]
     for r in exp.rows:
         lat = "n/a" if r.latency_ms_mean is None else f"{r.latency_ms_mean:.1f} ± {r.latency_ms_std:.1f} ms"
         aft = "" if r.gate_after_onset_ms is None else f"{r.gate_after_onset_ms:+.1f}"
@@ -116,5 +126,6 @@ def format_table(exp: Experiment) -> str:
         lines.append(f"{r.config:<5} {r.arm:<14} {f'{r.exits}/{r.replays}':>6} "
                      f"{'yes' if r.repaired else 'no':>9} {lat:>20} {aft:>10} {bef:>12} "
                      f"{'yes' if r.identical_decisions else 'NO':>5} {_opt(r.triggers_per_min, 1.0, 8, 2)} "
-                     f"{_opt(r.yellow_frac, 100.0, 5, 1)} {_opt(r.red_frac, 100.0, 5, 1)}  {r.config_hash}")
+                     f"{_opt(r.yellow_frac, 100.0, 5, 1)} {_opt(r.red_frac, 100.0, 5, 1)} {_miss(r):>11}"
+                     f"  {r.config_hash}")
     return "\n".join(lines)
