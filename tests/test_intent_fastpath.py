@@ -115,3 +115,16 @@ def test_truncated_base_trains_loads_and_exports(cache, tmp_path, tiny_dir, corp
     np.testing.assert_allclose(ref.logits(recs), ref.logits_naive(recs), atol=1e-4)
     with pytest.raises(ValueError, match="base_layers"):
         dataclasses.replace(TINY_V3, base_layers=1, lora_layers=2)
+
+
+def test_long_calls_are_scored_in_bounded_chunks(cache, adapter_v3, tiny_dir) -> None:  # noqa: F811
+    """A corpus-sized call runs max_batch records per forward and gives the same logits as one batch."""
+    recs = _cycle_v3(4) + _cycle_v3(3)
+    for opt in (TORCH, ORT):
+        whole = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=opt).logits(recs)
+        chunked = LMIntentModel(adapter=adapter_v3, base=tiny_dir,
+                                options=dataclasses.replace(opt, max_batch=2)).logits(recs)
+        assert chunked.shape == (7, 5)
+        np.testing.assert_allclose(chunked, whole, atol=1e-4)
+    with pytest.raises(ValueError, match="max_batch"):
+        LMOptions(max_batch=0)

@@ -361,12 +361,15 @@ class LMOptions:
     merge_lora: bool = True  # fold the adapter into the base weights for inference
     reencode: bool = True  # records in another serializer layout are re-encoded (False: AdapterError)
     runtime: str = "auto"  # "auto" (ONNX Runtime int8 on CPU, else torch), "torch", "ort" (fp32), "ort-int8"
+    max_batch: int = 64  # records per forward; a longer call is scored in chunks (bounded memory)
 
     def __post_init__(self) -> None:
         from .fastpath import RUNTIMES
 
         if self.runtime not in RUNTIMES:
             raise ValueError(f"runtime must be one of {RUNTIMES}, got {self.runtime!r}")
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
 
 
 class LMIntentModel:
@@ -582,9 +585,19 @@ class LMIntentModel:
         return out
 
     def logits(self, records: Sequence[str]) -> np.ndarray:
-        """(n, 5) float64 label-token logits, one batched forward for all records; n may be 0."""
+        """(n, 5) float64 label-token logits; n may be 0.
+
+        One batched forward per ``options.max_batch`` records (a cycle's agents: one forward); a corpus-sized
+        call is scored in chunks, so memory stays bounded whatever ``n`` is.
+        """
         if len(records) == 0:
             return np.zeros((0, len(LABELS)), dtype=np.float64)
+        k = self.options.max_batch
+        if len(records) > k:
+            return np.concatenate([self._logits_batch(records[i:i + k]) for i in range(0, len(records), k)])
+        return self._logits_batch(records)
+
+    def _logits_batch(self, records: Sequence[str]) -> np.ndarray:
         records = self.adapt_records(records)
         if self._ort is not None:
             return self._logits_ort(records)
