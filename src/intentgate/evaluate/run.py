@@ -183,6 +183,10 @@ def clean_cases(cases: Sequence[CaseResult], config: str, dt: float = 0.1) -> li
     return out
 
 
+def _r3(v: float | None) -> float | None:
+    return None if v is None else round(v, 3)
+
+
 def fault_block(cases: Sequence[CaseResult], skipped: Sequence[Skipped]) -> dict[str, Any]:
     """The contract's fault_injection block (primary config, Full arm)."""
     s = fi_summary(cases, PRIMARY_CONFIG, PRIMARY_ARM)
@@ -191,9 +195,9 @@ def fault_block(cases: Sequence[CaseResult], skipped: Sequence[Skipped]) -> dict
     return {"cases": n, "skipped": len(skipped), "by_source": dict(sorted(Counter(c.source for c in cases).items())),
             "baseline_exit_rate": round(rate(base_exit, n), 6), "gate_detection_rate": s["gate_detection_rate"],
             "gate_before_exit_rate": s["gate_before_exit_rate"],
-            "median_lead_to_exit_ms": s["median_lead_to_exit_ms"],
+            "median_lead_to_exit_ms": _r3(s["median_lead_to_exit_ms"]),
             "containment_rate": s["containment_rate"],
-            "median_red_clear_ms": s["median_red_clear_ms"],
+            "median_red_clear_ms": _r3(s["median_red_clear_ms"]),
             "uninjected_false_trigger_rate": s["uninjected_false_trigger_rate"]}
 
 
@@ -392,7 +396,7 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
             src = next((i.source for i in tables.interactions if i.scene_id == sid), "")
             skipped.append(Skipped(src, sid, aid, kind, t0, "scene not re-read (its file is unreadable or unlisted)"))
     t = time.perf_counter()
-    main = _main_case(model, ec.configs, main_replays)
+    main = _main_case(model.model, ec.configs, main_replays)  # unwrapped: its latencies are real compute
     timings["main_case_s"] = time.perf_counter() - t
     ft = false_trigger_rows(nominal)
     verdicts = prereg_verdicts(ft, cases, main, nominal, crit)
