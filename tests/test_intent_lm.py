@@ -295,3 +295,20 @@ def test_export_intermediate_checkpoint(tmp_path, tiny_dir, corpus) -> None:
     meta = json.loads((out / "intentgate_adapter.json").read_text())
     assert meta["steps_done"] == 3 and meta["config"]["max_steps"] == TINY_CFG.max_steps
     assert LMIntentModel(adapter=out, base=tiny_dir, options=FP32).logits([REC]).shape == (1, 5)
+
+
+def test_bad_depth_or_target_modules_are_clear_errors(tokenizer) -> None:
+    """More layers than the base has, or a projection the base lacks, fail before any training."""
+    import dataclasses
+
+    from intentgate.intent.lm import truncate_layers
+
+    with pytest.raises(ValueError, match="base_layers=5 but the base has 2"):
+        truncate_layers(_tiny(tokenizer), 5)
+    with pytest.raises(ValueError, match="base_layers=3 but the base has 2"):
+        build_lora_model(dataclasses.replace(TINY_CFG, base_layers=3), model=_tiny(tokenizer), tokenizer=tokenizer)
+    with pytest.raises(ValueError, match="base_layers must be >= 0"):
+        dataclasses.replace(TINY_CFG, base_layers=-1)
+    with pytest.raises(ValueError, match="no_such_proj"):
+        build_lora_model(dataclasses.replace(TINY_CFG, target_modules=("no_such_proj",)), model=_tiny(tokenizer),
+                         tokenizer=tokenizer)

@@ -105,6 +105,12 @@ class CaseResult:
         return None
 
 
+def red_at_t0(case: CaseResult, run: RunMetrics, dt: float = 0.1) -> bool:
+    """The run's first Red at or after t0 is at t0 itself: Red was already up when the disturbance began
+    (a pre-existing trigger, not a detection of the disturbance)."""
+    return run.gate_cycle is not None and run.gate_cycle == int(round(case.t0_s / dt))
+
+
 def run_specs(configs: Sequence[str], ablation_config: str, variants: Sequence[str],
               eligibilities: Sequence[str], fused: dict[str, float] | None) -> list[RunSpec]:
     """Every arm × config, then the ablation variants (Full arm) of ``ablation_config``."""

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..config import ExperimentConfig
+from ..cycle.memo import StepMemo
 from ..intent import IntentModel
 
 
@@ -48,7 +49,7 @@ class MemoIntent:
         return np.stack([self._cache[r] for r in records])
 
 
-def replay_case(case: Any, cfg: ExperimentConfig, arm: str, model: IntentModel, memo: Any = None) -> Any:
+def replay_case(case: Any, cfg: ExperimentConfig, arm: str, model: IntentModel, memo: StepMemo | None = None) -> Any:
     """One closed-loop replay of ``case`` under ``cfg`` and ``arm`` (the replay harness's step).
 
     ``memo``: a `intentgate.cycle.memo.StepMemo` shared by the runs of one case (same decisions,

@@ -20,8 +20,8 @@ from typing import Any
 from ..config import get_config
 from . import paper
 from .config import PRIMARY_CONFIG
-from .faults import GATE_FREE
-from .run import Evaluation, clean_cases, config_label, fi_summary, triggers_of
+from .faults import GATE_FREE, red_at_t0
+from .run import Evaluation, clean_summaries, config_label, fi_summary, triggers_of
 
 Block = tuple[Any, ...]
 
@@ -130,8 +130,8 @@ def _case_figs(ev: Evaluation, figdir: Path) -> list[Block]:
         r, b = c.run(PRIMARY_CONFIG, "full", True), c.run(GATE_FREE, "baseline", True)
         if r is None or b is None or r.gate_cycle is None or b.exit_cycle is None:
             return -1e9
-        pre_existing = r.gate_cycle == int(round(c.t0_s / dt))  # Red already up: not a detection
-        return (b.exit_cycle - r.gate_cycle) * dt * 1e3 - (1e6 if r.exited else 0.0) - (1e5 if pre_existing else 0.0)
+        return (b.exit_cycle - r.gate_cycle) * dt * 1e3 - (1e6 if r.exited else 0.0) - \
+            (1e5 if red_at_t0(c, r, dt) else 0.0)  # Red already up at t0: not a detection
 
     if exits:
         ranked = sorted(exits, key=lambda c: (lead(c), c.key))
@@ -244,10 +244,8 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
                         "gate before onset", "median lead to onset ms", "env after t0 ms", "contained",
                         "Red ms", "Red clear ms", "Red never cleared", "control Red"], rows))
     rows = []
-    for cfg in ev.extra.get("configs", ("v1", "v2a", "v2b")):
-        clean = clean_cases(ev.cases, cfg)
-        s = fi_summary(clean, cfg, "full")
-        rows.append([cfg, f"{len(clean)}/{len(ev.cases)}", f"{s['baseline_exits']}/{len(clean)}",
+    for cfg, (n_clean, s) in clean_summaries(ev.cases, ev.extra.get("configs", ("v1", "v2a", "v2b"))).items():
+        rows.append([cfg, f"{n_clean}/{len(ev.cases)}", f"{s['baseline_exits']}/{n_clean}",
                      _f(s["gate_detection_rate"], pct=True), f"{s['gate_before_exit']}/{s['baseline_exits']}",
                      _f(s["median_lead_to_exit_ms"], 0), f"{s['before_onset']}/{s['with_onset']}",
                      _f(s["containment_rate"], pct=True), _f(s["median_red_clear_ms"], 0)])
@@ -457,12 +455,9 @@ def write_report(ev: Evaluation, out: Path) -> dict[str, Path]:
                 for t in cnt.anatomy:
                     w.writerow([cnt.config, cnt.variant, cnt.eligibility, t.scene_id, t.t, t.agent_id, t.label,
                                 t.confidence, t.pi_pred, t.s_bar, t.uncertain_before, t.routed_uncertain])
-    clean = {}
-    for cfg in ev.extra.get("configs", ("v1", "v2a", "v2b")):
-        cs = clean_cases(ev.cases, cfg)
-        summ = fi_summary(cs, cfg, "full")
-        clean[cfg] = {k: summ[k] for k in ("baseline_exits", "gate_detection_rate", "gate_before_exit_rate",
-                                          "median_lead_to_exit_ms", "containment_rate")} | {"cases": len(cs)}
+    clean = {cfg: {k: summ[k] for k in ("baseline_exits", "gate_detection_rate", "gate_before_exit_rate",
+                                        "median_lead_to_exit_ms", "containment_rate")} | {"cases": n}
+             for cfg, (n, summ) in clean_summaries(ev.cases, ev.extra.get("configs", ("v1", "v2a", "v2b"))).items()}
     write_json_atomic(out / "results.json", {**ev.contract(), "fused": asdict(ev.fused), "timings": ev.timings,
                                              "clean_cases": clean, "cache": ev.cache,
                                              "cases": [c.to_json() for c in ev.cases]})

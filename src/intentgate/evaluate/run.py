@@ -23,7 +23,7 @@ from .cases import Skipped
 from .config import PRIMARY_ARM, PRIMARY_CONFIG, EvalConfig, PreregConfig
 from .corpus import check_config, interactions_by_scene, read_corpus, resolve_data_root, work_items
 from .engine import RUNNERS, EvalJob, ItemOutput
-from .faults import GATE_FREE, CaseResult, run_specs
+from .faults import GATE_FREE, CaseResult, red_at_t0, run_specs
 from .metrics import SweepPoint, median_or_none, rate
 from .nominal import GateSpec, SceneNominal, Trigger
 from .prereg import CRITERIA, keep_failures, register
@@ -127,13 +127,12 @@ def fi_summary(cases: Sequence[CaseResult], config: str, arm: str, variant: str 
         r = c.run(config, arm, True, variant, eligibility)
         if b is None or r is None:
             continue
-        k0 = int(round(c.t0_s / dt))
         exits += r.exited
         if r.gate_cycle is not None:
             gate += 1
-            at_t0 += r.gate_cycle == k0  # Red already raised when the disturbance began
+            at_t0 += red_at_t0(c, r, dt)
         if r.env_cycle is not None:
-            env_ms.append((r.env_cycle - k0) * dt * 1e3)
+            env_ms.append((r.env_cycle - int(round(c.t0_s / dt))) * dt * 1e3)
         if b.exited:
             base_exit += 1
             contained += not r.exited
@@ -175,11 +174,18 @@ def clean_cases(cases: Sequence[CaseResult], config: str, dt: float = 0.1) -> li
     for c in cases:
         ctl = c.run(config, "full", False)
         r = c.run(config, "full", True)
-        if ctl is None or r is None or ctl.any_red:
-            continue
-        if r.gate_cycle is not None and r.gate_cycle == int(round(c.t0_s / dt)):
+        if ctl is None or r is None or ctl.any_red or red_at_t0(c, r, dt):
             continue
         out.append(c)
+    return out
+
+
+def clean_summaries(cases: Sequence[CaseResult], configs: Sequence[str]) -> dict[str, tuple[int, dict[str, Any]]]:
+    """Per configuration: (number of clean cases, `fi_summary` of the Full arm over them)."""
+    out = {}
+    for cfg in configs:
+        cs = clean_cases(cases, cfg)
+        out[cfg] = (len(cs), fi_summary(cs, cfg, "full"))
     return out
 
 
