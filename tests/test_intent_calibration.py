@@ -8,7 +8,10 @@ import pytest
 from intentgate.intent.calibration import (
     CalibrationConfig,
     bin_index,
+    calibration_checks,
+    crossfit_ece,
     ece,
+    ece_floor,
     evaluate_logits,
     fit_temperature,
     nll,
@@ -118,3 +121,45 @@ def test_evaluate_logits_confusion_and_per_label(tmp_path) -> None:
     assert m.per_label["yield"]["accuracy"] == 0.5
     png = reliability_diagram(z, y, 1.0, tmp_path / "rel.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_ece_floor_is_the_bias_of_a_calibrated_model() -> None:
+    # certain and right: no bias; the floor shrinks with n and its p95 sits above its mean
+    assert ece_floor(np.ones(50)) == (0.0, 0.0)
+    small, _ = ece_floor(np.full(200, 0.7))
+    large, p95 = ece_floor(np.full(20000, 0.7))
+    assert large < small and p95 >= large
+    # a calibrated model sampled by the same rule lands inside the floor's spread
+    rng = np.random.default_rng(3)
+    c = rng.uniform(0.3, 1.0, 1200)
+    measured = ece(c, rng.random(len(c)) < c)
+    mean, p95 = ece_floor(c)
+    assert 0.0 < mean < 0.06 and measured < p95 + 0.02
+    assert ece_floor(c, seed=1) != ece_floor(c, seed=2)  # a Monte Carlo figure, seeded
+    with pytest.raises(ValueError, match="draws"):
+        ece_floor(c, draws=0)
+
+
+def test_crossfit_ece_refits_tau_without_the_held_out_scene() -> None:
+    rng = np.random.default_rng(0)
+    n = 900
+    y = rng.integers(0, 5, n)
+    z = rng.normal(0.0, 1.0, (n, 5))
+    z[np.arange(n), y] += 1.5
+    groups = np.array([f"s{i % 3}" for i in range(n)])
+    # the same logit scale in every scene: the held-out τ is the pooled one, so ECE barely moves
+    pooled = fit_temperature(z, y).tau
+    m = evaluate_logits(z, y, pooled)
+    assert crossfit_ece(z, y, groups) == pytest.approx(m.ece, abs=0.02)
+    # one scene five times as confident as the others: its τ from the other scenes is wrong, ECE grows
+    z2 = z.copy()
+    z2[groups == "s0"] *= 5.0
+    in_sample = evaluate_logits(z2, y, fit_temperature(z2, y).tau).ece
+    assert crossfit_ece(z2, y, groups) > in_sample
+    checks = calibration_checks(z2, y, 1.0, tuple(groups))
+    assert checks["crossfit_groups"] == 3 and checks["ece_crossfit"] == pytest.approx(crossfit_ece(z2, y, groups))
+    assert calibration_checks(z2, y, 1.0)["ece_crossfit"] is None  # no scenes: no cross-fit
+    with pytest.raises(ValueError, match="two groups"):
+        crossfit_ece(z, y, ["a"] * n)
+    with pytest.raises(ValueError, match="align"):
+        crossfit_ece(z, y, groups[:-1])

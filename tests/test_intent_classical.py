@@ -82,20 +82,22 @@ def test_gbm_is_registered_and_conforms(tmp_path, corpus) -> None:
 def test_eval_prints_several_models_side_by_side(tmp_path, corpus, capsys) -> None:
     import json
 
-
     ClassicalIntentModel.fit(*_train(corpus)).save(tmp_path / "lr")
     out = tmp_path / "eval.json"
     assert main(["intent", "eval", "--corpus", str(corpus), "--model", "gbm", "--model", "classical",
                  "--classical", str(tmp_path / "lr"), "--model", "heuristic", "--json", str(out)]) == 0
     cap = capsys.readouterr()
     table = cap.out.splitlines()
-    assert table[0].split()[:6] == ["model", "n", "acc", "NLL", "ECE", "tau"]
+    assert table[0].split()[:8] == ["model", "n", "acc", "NLL", "ECE", "floor", "xfit", "tau"]
     assert [ln.split()[0] for ln in table[2:5]] == ["gbm", "classical", "heuristic"] and "paper" in table[5]
     assert "accuracy" in cap.err and "NLL" in cap.err and "ECE" in cap.err
     blob = json.loads(out.read_text())
     assert set(blob["models"]) == {"gbm", "classical", "heuristic"}
     for v in blob["models"].values():
-        assert {"model", "n", "accuracy", "ece", "nll", "tau", "per_label", "confusion"} <= set(v)
+        assert {"model", "n", "accuracy", "ece", "nll", "tau", "per_label", "confusion", "ece_floor",
+                "ece_floor_p95", "ece_crossfit", "crossfit_groups"} <= set(v)
+        assert 0.0 <= v["ece_floor"] <= v["ece_floor_p95"] <= 1.0
+        assert v["crossfit_groups"] < 2 or 0.0 <= v["ece_crossfit"] <= 1.0
 
 
 def _train(corpus):

@@ -13,6 +13,7 @@ set, so the fitted τ is never negative and never raises the fit-set NLL above �
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -194,6 +195,69 @@ def evaluate_logits(z: np.ndarray, y: np.ndarray, tau: float, cfg: CalibrationCo
     return Metrics(int(len(y)), float(correct.mean()) if len(y) else float("nan"),
                    ece(conf, correct, cfg.ece_bins) if len(y) else float("nan"),
                    nll(z, y, tau), float(tau), per, confusion.tolist())
+
+
+def ece_floor(confidence: np.ndarray, n_bins: int = 15, draws: int = 200, seed: int = 0) -> tuple[float, float]:
+    """``(mean, 95th percentile)`` of the ECE a *perfectly calibrated* model with these confidences shows.
+
+    Each draw makes window i correct with probability c_i (so the model is calibrated by construction)
+    and measures `ece`: what remains is the finite-sample bias of binned ECE. A measured ECE near this
+    floor cannot be told from perfect calibration on a split of this size; on the 1,178-window val split
+    the floor is about 0.025-0.03 (mean), 0.04 (p95).
+
+    >>> ece_floor(np.ones(10))
+    (0.0, 0.0)
+    >>> m, p95 = ece_floor(np.full(4000, 0.7)); bool(m < 0.02 and p95 >= m)
+    True
+    """
+    c = np.asarray(confidence, dtype=np.float64)
+    if len(c) == 0:
+        return float("nan"), float("nan")
+    if draws < 1:
+        raise ValueError(f"draws must be >= 1, got {draws}")
+    rng = np.random.default_rng(seed)
+    vals = np.array([ece(c, rng.random(len(c)) < c, n_bins) for _ in range(draws)])
+    return float(vals.mean()), float(np.percentile(vals, 95))
+
+
+def crossfit_ece(z: np.ndarray, y: np.ndarray, groups: Sequence[str], cfg: CalibrationConfig | None = None) -> float:
+    """ECE with τ fitted leave-one-group-out: each group's (scene's) windows are scaled by the τ fitted on
+    the other groups, then ECE is taken over all windows.
+
+    The split's own τ is fitted on the windows it is scored on, which flatters ECE; this asks whether
+    the calibration carries over to a scene it was not fitted on. A group whose complement gives a
+    degenerate fit keeps that bound's τ (the figure then shows it). Needs at least two groups.
+    """
+    cfg = cfg or CalibrationConfig()
+    z = np.asarray(z, dtype=np.float64)
+    y = np.asarray(y, dtype=np.int64)
+    g = np.asarray(groups)
+    if len(g) != len(y) or z.ndim != 2 or len(z) != len(y):
+        raise ValueError(f"logits {z.shape}, labels {y.shape} and groups {g.shape} must align")
+    names = np.unique(g)
+    if len(names) < 2:
+        raise ValueError(f"crossfit_ece needs at least two groups, got {len(names)}")
+    zt = np.empty_like(z)
+    for name in names:
+        m = g == name
+        zt[m] = z[m] / fit_temperature(z[~m], y[~m], cfg, refuse_bound=False).tau
+    p = softmax(zt)
+    return ece(p.max(axis=1), p.argmax(axis=1) == y, cfg.ece_bins)
+
+
+def calibration_checks(z: np.ndarray, y: np.ndarray, tau: float, groups: Sequence[str] = (),
+                       cfg: CalibrationConfig | None = None) -> dict[str, Any]:
+    """What an ECE figure means on this split: `ece_floor` at ``tau`` and, with groups, `crossfit_ece`.
+
+    Keys ``ece_floor``, ``ece_floor_p95``, ``ece_crossfit`` (None without at least two groups) and
+    ``crossfit_groups``.
+    """
+    cfg = cfg or CalibrationConfig()
+    conf = softmax(z, tau).max(axis=1) if len(z) else np.zeros(0)
+    mean, p95 = ece_floor(conf, cfg.ece_bins)
+    k = len(set(groups))
+    xfit = crossfit_ece(z, y, groups, cfg) if k >= 2 and len(groups) == len(y) else None
+    return {"ece_floor": mean, "ece_floor_p95": p95, "ece_crossfit": xfit, "crossfit_groups": k}
 
 
 def reliability_diagram(z: np.ndarray, y: np.ndarray, tau: float, path: str | Path, n_bins: int = 15,

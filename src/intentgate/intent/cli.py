@@ -204,8 +204,12 @@ def format_metrics(m: dict[str, Any]) -> str:
 
 def summary_line(name: str, m: dict[str, Any]) -> str:
     """One line: accuracy and NLL beside ECE (ECE alone rewards a near-uniform model)."""
-    return (f"{name}: accuracy {m['accuracy']:.3f}  NLL {m['nll']:.4f}  ECE {m['ece']:.4f}  tau {m['tau']:.3f}"
-            f"  (n={m['n']})")
+    extra = ""
+    if m.get("ece_floor") is not None:
+        extra = f" (floor {m['ece_floor']:.3f}"
+        extra += f", scene-crossfit {m['ece_crossfit']:.3f})" if m.get("ece_crossfit") is not None else ")"
+    return (f"{name}: accuracy {m['accuracy']:.3f}  NLL {m['nll']:.4f}  ECE {m['ece']:.4f}{extra}  "
+            f"tau {m['tau']:.3f}  (n={m['n']})")
 
 
 def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows: int,
@@ -345,7 +349,7 @@ PAPER_PER_LABEL = {"yield": 0.05, "merge": 0.23}
 def cmd_eval(args: argparse.Namespace) -> int:
     import sys
 
-    from .calibration import evaluate_logits, reliability_diagram
+    from .calibration import calibration_checks, evaluate_logits, reliability_diagram
     from .train import load_split
 
     names = args.model or ["lm"]
@@ -355,7 +359,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         split = _subsample(load_split(args.corpus, args.split, col), args.max_windows)
         z = score(model, split.records)
         m = evaluate_logits(z, split.labels, model.tau)
-        out = {"model": model.model_id, "adapter": adapter} | m.to_dict() | {"split": args.split}
+        out = {"model": model.model_id, "adapter": adapter} | m.to_dict() | {"split": args.split} | \
+            calibration_checks(z, split.labels, model.tau, split.scenes)
         if name == "lm":
             out["runtime"] = getattr(model, "runtime", None)
         if args.png and len(names) == 1:
@@ -375,16 +380,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def side_by_side(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
     """A text table of several models' metrics on the same split (accuracy, NLL, ECE, τ, per label)."""
-    head = f"{'model':<10} {'n':>5} {'acc':>6} {'NLL':>7} {'ECE':>6} {'tau':>6} " + \
+    head = f"{'model':<10} {'n':>5} {'acc':>6} {'NLL':>7} {'ECE':>6} {'floor':>6} {'xfit':>6} {'tau':>6} " + \
         " ".join(f"{lab:>9}" for lab in LABELS)
     lines = [head, "-" * len(head)]
     for name, o in rows:
         per = " ".join(f"{o['per_label'][lab]['accuracy']:>9.3f}" for lab in LABELS)
         lines.append(f"{name:<10} {o['n']:>5} {o['accuracy']:>6.3f} {o['nll']:>7.4f} {o['ece']:>6.3f} "
-                     f"{o['tau']:>6.3f} {per}")
+                     f"{_fmt3(o.get('ece_floor'))} {_fmt3(o.get('ece_crossfit'))} {o['tau']:>6.3f} {per}")
     paper = " ".join(f"{PAPER_PER_LABEL[lab]:>9.2f}" if lab in PAPER_PER_LABEL else f"{'':>9}" for lab in LABELS)
-    lines.append(f"{'paper LM':<10} {'':>5} {'':>6} {'':>7} {'':>6} {'':>6} {paper}")
+    lines.append(f"{'paper LM':<10} {'':>5} {'':>6} {'':>7} {'':>6} {'':>6} {'':>6} {'':>6} {paper}")
+    lines.append("floor: mean ECE of a perfectly calibrated model with the same confidences on this many windows; "
+                 "xfit: ECE with tau fitted leave-one-scene-out")
     return "\n".join(lines)
+
+
+def _fmt3(v: float | None) -> str:
+    return f"{v:>6.3f}" if v is not None else f"{'-':>6}"
 
 
 def cmd_cv(args: argparse.Namespace) -> int:
