@@ -10,6 +10,13 @@ rate cm/s, lon/lat dm, closing dm/s, heading deg), the forecast mode by its firs
 digits of a v3 number are the digits of the v1/v2 number without its decimal point, so `reencode`
 turns a v1/v2 record into v3 (and back) losslessly: ``serialize(.., v3) == reencode(serialize(.., v2), 3)``.
 
+Version 4 (ours) is v3 plus one derived field after the closing speed: ``tx``, the time in 0.1 s until
+the agent reaches the ego's plane (longitudinal position 0) at its current closing speed, from the
+*printed* lon and closing (so re-encoding a v2/v3 record gives the same digits), capped at 99 (9.9 s
+or more, or not closing at all), ``noise`` where lon or closing is. The cheap models' feature vector
+carries the same quantity (``ttc_inv``); the labelling rule's `pass` asks whether that crossing
+happens within 2 s, a division an LM reading digits otherwise has to learn.
+
 >>> from intentgate.types import AgentDescriptor, EgoState
 >>> a = AgentDescriptor("7", 12.0, 3.5, 39.8, 180.0, "oncoming", False, "pre")
 >>> e = EgoState(20.0, -0.1, 0.0)
@@ -19,6 +26,8 @@ agent lon=+12.0m lat=+3.5m closing=+39.8m/s heading=+180deg lane=oncoming occlud
 pi_pred=passes_clear
 >>> serialize(a, e, "passes_clear", SerializerConfig(version=3))
 '200 -10 0 | 120 35 398 180 oncoming 0 pre passes'
+>>> serialize(a, e, "passes_clear", SerializerConfig(version=4))
+'200 -10 0 | 120 35 398 3 180 oncoming 0 pre passes'
 """
 
 from __future__ import annotations
@@ -36,6 +45,10 @@ SCHEMA = "ego speed={speed} offset={offset} lat_rate={lat_rate} | agent lon={lon
          "| pi_pred={pi_pred}"
 #: v3 layout: ego block, ``|``, agent block and the forecast word (positional, space separated).
 SCHEMA_V3 = "{speed} {offset} {lat_rate} | {lon} {lat} {closing} {heading} {lane} {occluded} {phase} {pi_pred}"
+#: v4 layout: v3 with the derived crossing time ``tx`` (0.1 s, capped) after the closing speed.
+SCHEMA_V4 = "{speed} {offset} {lat_rate} | {lon} {lat} {closing} {tx} {heading} {lane} {occluded} {phase} {pi_pred}"
+#: v4 cap of ``tx`` in 0.1 s: "9.9 s or more, or never" (an agent holding its gap or receding).
+TX_CAP = 99
 #: v3 word of each forecast mode (its first word; a bijection with MODES).
 MODE_WORD_V3: dict[str, str] = {m: m.split("_")[0] for m in MODES}
 _WORD_MODE_V3 = {w: m for m, w in MODE_WORD_V3.items()}
@@ -63,6 +76,21 @@ def _int_digits(v: float, decimals: int) -> str:
     return str(int(f"{v:.{decimals}f}".replace(".", "")))
 
 
+def crossing_tx(lon: str, closing: str) -> str:
+    """v4's ``tx`` from the printed v3 digits of lon (dm) and closing (dm/s): 0.1 s to lon = 0, capped.
+
+    >>> crossing_tx("120", "398"), crossing_tx("-85", "70"), crossing_tx("120", "-5"), crossing_tx("noise", "3")
+    ('3', '12', '99', 'noise')
+    """
+    if lon == NOISE or closing == NOISE:
+        return NOISE
+    lon_dm, closing_dms = abs(int(lon)), int(closing)
+    if closing_dms <= 0:
+        return str(TX_CAP)
+    # tenths of a second = 10 · |lon| / closing (both in tenths of their SI unit), rounded half up
+    return str(min(TX_CAP, (20 * lon_dm + closing_dms) // (2 * closing_dms)))
+
+
 def _values(agent: AgentDescriptor, ego: EgoState) -> dict[str, float]:
     return {"speed": ego.speed, "offset": ego.lane_offset, "lat_rate": ego.committed_lateral_rate,
             "lon": agent.x, "lat": agent.y, "closing": agent.closing_speed, "heading": agent.heading_offset}
@@ -79,13 +107,17 @@ def serialize(agent: AgentDescriptor, ego: EgoState, pi_pred: str, cfg: Serializ
         v = vals[name]
         if cfg.version >= 2 and name in bounds and abs(v) > bounds[name]:
             return NOISE
-        if cfg.version == 3:
+        if cfg.version >= 3:
             return _int_digits(v, DECIMALS[name])
         return _num(v, f"+.{DECIMALS[name]}f", UNITS_V1[name])
 
-    if cfg.version == 3:
-        return SCHEMA_V3.format(**{k: field(k) for k in _FIELDS}, lane=agent.lane, occluded=int(agent.occluded),
-                                phase=agent.phase, pi_pred=MODE_WORD_V3[pi_pred])
+    if cfg.version >= 3:
+        f = {k: field(k) for k in _FIELDS}
+        cats = {"lane": agent.lane, "occluded": int(agent.occluded), "phase": agent.phase,
+                "pi_pred": MODE_WORD_V3[pi_pred]}
+        if cfg.version == 4:
+            return SCHEMA_V4.format(**f, tx=crossing_tx(f["lon"], f["closing"]), **cats)
+        return SCHEMA_V3.format(**f, **cats)
     return SCHEMA.format(**{k: field(k) for k in _FIELDS}, lane=agent.lane, occluded=int(agent.occluded),
                          phase=agent.phase, pi_pred=pi_pred)
 
@@ -105,7 +137,7 @@ class ParsedRecord:
     occluded: bool
     phase: str
     pi_pred: str
-    layout: int = 1  # 1: the v1/v2 keyed layout; 3: the v3 positional layout
+    layout: int = 1  # 1: the v1/v2 keyed layout; 3: the v3 positional layout; 4: v3 + tx
 
 
 _RE = re.compile(
@@ -119,6 +151,22 @@ _RE_V3 = re.compile(
     rf"(?P<speed>{_INT}) (?P<offset>{_INT}) (?P<lat_rate>{_INT}) \| (?P<lon>noise|{_INT}) (?P<lat>noise|{_INT}) "
     rf"(?P<closing>noise|{_INT}) (?P<heading>{_INT}) (?P<lane>\w+) (?P<occ>[01]) (?P<phase>\w+) (?P<pi>\w+)$"
 )
+_RE_V4 = re.compile(
+    rf"(?P<speed>{_INT}) (?P<offset>{_INT}) (?P<lat_rate>{_INT}) \| (?P<lon>noise|{_INT}) (?P<lat>noise|{_INT}) "
+    rf"(?P<closing>noise|{_INT}) (?P<tx>noise|\d+) (?P<heading>{_INT}) (?P<lane>\w+) (?P<occ>[01]) (?P<phase>\w+) "
+    rf"(?P<pi>\w+)$"
+)
+_LAYOUTS = ((1, _RE), (3, _RE_V3), (4, _RE_V4))
+
+
+def _match(text: str) -> tuple[int, re.Match[str]]:
+    """``(layout, match)`` of a record in any known layout; raises `ValueError` if none fits."""
+    s = text.strip()
+    for layout, rx in _LAYOUTS:
+        m = rx.match(s)
+        if m is not None:
+            return layout, m
+    raise ValueError(f"record does not match the fixed schema: {text[:120]!r}")
 
 
 def _f(tok: str, unit: str) -> float | None:
@@ -131,32 +179,30 @@ def _f(tok: str, unit: str) -> float | None:
 
 
 def record_layout(text: str) -> int:
-    """1 for the keyed v1/v2 layout (``ego speed=…``), 3 for the v3 positional one; raises if neither."""
+    """1 for the keyed v1/v2 layout (``ego speed=…``), 4 for a positional record with a consistent ``tx``
+    (v4), 3 for any other positional one (v3; malformed ones fail later, in parsing); raises if neither."""
     s = text.strip()
     if s.startswith("ego speed="):
         return 1
     if re.match(r"-?\d", s):
-        return 3
+        m = _RE_V4.match(s)
+        return 4 if m is not None and m["tx"] == crossing_tx(m["lon"], m["closing"]) else 3
     raise ValueError(f"record is in no known serializer layout: {text[:120]!r}")
 
 
 def parse_record(text: str) -> ParsedRecord:
     """Inverse of `serialize` (to the printed precision), either layout; raises `ValueError` on malformed text."""
-    s = text.strip()
-    m = _RE.match(s)
-    layout = 1
-    if m is None:
-        m = _RE_V3.match(s)
-        layout = 3
-    if m is None:
-        raise ValueError(f"record does not match the fixed schema: {text[:120]!r}")
+    layout, m = _match(text)
     g = m.groupdict()
     lane, phase, pi = g["lane"], g["phase"], g["pi"]
-    if layout == 3:
+    if layout >= 3:
         pi = _WORD_MODE_V3.get(pi, "?")
     if lane not in LANES or phase not in PHASES or pi not in MODES:
         raise ValueError(f"record has an unknown category: {text[:120]!r}")
-    if layout == 3:
+    if layout == 4 and g["tx"] != crossing_tx(g["lon"], g["closing"]):
+        raise ValueError(f"record's derived tx={g['tx']} does not follow from lon={g['lon']} and "
+                         f"closing={g['closing']} (expected {crossing_tx(g['lon'], g['closing'])}): {text[:120]!r}")
+    if layout >= 3:
         num = {k: (None if g[k] == NOISE else int(g[k]) / 10 ** DECIMALS[k]) for k in _FIELDS}
     else:
         num = {k: _f(g[k], UNITS_V1[k]) if k in ("lon", "lat", "closing")
@@ -170,12 +216,13 @@ def parse_record(text: str) -> ParsedRecord:
 
 
 def _digits(g: dict[str, str], k: str, layout: int) -> str:
-    """One numeric field's text in the other layout (digits unchanged, only the point and unit move)."""
+    """One numeric field's text moved out of source ``layout`` (1 → the v3/v4 integer, 3 or 4 → the v1/v2
+    text): the digits are unchanged, only the point and unit move."""
     tok = g[k]
     if tok == NOISE:
         return NOISE
     d = DECIMALS[k]
-    if layout == 1:  # → v3
+    if layout == 1:  # → v3/v4
         body = tok[: -len(UNITS_V1[k])] if tok.endswith(UNITS_V1[k]) else tok
         return str(int(body.replace(".", "")))
     n = int(tok)  # → v1/v2
@@ -186,7 +233,8 @@ def _digits(g: dict[str, str], k: str, layout: int) -> str:
 
 
 def reencode(text: str, layout: int) -> str:
-    """The same record in ``layout`` (1: keyed v1/v2, 3: compact v3), digit for digit; ``noise`` stays.
+    """The same record in ``layout`` (1: keyed v1/v2, 3: compact v3, 4: v3 + the derived ``tx``), digit for
+    digit; ``noise`` stays; v4's ``tx`` is computed from the digits (and dropped going back).
 
     Only the layout changes, never the content (up to the sign of a printed zero: v1's ``-0.00m`` comes back
     as ``+0.00m``): a v1 record's implausible value stays a number.
@@ -197,26 +245,25 @@ def reencode(text: str, layout: int) -> str:
     '200 -10 0 | 120 noise 398 -5 left 1 post closes'
     >>> reencode(reencode(r, 3), 1) == r
     True
+    >>> reencode(r, 4)
+    '200 -10 0 | 120 noise 398 3 -5 left 1 post closes'
     """
-    if layout not in (1, 3):
-        raise ValueError(f"layout must be 1 (v1/v2) or 3 (v3), got {layout}")
-    s = text.strip()
-    m = _RE.match(s)
-    src = 1
-    if m is None:
-        m = _RE_V3.match(s)
-        src = 3
-    if m is None:
-        raise ValueError(f"record does not match the fixed schema: {text[:120]!r}")
+    if layout not in (1, 3, 4):
+        raise ValueError(f"layout must be 1 (v1/v2), 3 (v3) or 4 (v4), got {layout}")
+    src, m = _match(text)
     if src == layout:
-        return s
+        return text.strip()
     g = m.groupdict()
-    num = {k: _digits(g, k, src) for k in _FIELDS}
-    if layout == 3:
-        if g["pi"] not in MODE_WORD_V3:
+    if layout >= 3:
+        ints = {k: _digits(g, k, 1) for k in _FIELDS} if src == 1 else {k: g[k] for k in _FIELDS}
+        pi = g["pi"] if src >= 3 else MODE_WORD_V3.get(g["pi"])
+        if pi not in _WORD_MODE_V3:
             raise ValueError(f"record has an unknown forecast mode: {text[:120]!r}")
-        return SCHEMA_V3.format(**num, lane=g["lane"], occluded=g["occ"], phase=g["phase"],
-                                pi_pred=MODE_WORD_V3[g["pi"]])
+        cats = {"lane": g["lane"], "occluded": g["occ"], "phase": g["phase"], "pi_pred": pi}
+        if layout == 4:
+            return SCHEMA_V4.format(**ints, tx=crossing_tx(ints["lon"], ints["closing"]), **cats)
+        return SCHEMA_V3.format(**ints, **cats)
+    num = {k: _digits(g, k, src) for k in _FIELDS}
     if g["pi"] not in _WORD_MODE_V3:
         raise ValueError(f"record has an unknown forecast word: {text[:120]!r}")
     return SCHEMA.format(**num, lane=g["lane"], occluded=g["occ"], phase=g["phase"], pi_pred=_WORD_MODE_V3[g["pi"]])

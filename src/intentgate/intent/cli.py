@@ -44,10 +44,12 @@ def register(subparsers: Any) -> None:
     t.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default: {tc.learning_rate})")
     t.add_argument("--max-train-windows", type=int, default=None,
                    help="subsample the train split to N windows (default: all)")
-    t.add_argument("--preset", default="v1", choices=("v1", "v3"),
-                   help="v1: record_v1 + the v1 prompt; v3: compact record_v3 + its prompt (default: %(default)s)")
+    t.add_argument("--preset", default="v1", choices=("v1", "v3", "v4"),
+                   help="v1: record_v1 + the v1 prompt; v3: compact record_v3 + its prompt; v4: record_v4 (v3 + "
+                        "the derived crossing time) + the v3 prompt (default: %(default)s)")
     t.add_argument("--record-column", default=None,
-                   help=f"record_v1, record_v2 or record_v3 (default: the preset's, {tc.record_column} for v1)")
+                   help="record_v1, record_v2, record_v3 or record_v4 (default: the preset's, "
+                        f"{tc.record_column} for v1)")
     t.add_argument("--seed", type=int, default=None, help=f"data order, LoRA init, dropout (default: {tc.seed})")
     t.add_argument("--warmup-steps", type=int, default=None, help=f"LR warm-up steps (default: {tc.warmup_steps})")
     t.add_argument("--lora-layers", type=int, default=None,
@@ -262,7 +264,7 @@ def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows
 
 # -- commands ----------------------------------------------------------------------------------
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import TRAIN_V3, TrainConfig, train
+    from .train import TRAIN_PRESETS, train
 
     changes: dict[str, Any] = {}
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
@@ -276,7 +278,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         changes["target_modules"] = tuple(m.strip() for m in args.target_modules.split(",") if m.strip())
     if args.base is not None:
         changes["base"] = Path(args.base).name if Path(args.base).is_dir() else args.base
-    cfg = dataclasses.replace(TRAIN_V3 if args.preset == "v3" else TrainConfig(), **changes)
+    cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], **changes)
     res = train(cfg, args.corpus, args.out, base=args.base, resume=not args.no_resume, eval_every=args.eval_every,
                 eval_windows=args.eval_windows)
     print(f"intentgate: trained {res.steps} steps ({res.s_per_step:.2f} s/step, resumed from {res.resumed_from})"

@@ -397,7 +397,7 @@ class LMIntentModel:
                 raise AdapterError(f"adapter {Path(adapter).name!r} was trained with prompt "  # type: ignore[arg-type]
                                    f"{self.prompt.content_hash()}; the prompt passed is {prompt.content_hash()}")
             tcfg = TrainConfig.from_dict(self.meta["config"])
-            self.record_layout = 3 if tcfg.serializer.version == 3 else 1
+            self.record_layout = tcfg.serializer.version if tcfg.serializer.version >= 3 else 1
             self.serializer_hash = tcfg.serializer.content_hash()
             if base is not None and self.meta["base_id"] != DEFAULT_BASE and Path(base).name != self.meta["base_id"]:
                 raise AdapterError(f"adapter {Path(adapter).name!r} was trained on base {self.meta['base_id']!r} "  # type: ignore[arg-type]
@@ -574,10 +574,11 @@ class LMIntentModel:
             lay = record_layout(r)
             if lay != self.record_layout:
                 if not self.options.reencode:
-                    other = SerializerConfig(version=1 if lay == 1 else 3).content_hash()
-                    raise AdapterError(f"record is in the serializer {'v1/v2' if lay == 1 else 'v3'} layout "
+                    other = SerializerConfig(version=lay).content_hash()
+                    raise AdapterError(f"record is in the serializer {'v1/v2' if lay == 1 else f'v{lay}'} layout "
                                        f"(hash {other}); adapter {self.adapter_name} was trained on serializer "
-                                       f"v{3 if self.record_layout == 3 else '1/2'} (hash {self.serializer_hash}): "
+                                       f"v{self.record_layout if self.record_layout >= 3 else '1/2'} "
+                                       f"(hash {self.serializer_hash}): "
                                        f"use a config whose serializer matches, or LMOptions(reencode=True)")
                 r = reencode(r, self.record_layout)
                 self.reencoded += 1

@@ -23,8 +23,8 @@ from ..types import LABELS
 
 #: Registered name of the embedded default base model.
 DEFAULT_BASE = "smollm2-135m-instruct"
-#: Corpus record column → serializer version that wrote it (v3 is derived from v2 at read time).
-RECORD_COLUMNS: dict[str, int] = {"record_v1": 1, "record_v2": 2, "record_v3": 3}
+#: Corpus record column → serializer version that wrote it (v3 and v4 are derived from v2 at read time).
+RECORD_COLUMNS: dict[str, int] = {"record_v1": 1, "record_v2": 2, "record_v3": 3, "record_v4": 4}
 
 
 def column_serializer(column: str) -> SerializerConfig:
@@ -149,3 +149,7 @@ ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0}
 
 #: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")
+#: The v4 preset: v3's recipe on v4 records (v3 + the derived crossing time ``tx``).
+TRAIN_V4 = dataclasses.replace(TRAIN_V3, record_column="record_v4")
+#: ``intent train --preset`` name → its TrainConfig.
+TRAIN_PRESETS: dict[str, TrainConfig] = {"v1": TrainConfig(), "v3": TRAIN_V3, "v4": TRAIN_V4}

@@ -41,10 +41,10 @@ from .lm import (
     set_threads,
     truncate_layers,
 )
-from .lmconfig import DEFAULT_BASE, TRAIN_V3, PromptConfig, TrainConfig, column_serializer
+from .lmconfig import DEFAULT_BASE, TRAIN_PRESETS, TRAIN_V3, TRAIN_V4, PromptConfig, TrainConfig, column_serializer
 
-__all__ = ["TRAIN_V3", "CheckpointError", "PromptConfig", "Split", "TrainConfig", "TrainResult", "export_checkpoint",
-           "load_split", "train"]
+__all__ = ["TRAIN_PRESETS", "TRAIN_V3", "TRAIN_V4", "CheckpointError", "PromptConfig", "Split", "TrainConfig",
+           "TrainResult", "export_checkpoint", "load_split", "train"]
 
 #: Data sources of the corpus and their licences (SPEC §10.1; ``shared/data/README.md``).
 #: Matched by substring of the source name, first match wins.
@@ -113,10 +113,12 @@ def corpus_hash(corpus: str | os.PathLike[str]) -> str:
 
 
 def read_records(corpus: str | os.PathLike[str], column: str, extra: Sequence[str] = ()) -> dict[str, list[Any]]:
-    """Columns ``extra`` + ``column`` of the corpus as lists; ``record_v3`` is derived from ``record_v2``.
+    """Columns ``extra`` + ``column`` of the corpus as lists; ``record_v3``/``record_v4`` are derived from
+    ``record_v2``.
 
-    A corpus without a ``record_v3`` column gets it from `intentgate.serialize.reencode` of its
-    ``record_v2`` column (the same content, compact layout; identical to serializing v3 directly).
+    A corpus without a ``record_v3`` (``record_v4``) column gets it from `intentgate.serialize.reencode`
+    of its ``record_v2`` column (the same content, compact layout, v4 with the derived ``tx``; identical
+    to serializing v3 or v4 directly).
     """
     import pyarrow.parquet as pq
 
@@ -125,12 +127,13 @@ def read_records(corpus: str | os.PathLike[str], column: str, extra: Sequence[st
     column_serializer(column)
     f = corpus_file(corpus)
     names = set(pq.read_schema(f).names)
-    src = column if column in names or column != "record_v3" else "record_v2"
+    derived = {"record_v3": 3, "record_v4": 4}
+    src = column if column in names or column not in derived else "record_v2"
     if src not in names:
         raise ValueError(f"corpus {f} has no {src!r} column (columns: {sorted(names)})")
     cols = pq.read_table(f, columns=[*extra, src]).to_pydict()
     if src != column:
-        cols[column] = [reencode(r, 3) for r in cols.pop(src)]
+        cols[column] = [reencode(r, derived[column]) for r in cols.pop(src)]
     return cols
 
 
