@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -48,7 +49,7 @@ def test_v4_is_v2_and_v3_reencoded_digit_for_digit() -> None:
         assert reencode(v4, 3) == v3 and parse_record(reencode(v4, 1)) == parse_record(v2)
         assert record_layout(v4) == 4 and record_layout(v3) == 3
         r3, r4 = parse_record(v3), parse_record(v4)
-        assert r4.layout == 4 and r4 == type(r3)(*[getattr(r3, f) for f in r3.__slots__][:-1], layout=4)
+        assert r4.layout == 4 and r4 == dataclasses.replace(r3, layout=4)
 
 
 def test_v4_with_an_inconsistent_tx_is_refused() -> None:

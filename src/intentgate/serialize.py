@@ -159,6 +159,11 @@ _RE_V4 = re.compile(
 _LAYOUTS = ((1, _RE), (3, _RE_V3), (4, _RE_V4))
 
 
+def _tx_follows(m: re.Match[str]) -> bool:
+    """A v4 match's ``tx`` is the one its lon and closing give."""
+    return m["tx"] == crossing_tx(m["lon"], m["closing"])
+
+
 def _match(text: str) -> tuple[int, re.Match[str]]:
     """``(layout, match)`` of a record in any known layout; raises `ValueError` if none fits."""
     s = text.strip()
@@ -186,7 +191,7 @@ def record_layout(text: str) -> int:
         return 1
     if re.match(r"-?\d", s):
         m = _RE_V4.match(s)
-        return 4 if m is not None and m["tx"] == crossing_tx(m["lon"], m["closing"]) else 3
+        return 4 if m is not None and _tx_follows(m) else 3
     raise ValueError(f"record is in no known serializer layout: {text[:120]!r}")
 
 
@@ -199,7 +204,7 @@ def parse_record(text: str) -> ParsedRecord:
         pi = _WORD_MODE_V3.get(pi, "?")
     if lane not in LANES or phase not in PHASES or pi not in MODES:
         raise ValueError(f"record has an unknown category: {text[:120]!r}")
-    if layout == 4 and g["tx"] != crossing_tx(g["lon"], g["closing"]):
+    if layout == 4 and not _tx_follows(m):
         raise ValueError(f"record's derived tx={g['tx']} does not follow from lon={g['lon']} and "
                          f"closing={g['closing']} (expected {crossing_tx(g['lon'], g['closing'])}): {text[:120]!r}")
     if layout >= 3:
