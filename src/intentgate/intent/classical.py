@@ -240,6 +240,26 @@ def fit_on_corpus(corpus: str | os.PathLike[str], config: ClassicalConfig,
     return m, metrics
 
 
+def group_folds(keys: Sequence[str], by: str, folds: int = 5, seed: int = 0) -> list[list[str]]:
+    """The held-out groups of each fold: ``folds`` seeded groups of scenes (``by="scene"``; each
+    window's scene in ``keys``) or one dataset per fold (``by="source"``). The LM's CV uses the same.
+
+    >>> group_folds(["a", "a", "b", "c"], "source")
+    [['a'], ['b'], ['c']]
+    >>> sorted(sum(group_folds(["s1", "s2", "s3", "s4", "s5"], "scene", folds=2), []))
+    ['s1', 's2', 's3', 's4', 's5']
+    """
+    if by not in ("scene", "source"):
+        raise ValueError(f"by must be 'scene' or 'source', got {by!r}")
+    if folds < 2 and by == "scene":
+        raise ValueError(f"folds must be >= 2, got {folds}")
+    uniq = sorted(set(keys))
+    if by == "source":
+        return [[u] for u in uniq]
+    perm = np.random.default_rng(seed).permutation(len(uniq))
+    return [[uniq[i] for i in perm[f::folds]] for f in range(min(folds, len(uniq)))]
+
+
 def grouped_cv(corpus: str | os.PathLike[str], config: ClassicalConfig, by: str = "scene",
                folds: int = 5, seed: int = 0) -> list[dict[str, Any]]:
     """Cross-validation over all windows with groups kept whole: ``by="scene"`` (``folds`` folds of
@@ -254,12 +274,7 @@ def grouped_cv(corpus: str | os.PathLike[str], config: ClassicalConfig, by: str 
         raise ValueError(f"by must be 'scene' or 'source', got {by!r}")
     sp = load_split(corpus, "all", config.record_column)
     keys = np.array(sp.scenes if by == "scene" else sp.sources, dtype=object)
-    uniq = sorted(set(keys.tolist()))
-    if by == "scene":
-        perm = np.random.default_rng(seed).permutation(len(uniq))
-        groups = [[uniq[i] for i in perm[f::folds]] for f in range(min(folds, len(uniq)))]
-    else:
-        groups = [[u] for u in uniq]
+    groups = group_folds(keys.tolist(), by, folds, seed)
     rows = []
     for held in groups:
         test = np.isin(keys, held)

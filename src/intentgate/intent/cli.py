@@ -106,10 +106,20 @@ def register(subparsers: Any) -> None:
     e.add_argument("--png", default=None, help="write a reliability diagram here")
     e.set_defaults(func=cmd_eval)
 
-    v = sub.add_parser("cv", help="grouped cross-validation of the cheap models (by scene, or leave one dataset out)")
+    v = sub.add_parser("cv", help="grouped cross-validation (by scene, or leave one dataset out) of the cheap "
+                                  "models and, with --model lm, of an adapter's training recipe (hours)")
     v.add_argument("--corpus", required=True, help="corpus directory")
-    v.add_argument("--model", action="append", default=None, choices=("gbm", "classical"),
-                   help="repeatable (default: gbm and classical)")
+    v.add_argument("--model", action="append", default=None, choices=("gbm", "classical", "lm"),
+                   help="repeatable (default: gbm and classical); lm retrains --adapter's recipe on every fold")
+    v.add_argument("--adapter", default=None, help="lm: adapter whose training config each fold trains "
+                                                   "(default: the shipped adapter)")
+    v.add_argument("--out", default=None, help="lm: run directory (one resumable fold{k}/ each; required)")
+    v.add_argument("--workers", type=int, default=2, help="lm: folds trained at once (default: %(default)s)")
+    v.add_argument("--threads", type=int, default=1, help="lm: torch threads per fold (default: %(default)s)")
+    v.add_argument("--max-steps", type=int, default=None, help="lm: override the recipe's steps (new config hash)")
+    v.add_argument("--base", default=None, help="lm: base model directory (default: the one the adapter names)")
+    v.add_argument("--runtime", default="auto", choices=("auto", "torch", "ort", "ort-int8"),
+                   help="lm: runtime that scores the held-out windows (auto: ONNX Runtime int8 on CPU)")
     v.add_argument("--by", default="scene", choices=("scene", "source"), help="group folds by scene or by dataset")
     v.add_argument("--folds", type=int, default=5, help="scene folds (by scene)")
     v.add_argument("--json", default=None, help="write the CV metrics JSON here")
@@ -404,22 +414,44 @@ def cmd_cv(args: argparse.Namespace) -> int:
     from .classical import GBM_CONFIG, ClassicalConfig, grouped_cv
 
     cfgs = {"gbm": GBM_CONFIG, "classical": ClassicalConfig()}
-    res = {name: grouped_cv(args.corpus, cfgs[name], by=args.by, folds=args.folds)
-           for name in (args.model or ["gbm", "classical"])}
+    names = args.model or ["gbm", "classical"]
+    res: dict[str, list[dict[str, Any]]] = {}
+    if "lm" in names:
+        from .cv import lm_grouped_cv
+        from .lm import default_adapter_path
+
+        if not args.out:
+            raise ValueError("--model lm trains one adapter per fold: give --out DIR (resumable)")
+        adapter = Path(args.adapter) if args.adapter else default_adapter_path()
+        if adapter is None:
+            raise FileNotFoundError("no adapter given and none shipped: pass --adapter (its recipe is retrained)")
+        res["lm"] = lm_grouped_cv(args.corpus, adapter, args.out, by=args.by, folds=args.folds,
+                                  workers=args.workers, threads=args.threads, base=args.base, runtime=args.runtime,
+                                  max_steps=args.max_steps)
+    for name in names:
+        if name != "lm":
+            res[name] = grouped_cv(args.corpus, cfgs[name], by=args.by, folds=args.folds)
     for name, rows in res.items():
-        accs = [r["accuracy"] for r in rows]
-        n = sum(r["n"] for r in rows)
-        pooled = sum(r["accuracy"] * r["n"] for r in rows) / max(n, 1)
-        print(f"{name}: grouped-by-{args.by} CV accuracy {pooled:.3f} pooled, {np.mean(accs):.3f} ± "
-              f"{np.std(accs):.3f} over {len(rows)} folds; " +
-              ", ".join(f"{r['held_out'] if args.by == 'source' else i}: {r['accuracy']:.3f}"
-                        for i, r in enumerate(rows)))
+        print(cv_line(name, args.by, rows))
     if args.png:
         _cv_figure(res, args.by, args.png)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"by": args.by, "folds": res}, indent=1, default=str) + "\n")
     return 0
+
+
+def cv_line(name: str, by: str, rows: Sequence[dict[str, Any]]) -> str:
+    """One model's CV summary: pooled and per-fold accuracy, pooled NLL and ECE (n-weighted)."""
+    accs = [r["accuracy"] for r in rows]
+    n = sum(r["n"] for r in rows)
+    w = [r["n"] / max(n, 1) for r in rows]
+    pooled = sum(r["accuracy"] * wi for r, wi in zip(rows, w))
+    nll = sum(r["nll"] * wi for r, wi in zip(rows, w))
+    ece = sum(r["ece"] * wi for r, wi in zip(rows, w))
+    return (f"{name}: grouped-by-{by} CV accuracy {pooled:.3f} pooled, {np.mean(accs):.3f} ± {np.std(accs):.3f} "
+            f"over {len(rows)} folds (n {n}; NLL {nll:.3f}, ECE {ece:.3f}, n-weighted); " +
+            ", ".join(f"{r['held_out'] if by == 'source' else i}: {r['accuracy']:.3f}" for i, r in enumerate(rows)))
 
 
 def _cv_figure(res: dict[str, list[dict[str, Any]]], by: str, path: str) -> None:
