@@ -41,6 +41,10 @@ REC = ("ego speed=+20.0m/s offset=+0.00m lat_rate=+0.00m/s | agent lon=+25.0m la
 
 @pytest.fixture(scope="module")
 def tokenizer():
+    return real_tokenizer()
+
+
+def real_tokenizer():
     """The real SmolLM2 tokenizer: from the dequantized cache, else from the GGUF (a few seconds)."""
     from intentgate.intent.lm import DEFAULT_BASE, smollm2_gguf_path
 

@@ -263,35 +263,36 @@ def group_folds(keys: Sequence[str], by: str, folds: int = 5, seed: int = 0) -> 
 def grouped_cv(corpus: str | os.PathLike[str], config: ClassicalConfig, by: str = "scene",
                folds: int = 5, seed: int = 0) -> list[dict[str, Any]]:
     """Cross-validation over all windows with groups kept whole: ``by="scene"`` (``folds`` folds of
-    scenes) or ``by="source"`` (leave one dataset out). τ is fitted on each training fold.
+    scenes, `group_folds`) or ``by="source"`` (leave one dataset out).
 
-    Returns one row per fold: held-out group(s), n, accuracy, NLL, ECE, per-label accuracy.
+    τ of each fold is fitted on the other folds' held-out logits (`cv.summarize_folds`), as in the LM's
+    CV: fitted on the training fold itself it would be the in-sample τ of a model that fits its training
+    windows far better than new ones (gbm's NLL came out 1.7 that way). Accuracy does not depend on τ.
+    Returns one row per fold: held-out group(s), n, accuracy, NLL, ECE, τ, per-label accuracy.
     """
-    from .calibration import DegenerateFitError, evaluate_logits, fit_temperature
+    from .cv import cv_rows
+
+    return cv_rows(grouped_cv_heldout(corpus, config, by, folds, seed), by)
+
+
+def grouped_cv_heldout(corpus: str | os.PathLike[str], config: ClassicalConfig, by: str = "scene",
+                       folds: int = 5, seed: int = 0) -> list[Any]:
+    """Each fold's held-out `cv.HeldOut` scores (a model fitted on the other folds); see `grouped_cv`."""
+    from .cv import HeldOut
     from .train import load_split
 
-    if by not in ("scene", "source"):
-        raise ValueError(f"by must be 'scene' or 'source', got {by!r}")
     sp = load_split(corpus, "all", config.record_column)
     keys = np.array(sp.scenes if by == "scene" else sp.sources, dtype=object)
-    groups = group_folds(keys.tolist(), by, folds, seed)
-    rows = []
-    for held in groups:
-        test = np.isin(keys, held)
+    out = []
+    for g in group_folds(keys.tolist(), by, folds, seed):
+        test = np.isin(keys, g)
         tr = sp.subset(np.flatnonzero(~test))
         te = sp.subset(np.flatnonzero(test))
         if len(set(tr.labels.tolist())) < 2 or len(te.records) == 0:
             continue
         m = ClassicalIntentModel.fit(tr.records, tr.labels, config)
-        try:
-            tau = fit_temperature(m.logits(tr.records), tr.labels).tau
-        except DegenerateFitError:
-            tau = 1.0
-        met = evaluate_logits(m.logits(te.records), te.labels, tau)
-        rows.append({"held_out": held if by == "source" else f"{len(held)} scenes", "n": met.n,
-                     "accuracy": met.accuracy, "nll": met.nll, "ece": met.ece, "tau": tau,
-                     "per_label": met.per_label})
-    return rows
+        out.append(HeldOut(tuple(g), m.logits(te.records), te.labels, te.scenes))
+    return out
 
 
 #: The gradient-boosting comparison model (``--model gbm``): HistGradientBoosting on the same features.

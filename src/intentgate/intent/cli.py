@@ -411,13 +411,15 @@ def _fmt3(v: float | None) -> str:
 
 
 def cmd_cv(args: argparse.Namespace) -> int:
-    from .classical import GBM_CONFIG, ClassicalConfig, grouped_cv
+    from .classical import GBM_CONFIG, ClassicalConfig, grouped_cv_heldout
+    from .cv import cv_rows, paired_accuracy
 
     cfgs = {"gbm": GBM_CONFIG, "classical": ClassicalConfig()}
     names = args.model or ["gbm", "classical"]
+    scores: dict[str, Any] = {}
     res: dict[str, list[dict[str, Any]]] = {}
     if "lm" in names:
-        from .cv import lm_grouped_cv
+        from .cv import lm_heldout
         from .lm import default_adapter_path
 
         if not args.out:
@@ -425,19 +427,33 @@ def cmd_cv(args: argparse.Namespace) -> int:
         adapter = Path(args.adapter) if args.adapter else default_adapter_path()
         if adapter is None:
             raise FileNotFoundError("no adapter given and none shipped: pass --adapter (its recipe is retrained)")
-        res["lm"] = lm_grouped_cv(args.corpus, adapter, args.out, by=args.by, folds=args.folds,
-                                  workers=args.workers, threads=args.threads, base=args.base, runtime=args.runtime,
-                                  max_steps=args.max_steps)
+        scores["lm"], idents = lm_heldout(args.corpus, adapter, args.out, by=args.by, folds=args.folds,
+                                          workers=args.workers, threads=args.threads, base=args.base,
+                                          runtime=args.runtime, max_steps=args.max_steps)
+        res["lm"] = cv_rows(scores["lm"], args.by)
+        for row, ident in zip(res["lm"], idents, strict=True):
+            row.update(config_hash=ident["config_hash"], corpus_hash=ident["corpus_hash"], runtime=ident["runtime"])
     for name in names:
         if name != "lm":
-            res[name] = grouped_cv(args.corpus, cfgs[name], by=args.by, folds=args.folds)
+            scores[name] = grouped_cv_heldout(args.corpus, cfgs[name], by=args.by, folds=args.folds)
+            res[name] = cv_rows(scores[name], args.by)
     for name, rows in res.items():
         print(cv_line(name, args.by, rows))
+    paired = {}
+    if "lm" in scores:  # what the LM adds over each cheap model, on the same windows
+        for name in scores:
+            if name != "lm":
+                p = paired_accuracy(scores["lm"], scores[name])
+                paired[f"lm-{name}"] = p
+                print(f"lm − {name}: accuracy {p['diff']:+.3f} (95 % scene-bootstrap CI {p['ci95'][0]:+.3f} to "
+                      f"{p['ci95'][1]:+.3f}, {p['scenes']} scenes; {p['a_only_right']} windows only lm gets right, "
+                      f"{p['b_only_right']} only {name})")
     if args.png:
         _cv_figure(res, args.by, args.png)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"by": args.by, "folds": res}, indent=1, default=str) + "\n")
+        Path(args.json).write_text(json.dumps({"by": args.by, "folds": res, "paired": paired}, indent=1,
+                                              default=str) + "\n")
     return 0
 
 
@@ -446,9 +462,9 @@ def cv_line(name: str, by: str, rows: Sequence[dict[str, Any]]) -> str:
     accs = [r["accuracy"] for r in rows]
     n = sum(r["n"] for r in rows)
     w = [r["n"] / max(n, 1) for r in rows]
-    pooled = sum(r["accuracy"] * wi for r, wi in zip(rows, w))
-    nll = sum(r["nll"] * wi for r, wi in zip(rows, w))
-    ece = sum(r["ece"] * wi for r, wi in zip(rows, w))
+    pooled = sum(r["accuracy"] * wi for r, wi in zip(rows, w, strict=True))
+    nll = sum(r["nll"] * wi for r, wi in zip(rows, w, strict=True))
+    ece = sum(r["ece"] * wi for r, wi in zip(rows, w, strict=True))
     return (f"{name}: grouped-by-{by} CV accuracy {pooled:.3f} pooled, {np.mean(accs):.3f} ± {np.std(accs):.3f} "
             f"over {len(rows)} folds (n {n}; NLL {nll:.3f}, ECE {ece:.3f}, n-weighted); " +
             ", ".join(f"{r['held_out'] if by == 'source' else i}: {r['accuracy']:.3f}" for i, r in enumerate(rows)))

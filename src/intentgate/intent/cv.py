@@ -29,12 +29,23 @@ import numpy as np
 
 from ..types import LABELS
 
-__all__ = ["HELDOUT", "LmFoldJob", "lm_grouped_cv", "summarize_folds"]
+__all__ = ["HELDOUT", "HeldOut", "LmFoldJob", "cv_rows", "lm_grouped_cv", "lm_heldout", "paired_accuracy",
+           "summarize_folds"]
 
 #: Held-out logits of one finished fold (``z`` (n, 5), ``y`` (n,), ``scenes`` (n,)).
 HELDOUT = "heldout.npz"
 #: What the fold was (config hash, corpus hash, held-out groups); a mismatch on rerun is refused.
 FOLD_JSON = "fold.json"
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """One fold's held-out windows as scored by one model."""
+
+    held: tuple[str, ...]  # held-out scene ids or source names
+    z: np.ndarray  # (n, 5) logits
+    y: np.ndarray  # (n,) labels
+    scenes: tuple[str, ...]  # (n,) scene of each window
 
 
 @dataclass(frozen=True)
@@ -99,14 +110,14 @@ def run_fold(job: LmFoldJob) -> dict[str, Any]:
     return ident | {"n": len(te.labels)}
 
 
-def lm_grouped_cv(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str], out: str | os.PathLike[str],
-                  by: str = "scene", folds: int = 5, seed: int = 0, workers: int = 2, threads: int = 1,
-                  base: str | None = None, runtime: str = "auto", max_steps: int | None = None,
-                  quiet: bool = False) -> list[dict[str, Any]]:
-    """Cross-validate the training recipe of ``adapter`` with groups kept whole; rows as `grouped_cv`.
+def lm_heldout(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str], out: str | os.PathLike[str],
+               by: str = "scene", folds: int = 5, seed: int = 0, workers: int = 2, threads: int = 1,
+               base: str | None = None, runtime: str = "auto", max_steps: int | None = None,
+               quiet: bool = False) -> tuple[list[HeldOut], list[dict[str, Any]]]:
+    """Train and score every fold of the recipe of ``adapter`` (resumable); ``(held-out scores, identities)``.
 
     ``max_steps`` overrides the recipe's step count (a changed config: a different config hash, recorded
-    per fold). Returns one row per fold (held-out groups, n, accuracy, NLL, ECE, cross-fitted τ, per label).
+    per fold).
     """
     from ..parallel import pool_map
     from .classical import group_folds
@@ -125,14 +136,62 @@ def lm_grouped_cv(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str
                       runtime) for k, g in enumerate(groups)]
     Path(out).mkdir(parents=True, exist_ok=True)
     idents = pool_map(run_fold, jobs, workers, quiet, "lm folds")
-    held = [dict(np.load(Path(j.out) / HELDOUT, allow_pickle=False)) for j in jobs]
-    rows = summarize_folds([h["z"] for h in held], [h["y"] for h in held])
-    for row, ident, job in zip(rows, idents, jobs):
-        row["held_out"] = list(job.held) if by == "source" else f"{len(job.held)} scenes"
-        row["config_hash"] = ident["config_hash"]
-        row["corpus_hash"] = ident["corpus_hash"]
-        row["runtime"] = str(held[job.fold]["runtime"])
+    scores = []
+    for job, ident in zip(jobs, idents, strict=True):
+        with np.load(Path(job.out) / HELDOUT, allow_pickle=False) as f:
+            scores.append(HeldOut(job.held, f["z"], f["y"], tuple(f["scenes"].tolist())))
+            ident["runtime"] = str(f["runtime"])
+    return scores, idents
+
+
+def lm_grouped_cv(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str], out: str | os.PathLike[str],
+                  by: str = "scene", **kw: Any) -> list[dict[str, Any]]:
+    """`lm_heldout` summarised: one row per fold as `grouped_cv` (plus config and corpus hash, runtime)."""
+    scores, idents = lm_heldout(corpus, adapter, out, by=by, **kw)
+    rows = cv_rows(scores, by)
+    for row, ident in zip(rows, idents, strict=True):
+        row.update(config_hash=ident["config_hash"], corpus_hash=ident["corpus_hash"], runtime=ident["runtime"])
     return rows
+
+
+def cv_rows(scores: list[HeldOut], by: str) -> list[dict[str, Any]]:
+    """`summarize_folds` of held-out scores, each row naming its held-out group(s)."""
+    rows = summarize_folds([h.z for h in scores], [h.y for h in scores])
+    for row, h in zip(rows, scores, strict=True):
+        row["held_out"] = list(h.held) if by == "source" else f"{len(h.held)} scenes"
+    return rows
+
+
+def paired_accuracy(a: list[HeldOut], b: list[HeldOut], draws: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """Accuracy of ``a`` minus ``b`` on the same held-out windows, with a scene-cluster bootstrap 95 % CI.
+
+    Windows of one scene are correlated, so scenes (not windows) are resampled; ``a`` and ``b`` must hold
+    the same folds, windows and labels in the same order (both from `group_folds` with the same seed).
+    """
+    if len(a) != len(b):
+        raise ValueError(f"{len(a)} folds against {len(b)}")
+    if draws < 1:
+        raise ValueError(f"draws must be >= 1, got {draws}")
+    diff: list[np.ndarray] = []
+    scenes: list[str] = []
+    for k, (fa, fb) in enumerate(zip(a, b, strict=True)):
+        if fa.scenes != fb.scenes or not np.array_equal(fa.y, fb.y):
+            raise ValueError(f"fold {k}: the two models were scored on different windows or labels")
+        diff.append((fa.z.argmax(1) == fa.y).astype(float) - (fb.z.argmax(1) == fb.y).astype(float))
+        scenes += [str(sc) for sc in fa.scenes]
+    d = np.concatenate(diff) if diff else np.zeros(0)
+    if not len(d):
+        raise ValueError("no held-out windows to compare")
+    keys = sorted(set(scenes))
+    index = {sc: i for i, sc in enumerate(keys)}
+    inv = np.array([index[sc] for sc in scenes], dtype=np.int64)
+    per_sum, per_n = np.bincount(inv, weights=d), np.bincount(inv).astype(float)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(keys), size=(draws, len(keys)))
+    boot = per_sum[pick].sum(1) / per_n[pick].sum(1)
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return {"diff": float(d.mean()), "ci95": [float(lo), float(hi)], "n": int(len(d)), "scenes": int(len(keys)),
+            "a_only_right": int((d > 0).sum()), "b_only_right": int((d < 0).sum()), "draws": draws}
 
 
 def summarize_folds(zs: list[np.ndarray], ys: list[np.ndarray]) -> list[dict[str, Any]]:
@@ -146,7 +205,7 @@ def summarize_folds(zs: list[np.ndarray], ys: list[np.ndarray]) -> list[dict[str
     if len(zs) != len(ys):
         raise ValueError(f"{len(zs)} logit arrays but {len(ys)} label arrays")
     rows = []
-    for k, (z, y) in enumerate(zip(zs, ys)):
+    for k, (z, y) in enumerate(zip(zs, ys, strict=True)):
         if len(z) != len(y) or (len(z) and np.shape(z)[1] != len(LABELS)):
             raise ValueError(f"fold {k}: logits {np.shape(z)} do not match {len(y)} labels × {len(LABELS)}")
         others = [i for i in range(len(zs)) if i != k and len(zs[i])]

@@ -1,0 +1,149 @@
+"""Grouped cross-validation: fold assignment, cross-fitted τ, and the LM recipe's CV on a tiny Llama."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from intentgate.intent.calibration import fit_temperature
+from intentgate.intent.classical import ClassicalConfig, group_folds, grouped_cv
+from intentgate.intent.cv import HELDOUT, HeldOut, paired_accuracy, summarize_folds
+from intentgate.types import LABELS
+from test_intent_synth import make_corpus
+
+
+def test_group_folds_partition_scenes_deterministically() -> None:
+    keys = [f"s{i % 13}" for i in range(100)]
+    g = group_folds(keys, "scene", folds=4, seed=3)
+    flat = sum(g, [])
+    assert len(g) == 4 and sorted(flat) == sorted(set(keys)) and len(flat) == len(set(flat))
+    assert g == group_folds(keys, "scene", folds=4, seed=3) and g != group_folds(keys, "scene", folds=4, seed=4)
+    assert group_folds(["b", "a", "b"], "source") == [["a"], ["b"]]
+    with pytest.raises(ValueError, match="by must be"):
+        group_folds(keys, "dataset")
+    with pytest.raises(ValueError, match="folds must be"):
+        group_folds(keys, "scene", folds=1)
+
+
+def _logits(rng: np.random.Generator, n: int, sharp: float) -> tuple[np.ndarray, np.ndarray]:
+    y = rng.integers(0, len(LABELS), n)
+    z = rng.normal(size=(n, len(LABELS)))
+    z[np.arange(n), y] += 1.0
+    return z * sharp, y
+
+
+def test_summarize_folds_fits_tau_on_the_other_folds_only() -> None:
+    rng = np.random.default_rng(0)
+    folds = [_logits(rng, 300, 3.0) for _ in range(3)]
+    zs, ys = [f[0] for f in folds], [f[1] for f in folds]
+    rows = summarize_folds(zs, ys)
+    want = fit_temperature(np.concatenate(zs[1:]), np.concatenate(ys[1:])).tau
+    assert rows[0]["tau"] == pytest.approx(want) and rows[0]["tau"] > 1.5  # overconfident logits → τ > 1
+    # fold 0's own labels never reach its τ: scrambling them changes its accuracy, not its τ
+    scrambled = summarize_folds(zs, [rng.permutation(ys[0])] + ys[1:])
+    assert scrambled[0]["tau"] == pytest.approx(rows[0]["tau"])
+    assert scrambled[0]["accuracy"] < rows[0]["accuracy"] - 0.2
+    assert [r["n"] for r in rows] == [300, 300, 300] and not any(r["tau_degenerate"] for r in rows)
+    assert summarize_folds(zs[:1], ys[:1])[0]["tau"] == 1.0  # nothing to cross-fit from
+    with pytest.raises(ValueError, match="do not match"):
+        summarize_folds([zs[0][:10]], [ys[0]])
+    with pytest.raises(ValueError, match="label arrays"):
+        summarize_folds(zs, ys[:2])
+
+
+def _heldout(y: np.ndarray, pred: np.ndarray, scenes: list[str]) -> HeldOut:
+    z = np.zeros((len(y), len(LABELS)))
+    z[np.arange(len(y)), pred] = 1.0
+    return HeldOut(("x",), z, y, tuple(scenes))
+
+
+def test_paired_accuracy_resamples_scenes_and_checks_alignment() -> None:
+    rng = np.random.default_rng(1)
+    y = rng.integers(0, len(LABELS), 400)
+    scenes = [f"s{i // 20}" for i in range(400)]  # 20 scenes of 20 windows
+    a_pred = np.where(rng.random(400) < 0.8, y, (y + 1) % len(LABELS))
+    b_pred = np.where(rng.random(400) < 0.6, y, (y + 1) % len(LABELS))
+    a, b = [_heldout(y, a_pred, scenes)], [_heldout(y, b_pred, scenes)]
+    p = paired_accuracy(a, b)
+    assert p["diff"] == pytest.approx(np.mean(a_pred == y) - np.mean(b_pred == y))
+    assert p["ci95"][0] < p["diff"] < p["ci95"][1] and p["ci95"][0] > 0 and p["scenes"] == 20
+    assert p["a_only_right"] - p["b_only_right"] == int((a_pred == y).sum() - (b_pred == y).sum())
+    same = paired_accuracy(a, a)
+    assert same["diff"] == 0 and same["ci95"] == [0.0, 0.0]
+    # one scene carrying the whole difference: the scene bootstrap is wider than a window bootstrap would be
+    lumpy = b_pred.copy()
+    lumpy[:20] = (y[:20] + 1) % len(LABELS)
+    lumpy[20:] = a_pred[20:]
+    w = paired_accuracy(a, [_heldout(y, lumpy, scenes)])
+    assert w["ci95"][0] <= 0.0 < w["diff"]
+    with pytest.raises(ValueError, match="different windows"):
+        paired_accuracy(a, [_heldout(y, b_pred, scenes[::-1])])
+    with pytest.raises(ValueError, match="folds against"):
+        paired_accuracy(a, a + a)
+
+
+def test_cheap_model_cv_holds_every_window_out_once(tmp_path) -> None:
+    corpus = make_corpus(tmp_path / "c")
+    rows = grouped_cv(corpus, ClassicalConfig(), by="scene", folds=3)
+    assert len(rows) == 3 and sum(r["n"] for r in rows) == 24 * 4 * 4  # make_corpus: scenes × agents × steps
+    assert all(0 <= r["accuracy"] <= 1 and np.isfinite(r["nll"]) and r["tau"] > 0 for r in rows)
+    by_source = grouped_cv(corpus, ClassicalConfig(), by="source")
+    assert sorted(sum((r["held_out"] for r in by_source), [])) == ["commonroad", "nuscenes"]
+
+
+# -- the LM recipe's CV on a tiny random Llama (needs torch, transformers, peft and the SmolLM2 tokenizer) --
+@pytest.fixture(scope="module")
+def tiny_setup(tmp_path_factory):
+    for mod in ("torch", "transformers", "peft"):
+        pytest.importorskip(mod)
+    from intentgate.intent.train import train
+    from test_intent_lm import TINY_CFG, _tiny, real_tokenizer
+
+    tok = real_tokenizer()
+    root = tmp_path_factory.mktemp("cv")
+    base = root / "tiny-llama"
+    _tiny(tok).save_pretrained(base)
+    tok.save_pretrained(base)
+    corpus = make_corpus(root / "corpus")
+    adapter = root / "recipe"
+    train(TINY_CFG, corpus, adapter, base=base, progress=False)
+    return base, corpus, adapter
+
+
+def test_lm_cv_trains_one_adapter_per_fold_and_resumes(tmp_path, tiny_setup, monkeypatch, capsys) -> None:
+    from intentgate.cli import main
+    from intentgate.intent.cv import lm_grouped_cv
+    from intentgate.intent.lm import read_adapter_meta
+
+    base, corpus, adapter = tiny_setup
+    monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    rows = lm_grouped_cv(corpus, adapter, out, folds=2, workers=1, threads=1, base=str(base), runtime="torch",
+                         max_steps=2, quiet=True)
+    assert len(rows) == 2 and sum(r["n"] for r in rows) == 24 * 4 * 4
+    recipe = read_adapter_meta(adapter)["config"]
+    for k, row in enumerate(rows):
+        meta = read_adapter_meta(out / f"fold{k}")
+        assert meta["config"] == recipe | {"max_steps": 2}  # the recipe, with only the override changed
+        assert meta["cv_fold"]["held_out"] and meta["train_windows"] == 24 * 4 * 4 - row["n"]
+        assert row["config_hash"] == meta["config_hash"] and row["runtime"] == "torch"
+    stamp = (out / "fold0" / HELDOUT).stat().st_mtime_ns
+    again = lm_grouped_cv(corpus, adapter, out, folds=2, workers=1, base=str(base), runtime="torch", max_steps=2,
+                          quiet=True)
+    assert (out / "fold0" / HELDOUT).stat().st_mtime_ns == stamp  # a finished fold is not retrained
+    assert [r["accuracy"] for r in again] == [r["accuracy"] for r in rows]
+    with pytest.raises(ValueError, match="holds another fold"):  # same run dir, other folds
+        lm_grouped_cv(corpus, adapter, out, folds=3, workers=1, base=str(base), runtime="torch", max_steps=2,
+                      quiet=True)
+    assert main(["intent", "cv", "--corpus", str(corpus), "--model", "lm", "--adapter", str(adapter)]) != 0
+    assert "give --out DIR" in capsys.readouterr().err
+    js = tmp_path / "cv.json"
+    assert main(["intent", "cv", "--corpus", str(corpus), "--model", "lm", "--model", "classical", "--adapter",
+                 str(adapter), "--out", str(out), "--folds", "2", "--workers", "1", "--base", str(base),
+                 "--runtime", "torch", "--max-steps", "2", "--json", str(js)]) == 0
+    blob = json.loads(js.read_text())
+    assert set(blob["folds"]) == {"lm", "classical"} and len(blob["folds"]["lm"]) == 2
+    assert set(blob["paired"]) == {"lm-classical"} and blob["paired"]["lm-classical"]["n"] == 24 * 4 * 4
+    assert "lm − classical: accuracy" in capsys.readouterr().out
