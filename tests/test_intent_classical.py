@@ -98,6 +98,13 @@ def test_eval_prints_several_models_side_by_side(tmp_path, corpus, capsys) -> No
                 "ece_floor_p95", "ece_crossfit", "crossfit_groups"} <= set(v)
         assert 0.0 <= v["ece_floor"] <= v["ece_floor_p95"] <= 1.0
         assert v["crossfit_groups"] < 2 or 0.0 <= v["ece_crossfit"] <= 1.0
+    # the first model against each other one, on the same windows
+    assert set(blob["paired"]) == {"gbm-classical", "gbm-heuristic"}
+    for name in ("classical", "heuristic"):
+        p = blob["paired"][f"gbm-{name}"]
+        want = blob["models"]["gbm"]["accuracy"] - blob["models"][name]["accuracy"]
+        assert p["diff"] == pytest.approx(want) and p["ci95"][0] <= p["diff"] <= p["ci95"][1]
+    assert "gbm − heuristic: accuracy" in cap.out
 
 
 def _train(corpus):

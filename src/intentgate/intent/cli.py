@@ -362,14 +362,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
     import sys
 
     from .calibration import calibration_checks, evaluate_logits, reliability_diagram
+    from .cv import HeldOut, paired_accuracy
     from .train import load_split
 
     names = args.model or ["lm"]
     rows = []
+    held: list[HeldOut] = []
     for name in names:
         model, adapter, col = _make_model(name, args)
         split = _subsample(load_split(args.corpus, args.split, col), args.max_windows)
         z = score(model, split.records)
+        held.append(HeldOut((args.split,), z, split.labels, split.scenes))
         m = evaluate_logits(z, split.labels, model.tau)
         out = {"model": model.model_id, "adapter": adapter} | m.to_dict() | {"split": args.split} | \
             calibration_checks(z, split.labels, model.tau, split.scenes)
@@ -383,9 +386,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
         _dump(rows[0][1], args.json)
         return 0
     print(side_by_side(rows))
+    paired = {}
+    for (name, _), h in zip(rows[1:], held[1:], strict=True):  # the first model against each other one
+        p = paired_accuracy([held[0]], [h])
+        paired[f"{names[0]}-{name}"] = p
+        print(f"{names[0]} − {name}: accuracy {p['diff']:+.3f} (95 % scene-bootstrap CI {p['ci95'][0]:+.3f} to "
+              f"{p['ci95'][1]:+.3f}, {p['scenes']} scenes)")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        blob = {"split": args.split, "models": {n: o for n, o in rows}}
+        blob = {"split": args.split, "models": {n: o for n, o in rows}, "paired": paired}
         Path(args.json).write_text(json.dumps(blob, indent=1) + "\n")
     return 0
 
