@@ -71,8 +71,22 @@ def _fold_identity(job: LmFoldJob, c_hash: str) -> dict[str, Any]:
 
 
 def run_fold(job: LmFoldJob) -> dict[str, Any]:
-    """Train (or resume) and score one fold; returns its identity plus the held-out count."""
-    os.environ["INTENTGATE_THREADS"] = str(job.threads)
+    """Train (or resume) and score one fold with ``job.threads`` torch threads; its identity plus count.
+
+    Run in-process (one worker), it leaves the caller's torch thread count at ``job.threads``.
+    """
+    old_env = os.environ.get("INTENTGATE_THREADS")
+    os.environ["INTENTGATE_THREADS"] = str(job.threads)  # read by train() and the LM runtimes
+    try:
+        return _run_fold(job)
+    finally:
+        if old_env is None:
+            os.environ.pop("INTENTGATE_THREADS", None)
+        else:
+            os.environ["INTENTGATE_THREADS"] = old_env
+
+
+def _run_fold(job: LmFoldJob) -> dict[str, Any]:
     from . import create_model
     from .cli import score
     from .lmconfig import TrainConfig
@@ -92,7 +106,8 @@ def run_fold(job: LmFoldJob) -> dict[str, Any]:
     else:
         fj.write_text(json.dumps(ident, indent=1) + "\n")
     if (out / HELDOUT).is_file():
-        return ident | {"n": int(len(np.load(out / HELDOUT)["y"]))}
+        with np.load(out / HELDOUT, allow_pickle=False) as f:
+            return ident | {"n": len(f["y"])}
     sp = load_split(job.corpus, "all", cfg.record_column)
     keys = np.array(sp.scenes if job.by == "scene" else sp.sources, dtype=object)
     test = np.isin(keys, list(job.held))
