@@ -110,3 +110,29 @@ def test_eval_prints_several_models_side_by_side(tmp_path, corpus, capsys) -> No
 def _train(corpus):
     tr = load_split(corpus, "train")
     return tr.records, tr.labels
+
+
+def test_gbm_runs_on_one_openmp_thread_after_torch_set_its_threads(corpus, monkeypatch) -> None:
+    """torch.set_num_threads raises the OpenMP thread count that sklearn then uses; gbm pins it to 1."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(2)
+    seen: list[int] = []
+    real_fit, real_proba = HistGradientBoostingClassifier.fit, HistGradientBoostingClassifier.predict_proba
+
+    def spy(real):
+        def f(self, *a, **k):
+            seen.extend(i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "openmp")
+            return real(self, *a, **k)
+        return f
+
+    monkeypatch.setattr(HistGradientBoostingClassifier, "fit", spy(real_fit))
+    monkeypatch.setattr(HistGradientBoostingClassifier, "predict_proba", spy(real_proba))
+    recs, labels = _train(corpus)
+    m = ClassicalIntentModel.fit(recs, labels, ClassicalConfig(kind="hgb"))
+    m.logits(recs[:4])
+    if not seen:
+        pytest.skip("no OpenMP runtime loaded by scikit-learn here")
+    assert set(seen) == {1}

@@ -39,6 +39,18 @@ MODEL_JSON = "classical.json"
 MODEL_PICKLE = "classical_hgb.pkl"
 
 
+def _one_openmp_thread() -> Any:
+    """Run gradient boosting on one OpenMP thread: a few thousand windows fit in seconds that way.
+
+    Once torch has set its thread count (any process that loaded the LM), sklearn's OpenMP loops run
+    on that many threads whatever ``OMP_NUM_THREADS`` says; beside a busy core (a training in the
+    background) their spin-waits turned a 6 s fit into more than 13 minutes here.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="openmp")
+
+
 def features(records: Sequence[str]) -> np.ndarray:
     """(n, len(FEATURE_NAMES)) float64 descriptor vectors; ``noise`` fields → 0 plus an indicator."""
     out = np.zeros((len(records), len(FEATURE_NAMES)), dtype=np.float64)
@@ -132,7 +144,8 @@ class ClassicalIntentModel:
         est = HistGradientBoostingClassifier(learning_rate=config.hgb_learning_rate, max_iter=config.max_iter // 10,
                                              max_leaf_nodes=config.hgb_max_leaf_nodes, class_weight=cw,
                                              random_state=config.seed)
-        est.fit(xs, y)
+        with _one_openmp_thread():
+            est.fit(xs, y)
         return ClassicalIntentModel(config, mean, scale, estimator=est)
 
     def logits(self, records: Sequence[str]) -> np.ndarray:
@@ -143,7 +156,8 @@ class ClassicalIntentModel:
         if self.coef is not None:
             return xs @ self.coef.T + self.intercept
         p = np.full((len(records), len(LABELS)), 1e-12)
-        p[:, self.estimator.classes_] = np.maximum(self.estimator.predict_proba(xs), 1e-12)
+        with _one_openmp_thread():
+            p[:, self.estimator.classes_] = np.maximum(self.estimator.predict_proba(xs), 1e-12)
         return np.log(p)
 
     def save(self, path: str | os.PathLike[str], metrics: dict[str, Any] | None = None) -> Path:
