@@ -388,10 +388,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(side_by_side(rows))
     paired = {}
     for (name, _), h in zip(rows[1:], held[1:], strict=True):  # the first model against each other one
-        p = paired_accuracy([held[0]], [h])
-        paired[f"{names[0]}-{name}"] = p
-        print(f"{names[0]} − {name}: accuracy {p['diff']:+.3f} (95 % scene-bootstrap CI {p['ci95'][0]:+.3f} to "
-              f"{p['ci95'][1]:+.3f}, {p['scenes']} scenes)")
+        paired[f"{names[0]}-{name}"] = p = paired_accuracy([held[0]], [h])
+        print(paired_line(names[0], name, p))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         blob = {"split": args.split, "models": {n: o for n, o in rows}, "paired": paired}
@@ -428,7 +426,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
     scores: dict[str, Any] = {}
     res: dict[str, list[dict[str, Any]]] = {}
     if "lm" in names:
-        from .cv import lm_heldout
+        from .cv import lm_cv_rows, lm_heldout
         from .lm import default_adapter_path
 
         if not args.out:
@@ -439,9 +437,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
         scores["lm"], idents = lm_heldout(args.corpus, adapter, args.out, by=args.by, folds=args.folds,
                                           workers=args.workers, threads=args.threads, base=args.base,
                                           runtime=args.runtime, max_steps=args.max_steps)
-        res["lm"] = cv_rows(scores["lm"], args.by)
-        for row, ident in zip(res["lm"], idents, strict=True):
-            row.update(config_hash=ident["config_hash"], corpus_hash=ident["corpus_hash"], runtime=ident["runtime"])
+        res["lm"] = lm_cv_rows(scores["lm"], idents, args.by)
     for name in names:
         if name != "lm":
             scores[name] = grouped_cv_heldout(args.corpus, cfgs[name], by=args.by, folds=args.folds)
@@ -452,11 +448,8 @@ def cmd_cv(args: argparse.Namespace) -> int:
     if "lm" in scores:  # what the LM adds over each cheap model, on the same windows
         for name in scores:
             if name != "lm":
-                p = paired_accuracy(scores["lm"], scores[name])
-                paired[f"lm-{name}"] = p
-                print(f"lm − {name}: accuracy {p['diff']:+.3f} (95 % scene-bootstrap CI {p['ci95'][0]:+.3f} to "
-                      f"{p['ci95'][1]:+.3f}, {p['scenes']} scenes; {p['a_only_right']} windows only lm gets right, "
-                      f"{p['b_only_right']} only {name})")
+                paired[f"lm-{name}"] = p = paired_accuracy(scores["lm"], scores[name])
+                print(paired_line("lm", name, p))
     if args.png:
         _cv_figure(res, args.by, args.png)
     if args.json:
@@ -464,6 +457,13 @@ def cmd_cv(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps({"by": args.by, "folds": res, "paired": paired}, indent=1,
                                               default=str) + "\n")
     return 0
+
+
+def paired_line(a: str, b: str, p: dict[str, Any]) -> str:
+    """One `paired_accuracy` result: a − b, its scene-bootstrap interval, the windows only each gets right."""
+    return (f"{a} − {b}: accuracy {p['diff']:+.3f} (95 % scene-bootstrap CI {p['ci95'][0]:+.3f} to "
+            f"{p['ci95'][1]:+.3f}, {p['scenes']} scenes; {p['a_only_right']} windows only {a} gets right, "
+            f"{p['b_only_right']} only {b})")
 
 
 def cv_line(name: str, by: str, rows: Sequence[dict[str, Any]]) -> str:

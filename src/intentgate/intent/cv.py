@@ -29,7 +29,7 @@ import numpy as np
 
 from ..types import LABELS
 
-__all__ = ["HELDOUT", "HeldOut", "LmFoldJob", "cv_rows", "lm_grouped_cv", "lm_heldout", "paired_accuracy",
+__all__ = ["HELDOUT", "HeldOut", "LmFoldJob", "cv_rows", "lm_cv_rows", "lm_grouped_cv", "lm_heldout", "paired_accuracy",
            "summarize_folds"]
 
 #: Held-out logits of one finished fold (``z`` (n, 5), ``y`` (n,), ``scenes`` (n,)).
@@ -162,7 +162,11 @@ def lm_heldout(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str], 
 def lm_grouped_cv(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str], out: str | os.PathLike[str],
                   by: str = "scene", **kw: Any) -> list[dict[str, Any]]:
     """`lm_heldout` summarised: one row per fold as `grouped_cv` (plus config and corpus hash, runtime)."""
-    scores, idents = lm_heldout(corpus, adapter, out, by=by, **kw)
+    return lm_cv_rows(*lm_heldout(corpus, adapter, out, by=by, **kw), by)
+
+
+def lm_cv_rows(scores: list[HeldOut], idents: list[dict[str, Any]], by: str) -> list[dict[str, Any]]:
+    """`cv_rows` of the LM's folds, each naming the config and corpus hash and runtime it ran."""
     rows = cv_rows(scores, by)
     for row, ident in zip(rows, idents, strict=True):
         row.update(config_hash=ident["config_hash"], corpus_hash=ident["corpus_hash"], runtime=ident["runtime"])
