@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -23,6 +24,7 @@ from intentgate.intent.lm import (  # noqa: E402
     cache_dir,
     label_token_ids,
 )
+from intentgate.intent.lmconfig import TRAIN_V4  # noqa: E402
 from intentgate.intent.train import (  # noqa: E402
     CheckpointError,
     TrainConfig,
@@ -316,3 +318,22 @@ def test_bad_depth_or_target_modules_are_clear_errors(tokenizer) -> None:
     with pytest.raises(ValueError, match="no_such_proj"):
         build_lora_model(dataclasses.replace(TINY_CFG, target_modules=("no_such_proj",)), model=_tiny(tokenizer),
                          tokenizer=tokenizer)
+
+
+def test_jitter_training_resumes_exactly_and_changes_the_updates(tmp_path, tiny_dir, corpus, adapter) -> None:
+    """Jitter is drawn per step from the seed: interrupted and resumed equals uninterrupted; it is not a no-op."""
+    from safetensors.torch import load_file
+
+    cfg = dataclasses.replace(TINY_CFG, record_column="record_v4", prompt=TRAIN_V4.prompt, jitter=2.0)
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    train(cfg, corpus, whole, base=tiny_dir, progress=False)
+    train(cfg, corpus, parts, base=tiny_dir, progress=False, stop_after=4)
+    assert train(cfg, corpus, parts, base=tiny_dir, progress=False).resumed_from == 3
+    plain = tmp_path / "plain"
+    train(dataclasses.replace(cfg, jitter=0.0), corpus, plain, base=tiny_dir, progress=False)
+    a, b, c = (load_file(str(d / "adapter_model.safetensors")) for d in (whole, parts, plain))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
+    assert max(float((a[k] - c[k]).abs().max()) for k in a) > 1e-4
+    meta = json.loads((whole / "intentgate_adapter.json").read_text())
+    assert meta["config"]["jitter"] == 2.0 and meta["config_hash"] == cfg.content_hash()

@@ -78,3 +78,43 @@ def test_token_counts_v4_vs_v3(tokenizer) -> None:  # noqa: F811  (the fixture)
         n4 = len(tokenizer.encode(serialize(a, e, pi, V4), add_special_tokens=False))
         extra.append(n4 - n3)
     assert 1 <= min(extra) and max(extra) <= 3
+
+
+def test_jitter_moves_only_the_numbers_by_the_stated_noise() -> None:
+    from intentgate.serialize import JITTER_SD, jitter_record
+
+    rec = "150 33 -125 | 210 -34 140 15 -4 right 0 pre passes"
+    assert jitter_record(rec, 0.0, np.random.default_rng(0)) == rec
+    fields = ("speed", "offset", "lat_rate", "lon", "lat", "closing", "tx", "heading")
+    base = dict(zip(fields, map(int, rec.split(" | ")[0].split() + rec.split(" | ")[1].split()[:5])))
+    rng = np.random.default_rng(1)
+    moved = [jitter_record(rec, 2.0, rng) for _ in range(4000)]
+    for r in moved[:200]:
+        p = parse_record(r)  # tx is recomputed: a v4 record that parses
+        assert p.layout == 4 and (p.lane, p.occluded, p.phase, p.pi_pred) == ("right", False, "pre", "passes_clear")
+    vals = {k: np.array([int(t) for t in col]) for k, col in
+            zip(fields, zip(*[(r.split(" | ")[0].split() + r.split(" | ")[1].split()[:5]) for r in moved]))}
+    for k, sd in JITTER_SD.items():
+        d = vals[k] - base[k]
+        assert abs(d.mean()) < 0.15 * sd and d.std() == pytest.approx(2.0 * sd, rel=0.1), k
+    assert vals["tx"].min() < base["tx"] < vals["tx"].max()
+    noisy = jitter_record("150 33 -125 | noise -34 140 noise -4 right 0 pre passes", 1.0, rng).split()
+    assert noisy[4] == noisy[7] == NOISE
+    v3 = jitter_record("150 33 -125 | 210 -34 140 -4 right 0 pre passes", 1.0, rng)
+    assert parse_record(v3).layout == 3
+
+
+def test_jitter_refuses_the_keyed_layout_and_bad_scales() -> None:
+    from intentgate.serialize import jitter_record
+
+    e = EgoState(15.0, 0.33, -1.25)
+    a = AgentDescriptor("1", 21.0, -3.44, 14.0, -4.0, "right", False, "pre")
+    with pytest.raises(ValueError, match="compact"):
+        jitter_record(serialize(a, e, "passes_clear", V1), 1.0, np.random.default_rng(0))
+    for bad in (-1.0, math.nan):
+        with pytest.raises(ValueError, match="jitter"):
+            jitter_record(serialize(a, e, "passes_clear", V4), bad, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="compact"):
+        dataclasses.replace(TRAIN_V4, record_column="record_v1", jitter=1.0)
+    assert dataclasses.replace(TRAIN_V4, jitter=0.0).content_hash() == TRAIN_V4.content_hash()
+    assert dataclasses.replace(TRAIN_V4, jitter=1.0).content_hash() != TRAIN_V4.content_hash()

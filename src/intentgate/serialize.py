@@ -35,6 +35,9 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 from .config import SerializerConfig
 from .types import LANES, MODES, PHASES, AgentDescriptor, EgoState
@@ -272,3 +275,35 @@ def reencode(text: str, layout: int) -> str:
     if g["pi"] not in _WORD_MODE_V3:
         raise ValueError(f"record has an unknown forecast word: {text[:120]!r}")
     return SCHEMA.format(**num, lane=g["lane"], occluded=g["occ"], phase=g["phase"], pi_pred=_WORD_MODE_V3[g["pi"]])
+
+
+#: Standard deviation of `jitter_record`'s noise per numeric field at scale 1, in v3's printed units
+#: (0.1 m/s, 1 cm, 1 cm/s, 0.1 m, 0.1 m, 0.1 m/s, 1°): a few printed steps, below the perception noise.
+JITTER_SD: dict[str, float] = {"speed": 1.0, "offset": 2.0, "lat_rate": 1.0, "lon": 3.0, "lat": 1.0,
+                               "closing": 2.0, "heading": 1.0}
+
+
+def jitter_record(text: str, scale: float, rng: Any) -> str:
+    """A compact (v3 or v4) record with each numeric field moved by rounded Gaussian noise of
+    ``scale`` · `JITTER_SD`; ``noise`` fields and the categories stay, v4's ``tx`` is recomputed.
+
+    Training-time augmentation: the same window reaches the model in nearby digits, so it has to read
+    the numbers as magnitudes rather than remember digit strings. ``rng`` is a `numpy.random.Generator`.
+
+    >>> import numpy as np
+    >>> r = jitter_record('200 -10 0 | 120 noise 398 3 -5 left 1 post closes', 1.0, np.random.default_rng(0))
+    >>> parse_record(r).layout, r.split()[4], r.split()[-4:]
+    (4, 'noise', ['left', '1', 'post', 'closes'])
+    """
+    layout, m = _match(text)
+    if layout < 3:
+        raise ValueError(f"jitter_record needs a compact (v3/v4) record, got layout {layout}: {text[:80]!r}")
+    if not (math.isfinite(scale) and scale >= 0):
+        raise ValueError(f"jitter scale must be finite and >= 0, got {scale}")
+    g = m.groupdict()
+    ints = {k: g[k] if g[k] == NOISE else str(int(g[k]) + int(np.rint(rng.normal(0.0, scale * JITTER_SD[k]))))
+            for k in _FIELDS}
+    cats = {"lane": g["lane"], "occluded": g["occ"], "phase": g["phase"], "pi_pred": g["pi"]}
+    if layout == 4:
+        return SCHEMA_V4.format(**ints, tx=crossing_tx(ints["lon"], ints["closing"]), **cats)
+    return SCHEMA_V3.format(**ints, **cats)

@@ -60,6 +60,9 @@ def register(subparsers: Any) -> None:
     t.add_argument("--base-layers", type=int, default=None,
                    help="keep only the bottom N decoder layers of the base, 0 = all; N/L of the compute per "
                         f"token at train and inference time (default: {tc.base_layers})")
+    t.add_argument("--jitter", type=float, default=None,
+                   help="train-time Gaussian noise on the numeric fields of compact records, in multiples of "
+                        f"serialize.JITTER_SD (a few printed steps), 0 = none (default: {tc.jitter})")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
     t.add_argument("--eval-every", type=int, default=0,
@@ -280,7 +283,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
                       ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
-                      ("lora_layers", "lora_layers"), ("base_layers", "base_layers")):
+                      ("lora_layers", "lora_layers"), ("base_layers", "base_layers"), ("jitter", "jitter")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from ..serialize import jitter_record
 from ..types import LABELS
 from .lm import (
     ADAPTER_META,
@@ -62,6 +63,8 @@ BASE_LICENCES: dict[str, str] = {DEFAULT_BASE: "Apache-2.0 (SmolLM2-135M-Instruc
 
 #: Per-eval-step training log (JSON lines: step, train_loss, val_loss, val_accuracy, lr, elapsed_s).
 TRAIN_LOG = "train_log.jsonl"
+#: Third seed word of the per-step jitter stream (beside the config seed and the step).
+JITTER_STREAM = 7
 #: Per-label LM accuracies the paper reports, shown beside ours in the model card.
 PAPER_PER_LABEL = {"yield": 0.05, "merge": 0.23}
 
@@ -427,8 +430,13 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
             break
         idx = batch_indices(len(enc_all), cfg.batch_size, step, cfg.seed)
         y = torch.from_numpy(split.labels[idx]).to(device)
+        if cfg.jitter:  # seeded by step, so a resumed run sees the same digits
+            rng = np.random.default_rng([cfg.seed, step, JITTER_STREAM])
+            batch = encode_records(tok, [jitter_record(split.records[i], cfg.jitter, rng) for i in idx], cfg.prompt)
+        else:
+            batch = [enc_all[i] for i in idx]
         with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=use_bf16):
-            z = answer_logits(peft_model, prefix, [enc_all[i] for i in idx],
+            z = answer_logits(peft_model, prefix, batch,
                               tokens.ids if cfg.loss == "label" else None, pad_id)
         target = y if cfg.loss == "label" else target_ids[y]
         per = torch.nn.functional.cross_entropy(z.float(), target, reduction="none")
