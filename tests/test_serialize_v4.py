@@ -86,14 +86,18 @@ def test_jitter_moves_only_the_numbers_by_the_stated_noise() -> None:
     rec = "150 33 -125 | 210 -34 140 15 -4 right 0 pre passes"
     assert jitter_record(rec, 0.0, np.random.default_rng(0)) == rec
     fields = ("speed", "offset", "lat_rate", "lon", "lat", "closing", "tx", "heading")
-    base = dict(zip(fields, map(int, rec.split(" | ")[0].split() + rec.split(" | ")[1].split()[:5])))
+
+    def nums(r: str) -> dict[str, int]:
+        ego, agent = r.split(" | ")
+        return dict(zip(fields, map(int, ego.split() + agent.split()[:5]), strict=True))
+
+    base = nums(rec)
     rng = np.random.default_rng(1)
     moved = [jitter_record(rec, 2.0, rng) for _ in range(4000)]
     for r in moved[:200]:
         p = parse_record(r)  # tx is recomputed: a v4 record that parses
         assert p.layout == 4 and (p.lane, p.occluded, p.phase, p.pi_pred) == ("right", False, "pre", "passes_clear")
-    vals = {k: np.array([int(t) for t in col]) for k, col in
-            zip(fields, zip(*[(r.split(" | ")[0].split() + r.split(" | ")[1].split()[:5]) for r in moved]))}
+    vals = {k: np.array([nums(r)[k] for r in moved]) for k in fields}
     for k, sd in JITTER_SD.items():
         d = vals[k] - base[k]
         assert abs(d.mean()) < 0.15 * sd and d.std() == pytest.approx(2.0 * sd, rel=0.1), k

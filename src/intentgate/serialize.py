@@ -292,7 +292,7 @@ def jitter_record(text: str, scale: float, rng: Any) -> str:
 
     >>> import numpy as np
     >>> r = jitter_record('200 -10 0 | 120 noise 398 3 -5 left 1 post closes', 1.0, np.random.default_rng(0))
-    >>> parse_record(r).layout, r.split()[4], r.split()[-4:]
+    >>> parse_record(r).layout, r.split()[5], r.split()[-4:]
     (4, 'noise', ['left', '1', 'post', 'closes'])
     """
     layout, m = _match(text)
