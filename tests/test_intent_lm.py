@@ -219,7 +219,7 @@ def test_missing_or_mismatched_adapter(tmp_path, adapter, tokenizer) -> None:
         LMIntentModel(adapter=edited, options=FP32)
 
 
-def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus, monkeypatch) -> None:
+def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus, monkeypatch, capsys) -> None:
     monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
     import shutil
 
@@ -240,6 +240,21 @@ def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus, mo
     assert ev["tau"] == pytest.approx(meta["tau_by_runtime"][ev["runtime"]])
     assert ev["n"] == sum(v["n"] for v in ev["per_label"].values())
     assert len(ev["confusion"]) == 5 and sum(map(sum, ev["confusion"])) == ev["n"]
+
+    # several adapters side by side: the k-th --adapter for the k-th --model lm, rows named after them
+    twin = tmp_path / "twin"
+    shutil.copytree(ad, twin)
+    both = tmp_path / "both.json"
+    assert main(["intent", "eval", "--corpus", str(corpus), "--base", str(tiny_dir), "--model", "lm", "--adapter",
+                 str(ad), "--model", "lm", "--adapter", str(twin), "--model", "heuristic", "--json", str(both)]) == 0
+    bb = json.loads(both.read_text())
+    assert list(bb["models"]) == ["lm:cal", "lm:twin", "heuristic"]
+    assert bb["models"]["lm:cal"]["accuracy"] == bb["models"]["lm:twin"]["accuracy"] == ev["accuracy"]
+    assert bb["paired"]["lm:cal-lm:twin"]["diff"] == 0.0 and set(bb["paired"]) == {"lm:cal-lm:twin", "lm:cal-heuristic"}
+    capsys.readouterr()
+    assert main(["intent", "eval", "--corpus", str(corpus), "--base", str(tiny_dir), "--model", "lm",
+                 "--adapter", str(ad), "--adapter", str(twin)]) != 0
+    assert "2 --adapter for 1 --model lm" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -93,7 +93,9 @@ def register(subparsers: Any) -> None:
     c.set_defaults(func=cmd_calibrate)
 
     e = sub.add_parser("eval", help="accuracy, ECE, NLL, per-label accuracy and confusion on a split")
-    e.add_argument("--adapter", default=None, help="LM adapter dir (default: the shipped default)")
+    e.add_argument("--adapter", action="append", default=None,
+                   help="LM adapter dir (default: the shipped default); repeatable with as many `--model lm`, "
+                        "the k-th adapter for the k-th lm")
     e.add_argument("--model", action="append", default=None,
                    help="registered intent model, repeatable for a side-by-side table: lm (default), gbm, "
                         "classical, heuristic")
@@ -328,14 +330,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _make_model(name: str, args: argparse.Namespace) -> tuple[Any, str, str]:
+def _make_model(name: str, args: argparse.Namespace, adapter: str | None = None) -> tuple[Any, str, str]:
     """``(model, where it came from, record column it reads)`` for one ``--model`` of `cmd_eval`."""
     from . import create_model
 
     if name == "lm":
         from .lm import default_adapter_path, read_adapter_meta
 
-        path = Path(args.adapter) if args.adapter else (default_adapter_path() if args.base is None else None)
+        path = Path(adapter) if adapter else (default_adapter_path() if args.base is None else None)
         if path is None and args.base is None:
             raise FileNotFoundError("no adapter given and no default adapter shipped; pass --adapter")
         col = read_adapter_meta(path)["config"]["record_column"] if path else "record_v1"
@@ -368,18 +370,28 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .cv import HeldOut, paired_accuracy
     from .train import load_split
 
-    names = args.model or ["lm"]
+    kinds = args.model or ["lm"]
+    given = list(args.adapter or [])
+    n_lm = kinds.count("lm")
+    if len(given) > 1 and len(given) != n_lm:
+        raise ValueError(f"{len(given)} --adapter for {n_lm} --model lm: give one adapter, or one per lm")
+    lm_adapters = iter(given if len(given) > 1 else given * n_lm or [None] * n_lm)
+    jobs = [(k, next(lm_adapters) if k == "lm" else None) for k in kinds]
+    # one row per model; several LMs are told apart by their adapter directory's name
+    names = [f"lm:{Path(a).name if a else 'default'}" if k == "lm" and n_lm > 1 else k for k, a in jobs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two models of this eval would have the same name: {names}")
     rows = []
     held: list[HeldOut] = []
-    for name in names:
-        model, adapter, col = _make_model(name, args)
+    for name, (kind, adapter_arg) in zip(names, jobs, strict=True):
+        model, adapter, col = _make_model(kind, args, adapter_arg)
         split = _subsample(load_split(args.corpus, args.split, col), args.max_windows)
         z = score(model, split.records)
         held.append(HeldOut((args.split,), z, split.labels, split.scenes))
         m = evaluate_logits(z, split.labels, model.tau)
         out = {"model": model.model_id, "adapter": adapter} | m.to_dict() | {"split": args.split} | \
             calibration_checks(z, split.labels, model.tau, split.scenes)
-        if name == "lm":
+        if kind == "lm":
             out["runtime"] = getattr(model, "runtime", None)
         if args.png and len(names) == 1:
             reliability_diagram(z, split.labels, model.tau, args.png)
@@ -402,15 +414,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def side_by_side(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
     """A text table of several models' metrics on the same split (accuracy, NLL, ECE, τ, per label)."""
-    head = f"{'model':<10} {'n':>5} {'acc':>6} {'NLL':>7} {'ECE':>6} {'floor':>6} {'xfit':>6} {'tau':>6} " + \
+    head = f"{'model':<14} {'n':>5} {'acc':>6} {'NLL':>7} {'ECE':>6} {'floor':>6} {'xfit':>6} {'tau':>6} " + \
         " ".join(f"{lab:>9}" for lab in LABELS)
     lines = [head, "-" * len(head)]
     for name, o in rows:
         per = " ".join(f"{o['per_label'][lab]['accuracy']:>9.3f}" for lab in LABELS)
-        lines.append(f"{name:<10} {o['n']:>5} {o['accuracy']:>6.3f} {o['nll']:>7.4f} {o['ece']:>6.3f} "
+        lines.append(f"{name:<14} {o['n']:>5} {o['accuracy']:>6.3f} {o['nll']:>7.4f} {o['ece']:>6.3f} "
                      f"{_fmt3(o.get('ece_floor'))} {_fmt3(o.get('ece_crossfit'))} {o['tau']:>6.3f} {per}")
     paper = " ".join(f"{PAPER_PER_LABEL[lab]:>9.2f}" if lab in PAPER_PER_LABEL else f"{'':>9}" for lab in LABELS)
-    lines.append(f"{'paper LM':<10} {'':>5} {'':>6} {'':>7} {'':>6} {'':>6} {'':>6} {'':>6} {paper}")
+    lines.append(f"{'paper LM':<14} {'':>5} {'':>6} {'':>7} {'':>6} {'':>6} {'':>6} {'':>6} {paper}")
     lines.append("floor: mean ECE of a perfectly calibrated model with the same confidences on this many windows; "
                  "xfit: ECE with tau fitted leave-one-scene-out")
     return "\n".join(lines)
