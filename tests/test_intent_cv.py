@@ -134,6 +134,13 @@ def test_lm_cv_trains_one_adapter_per_fold_and_resumes(tmp_path, tiny_setup, mon
                           quiet=True)
     assert (out / "fold0" / HELDOUT).stat().st_mtime_ns == stamp  # a finished fold is not retrained
     assert [r["accuracy"] for r in again] == [r["accuracy"] for r in rows]
+    ckpt = sorted((out / "fold0" / "checkpoints").iterdir())[-1]
+    ck_stamp = (ckpt / "adapter.safetensors").stat().st_mtime_ns
+    other = lm_grouped_cv(corpus, adapter, out, folds=2, workers=1, base=str(base), runtime="ort", max_steps=2,
+                          quiet=True)  # scored another way: scored again, not retrained
+    assert all(r["runtime"] == "ort" for r in other) and (out / "fold0" / HELDOUT).stat().st_mtime_ns != stamp
+    assert (ckpt / "adapter.safetensors").stat().st_mtime_ns == ck_stamp
+    np.testing.assert_allclose([r["accuracy"] for r in other], [r["accuracy"] for r in rows], atol=0.02)
     with pytest.raises(ValueError, match="holds another fold"):  # same run dir, other folds
         lm_grouped_cv(corpus, adapter, out, folds=3, workers=1, base=str(base), runtime="torch", max_steps=2,
                       quiet=True)

@@ -62,6 +62,52 @@ def test_ort_fp32_equals_torch_and_int8_is_close(cache, adapter_v3, tiny_dir) ->
     assert auto.runtime == "ort-int8"
 
 
+def test_int8_logits_of_a_record_do_not_depend_on_its_batch(cache, adapter_v3, tiny_dir) -> None:  # noqa: F811
+    """Per-token activation scales: an agent scored beside others gets the logits it gets alone (the
+    quantize_dynamic graph shared one scale over the whole batch, so its neighbours moved them)."""
+    q = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=INT8)
+    assert q.runtime == "ort-int8"
+    recs = _cycle_v3(4)
+    alone = np.concatenate([q.logits([r]) for r in recs])
+    np.testing.assert_allclose(q.logits(recs), alone, atol=1e-5)
+    np.testing.assert_allclose(q.logits(recs[::-1])[::-1], alone, atol=1e-5)
+
+
+def test_per_token_quantizer_matches_a_numpy_reference(tmp_path) -> None:
+    """One MatMul through quantize_per_token equals the same arithmetic in numpy, and tracks fp32."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    from intentgate.intent.fastpath import INT8_WEIGHT_MAX, ONNX_OPSET, quantize_per_token
+
+    rng = np.random.default_rng(0)
+    w = rng.normal(0, 0.05, (24, 10)).astype(np.float32)
+    graph = helper.make_graph([helper.make_node("MatMul", ["x", "w"], ["y"])], "g",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["n", "s", 24])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["n", "s", 10])],
+                              [numpy_helper.from_array(w, "w")])
+    src, dst = tmp_path / "m.onnx", tmp_path / "m.int8.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", ONNX_OPSET)]), str(src))
+    assert quantize_per_token(src, dst) == 1
+    x = rng.normal(0, 1, (3, 5, 24)).astype(np.float32)
+    x[1, 2] *= 50  # an outlier token: it must not coarsen the others
+    y = ort.InferenceSession(str(dst), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    s = np.abs(x).max(-1, keepdims=True) / 127 + 1e-12
+    xq = np.clip(np.rint(x / s), -127, 127)  # round half to even, as QuantizeLinear
+    ws = np.abs(w).max(0) / INT8_WEIGHT_MAX
+    wq = np.clip(np.rint(w / ws), -INT8_WEIGHT_MAX, INT8_WEIGHT_MAX)
+    np.testing.assert_allclose(y, (xq @ wq) * s * ws, rtol=1e-5, atol=1e-5)
+    def rel(yq: np.ndarray) -> np.ndarray:
+        return np.abs(yq - x @ w).max(-1) / np.abs(x @ w).max(-1)
+
+    shared = np.abs(x).max() / 127  # one scale for the whole batch, as quantize_dynamic took
+    per_batch = (np.clip(np.rint(x / shared), -127, 127) @ wq) * shared * ws
+    others = np.ones((3, 5), bool)
+    others[1, 2] = False
+    assert rel(y).max() < 0.03 and rel(per_batch)[others].mean() > 5 * rel(y)[others].mean()
+
+
 def test_export_is_cached_and_keyed_by_the_adapter(cache, adapter_v3, tiny_dir, tmp_path) -> None:  # noqa: F811
     import shutil
 

@@ -63,11 +63,18 @@ class LmFoldJob:
     runtime: str = "auto"
 
 
+#: Fields of a fold's identity that name how it was scored, not what was trained: a fold that differs
+#: only in these is scored again with its trained adapter (e.g. after an int8 export change).
+SCORING_FIELDS = ("runtime", "export_version")
+
+
 def _fold_identity(job: LmFoldJob, c_hash: str) -> dict[str, Any]:
+    from .fastpath import EXPORT_VERSION
     from .lmconfig import TrainConfig
 
     return {"fold": job.fold, "by": job.by, "held_out": sorted(job.held), "corpus_hash": c_hash,
-            "config_hash": TrainConfig.from_dict(job.config).content_hash(), "runtime": job.runtime}
+            "config_hash": TrainConfig.from_dict(job.config).content_hash(), "runtime": job.runtime,
+            "export_version": EXPORT_VERSION}
 
 
 def run_fold(job: LmFoldJob) -> dict[str, Any]:
@@ -100,10 +107,12 @@ def _run_fold(job: LmFoldJob) -> dict[str, Any]:
     fj = out / FOLD_JSON
     if fj.is_file():
         old = json.loads(fj.read_text())
-        if old != ident:
-            diff = {k: (old.get(k), v) for k, v in ident.items() if old.get(k) != v}
+        diff = {k: (old.get(k), v) for k, v in ident.items() if old.get(k) != v}
+        if set(diff) - set(SCORING_FIELDS):
             raise ValueError(f"{out} holds another fold (was → now: {diff}); use a fresh --out")
-    else:
+        if diff:  # same training, scored another way: score again, keep the adapter
+            (out / HELDOUT).unlink(missing_ok=True)
+    if not fj.is_file() or json.loads(fj.read_text()) != ident:
         fj.write_text(json.dumps(ident, indent=1) + "\n")
     if (out / HELDOUT).is_file():
         with np.load(out / HELDOUT, allow_pickle=False) as f:

@@ -3,8 +3,8 @@
 At first load the merged model (base + LoRA folded into the weights) is rewritten as `ExportDecoder`, a
 plain-tensor Llama decoder whose inputs are the new token ids and the stacked KV cache of everything
 before them, and whose outputs are the five label-token logits at every new position and the updated
-KV cache. It is exported once with ``torch.onnx.export`` and its MatMul weights quantized to int8 with
-``onnxruntime.quantization.quantize_dynamic``; both files are cached beside the dequantized base under
+KV cache. It is exported once with ``torch.onnx.export`` and its MatMuls rewritten to int8 by
+`quantize_per_token`; both files are cached beside the dequantized base under
 ``cache_dir()/onnx/<key>``, where the key hashes the base weights, the adapter weights, the label token
 ids and `EXPORT_VERSION` (never committed; a half-written export is never used).
 
@@ -30,8 +30,14 @@ from typing import Any
 import numpy as np
 
 #: Bumped whenever `ExportDecoder` or the export settings change (part of the cache key).
-EXPORT_VERSION = 1
+#: 2: int8 by `quantize_per_token` (1: ``quantize_dynamic``, one activation scale per MatMul call).
+EXPORT_VERSION = 2
 ONNX_OPSET = 17
+#: Opset of the int8 graph (blocked ``QuantizeLinear``: one activation scale per token).
+INT8_OPSET = 21
+#: Largest |weight| code of the int8 MatMuls: 7 bits, so that u8 × s8 pair sums fit the int16 of the
+#: AVX2 / AVX-512 u8s8 kernels without saturating (2 · 255 · 63 < 2¹⁵).
+INT8_WEIGHT_MAX = 63
 #: Runtimes of `LMOptions.runtime`.
 RUNTIMES: tuple[str, ...] = ("auto", "torch", "ort", "ort-int8")
 
@@ -188,7 +194,6 @@ def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True
 
     try:
         import onnx  # noqa: F401  (the exporter and the quantizer need it)
-        from onnxruntime.quantization import QuantType, quantize_dynamic
     except ImportError as exc:
         raise ExportError(f"the ONNX path needs onnx and onnxruntime ({exc}); pip install 'intentgate[lm]'") from exc
     out_dir = Path(out_dir)
@@ -210,8 +215,7 @@ def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True
                                             "present_k": {1: "n", 3: "ps"}, "present_v": {1: "n", 3: "ps"}},
                               opset_version=ONNX_OPSET, do_constant_folding=True)
         if int8:
-            quantize_dynamic(str(tmp / "model.onnx"), str(tmp / "model.int8.onnx"), weight_type=QuantType.QInt8,
-                             op_types_to_quantize=["MatMul"])
+            quantize_per_token(tmp / "model.onnx", tmp / "model.int8.onnx")
     except Exception as exc:  # exporter / quantizer failures → one clear reason, torch fallback upstream
         shutil.rmtree(tmp, ignore_errors=True)
         raise ExportError(f"ONNX export failed ({type(exc).__name__}: {str(exc)[:300]})") from exc
@@ -230,6 +234,77 @@ def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True
     if int8:
         paths["ort-int8"] = out_dir / "model.int8.onnx"
     return paths
+
+
+def quantize_per_token(src: Path, dst: Path) -> int:
+    """Rewrite every MatMul of ``src`` with a constant 2-D weight as an int8 MatMul; returns how many.
+
+    Weights: symmetric per output column, codes within ±`INT8_WEIGHT_MAX`. Activations: symmetric per
+    token (the absmax of each row of the input, over its last axis), stored as u8 around 128, one
+    ``QuantizeLinear`` per distinct input (q/k/v share theirs, as do gate/up). Then
+    ``MatMulInteger`` (u8 × s8, zero point 128) and one rescale by the token's and the column's scale.
+
+    Why not ``onnxruntime.quantization.quantize_dynamic``: it takes one activation scale per MatMul
+    call, i.e. over every token of every record in the batch. An agent's logits then depended on the
+    other agents of its cycle (fast8, 4-record batches of val: |Δz| up to 3.5 against scoring each
+    record alone, 23 of 400 MAP labels flipped), and one outlier token coarsened all the others.
+    Per-token scales make each record's logits independent of its batch.
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper, version_converter
+
+    model = version_converter.convert_version(onnx.load(str(src)), INT8_OPSET)
+    g = model.graph
+    inits = {i.name: i for i in g.initializer}
+    consts = [numpy_helper.from_array(np.array(1 / 127.0, np.float32), "q_inv127"),
+              numpy_helper.from_array(np.array(1e-12, np.float32), "q_eps"),
+              numpy_helper.from_array(np.array(128, np.uint8), "q_zp128"),
+              numpy_helper.from_array(np.array([-1], np.int64), "q_last")]
+    nodes: list[Any] = []
+    new_inits: list[Any] = list(consts)
+    quantized: dict[str, tuple[str, str]] = {}  # input name → (its u8 codes, its per-token scale)
+    dropped: set[str] = set()
+    n = 0
+    for node in g.node:
+        w_name = node.input[1] if node.op_type == "MatMul" and len(node.input) == 2 else ""
+        if w_name not in inits or len(inits[w_name].dims) != 2:
+            nodes.append(node)
+            continue
+        x = node.input[0]
+        if x not in quantized:
+            p = f"q{len(quantized)}_"
+            hidden = int(inits[w_name].dims[0])
+            nodes += [helper.make_node("Abs", [x], [p + "abs"]),
+                      helper.make_node("ReduceMax", [p + "abs", "q_last"], [p + "amax"], keepdims=1),
+                      helper.make_node("Mul", [p + "amax", "q_inv127"], [p + "s0"]),
+                      helper.make_node("Add", [p + "s0", "q_eps"], [p + "s"]),
+                      helper.make_node("Shape", [p + "s"], [p + "shape"]),
+                      helper.make_node("Expand", ["q_zp128", p + "shape"], [p + "zp"]),
+                      helper.make_node("QuantizeLinear", [x, p + "s", p + "zp"], [p + "x"], axis=-1,
+                                       block_size=hidden)]
+            quantized[x] = (p + "x", p + "s")
+        xq, xs = quantized[x]
+        w = numpy_helper.to_array(inits[w_name]).astype(np.float32)  # (in, out)
+        ws = (np.maximum(np.abs(w).max(axis=0), 1e-12) / INT8_WEIGHT_MAX).astype(np.float32)
+        wq = np.clip(np.rint(w / ws), -INT8_WEIGHT_MAX, INT8_WEIGHT_MAX).astype(np.int8)
+        p = f"m{n}_"
+        new_inits += [numpy_helper.from_array(wq, p + "w"), numpy_helper.from_array(ws, p + "ws")]
+        dropped.add(w_name)
+        nodes += [helper.make_node("MatMulInteger", [xq, p + "w", "q_zp128"], [p + "i"]),
+                  helper.make_node("Cast", [p + "i"], [p + "f"], to=TensorProto.FLOAT),
+                  helper.make_node("Mul", [p + "f", xs], [p + "r"]),
+                  helper.make_node("Mul", [p + "r", p + "ws"], [node.output[0]])]
+        n += 1
+    if n == 0:
+        raise ExportError("no MatMul with a constant 2-D weight to quantize")
+    used = {name for nd in nodes for name in nd.input}  # a weight another node also reads stays
+    keep = [i for i in g.initializer if i.name not in dropped or i.name in used]
+    del g.node[:]
+    g.node.extend(nodes)
+    del g.initializer[:]
+    g.initializer.extend(keep + new_inits)
+    onnx.save(model, str(dst))
+    return n
 
 
 class OrtDecoder:
