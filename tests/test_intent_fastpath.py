@@ -73,6 +73,26 @@ def test_int8_logits_of_a_record_do_not_depend_on_its_batch(cache, adapter_v3, t
     np.testing.assert_allclose(q.logits(recs[::-1])[::-1], alone, atol=1e-5)
 
 
+def test_int8_mode_follows_the_adapter(cache, adapter_v3, tiny_dir, tmp_path) -> None:  # noqa: F811
+    """New adapters run per-token int8; one whose metadata names no mode keeps per-call, the mode its τ was
+    fitted under; the two graphs are cached apart."""
+    import json
+    import shutil
+
+    new = LMIntentModel(adapter=adapter_v3, base=tiny_dir, options=INT8)
+    assert new.int8_activations == "per_token"
+    old = tmp_path / "legacy"
+    shutil.copytree(adapter_v3, old)
+    meta = json.loads((old / "intentgate_adapter.json").read_text())
+    del meta["int8_activations"]
+    (old / "intentgate_adapter.json").write_text(json.dumps(meta))
+    legacy = LMIntentModel(adapter=old, base=tiny_dir, options=INT8)
+    assert legacy.int8_activations == "per_call" and legacy.onnx_path != new.onnx_path
+    assert json.loads((legacy.onnx_path.parent / "export.json").read_text())["int8_activations"] == "per_call"
+    recs = _cycle_v3(3)
+    assert np.abs(legacy.logits(recs) - new.logits(recs)).max() < 0.5  # both int8 of the same weights
+
+
 def test_per_token_quantizer_matches_a_numpy_reference(tmp_path) -> None:
     """One MatMul through quantize_per_token equals the same arithmetic in numpy, and tracks fp32."""
     import onnx

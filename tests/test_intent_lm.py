@@ -237,6 +237,7 @@ def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus, mo
     ev = json.loads(out.read_text())
     assert {"model", "adapter", "n", "accuracy", "ece", "tau", "nll", "per_label", "confusion"} <= set(ev)
     assert set(meta["tau_by_runtime"]) == {"torch", "ort-int8"} and meta["tau"] == meta["tau_by_runtime"]["torch"]
+    assert meta["int8_activations"] == "per_token"  # what train() writes
     assert ev["tau"] == pytest.approx(meta["tau_by_runtime"][ev["runtime"]])
     assert ev["n"] == sum(v["n"] for v in ev["per_label"].values())
     assert len(ev["confusion"]) == 5 and sum(map(sum, ev["confusion"])) == ev["n"]
@@ -251,6 +252,10 @@ def test_cli_calibrate_and_eval_contract(tmp_path, adapter, tiny_dir, corpus, mo
     assert list(bb["models"]) == ["lm:cal", "lm:twin", "heuristic"]
     assert bb["models"]["lm:cal"]["accuracy"] == bb["models"]["lm:twin"]["accuracy"] == ev["accuracy"]
     assert bb["paired"]["lm:cal-lm:twin"]["diff"] == 0.0 and set(bb["paired"]) == {"lm:cal-lm:twin", "lm:cal-heuristic"}
+    assert main(["intent", "calibrate", "--adapter", str(twin), "--corpus", str(corpus), "--base", str(tiny_dir),
+                 "--int8-activations", "per_call"]) == 0  # switch the int8 graph, τ refitted under it
+    tw = json.loads((twin / "intentgate_adapter.json").read_text())
+    assert tw["int8_activations"] == "per_call" and "per_call" in (twin / "README.md").read_text()
     capsys.readouterr()
     assert main(["intent", "eval", "--corpus", str(corpus), "--base", str(tiny_dir), "--model", "lm",
                  "--adapter", str(ad), "--adapter", str(twin)]) != 0

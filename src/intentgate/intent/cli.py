@@ -90,6 +90,10 @@ def register(subparsers: Any) -> None:
     c.add_argument("--max-windows", type=int, default=0, help="subsample val (0: all)")
     c.add_argument("--runtime", action="append", default=None, choices=("torch", "ort", "ort-int8"),
                    help="runtime(s) to fit τ for, side by side (default: torch and ort-int8)")
+    c.add_argument("--int8-activations", default=None, choices=("per_token", "per_call"),
+                   help="switch the adapter's int8 graph before fitting: per_token (one activation scale per "
+                        "token; what new adapters get) or per_call (quantize_dynamic, the mode of adapters "
+                        "without the field); default: keep the adapter's")
     c.set_defaults(func=cmd_calibrate)
 
     e = sub.add_parser("eval", help="accuracy, ECE, NLL, per-label accuracy and confusion on a split")
@@ -325,6 +329,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    if args.int8_activations:
+        from .train import update_adapter_meta
+
+        update_adapter_meta(Path(args.adapter), int8_activations=args.int8_activations)
     _dump(_calibrate_adapter(Path(args.adapter), args.corpus, args.base, args.max_windows,
                              args.runtime or ("torch", "ort-int8")), None)
     return 0

@@ -4,7 +4,8 @@ At first load the merged model (base + LoRA folded into the weights) is rewritte
 plain-tensor Llama decoder whose inputs are the new token ids and the stacked KV cache of everything
 before them, and whose outputs are the five label-token logits at every new position and the updated
 KV cache. It is exported once with ``torch.onnx.export`` and its MatMuls rewritten to int8 by
-`quantize_per_token`; both files are cached beside the dequantized base under
+`quantize_per_token` (or, for adapters calibrated before it, ``quantize_dynamic``: `INT8_ACTIVATIONS`);
+both files are cached beside the dequantized base under
 ``cache_dir()/onnx/<key>``, where the key hashes the base weights, the adapter weights, the label token
 ids and `EXPORT_VERSION` (never committed; a half-written export is never used).
 
@@ -30,8 +31,15 @@ from typing import Any
 import numpy as np
 
 #: Bumped whenever `ExportDecoder` or the export settings change (part of the cache key).
-#: 2: int8 by `quantize_per_token` (1: ``quantize_dynamic``, one activation scale per MatMul call).
+#: 2: the int8 activation mode (`INT8_ACTIVATIONS`) is chosen per adapter.
 EXPORT_VERSION = 2
+#: How the int8 graph scales activations: ``per_token`` (`quantize_per_token`) or ``per_call``
+#: (``quantize_dynamic``: one scale per MatMul call, shared by every record of a batch).
+INT8_ACTIVATIONS: tuple[str, ...] = ("per_token", "per_call")
+#: The mode of adapters written from now on (`intentgate.intent.train.write_adapter`).
+DEFAULT_INT8_ACTIVATIONS = "per_token"
+#: The mode of an adapter whose metadata names none: it was calibrated (τ of ``ort-int8``) under it.
+LEGACY_INT8_ACTIVATIONS = "per_call"
 ONNX_OPSET = 17
 #: Opset of the int8 graph (blocked ``QuantizeLinear``: one activation scale per token).
 INT8_OPSET = 21
@@ -185,12 +193,17 @@ def empty_past(dec: Any, batch: int = 1) -> np.ndarray:
     return np.zeros((dec.n_layers, batch, dec.n_kv, 0, dec.head_dim), dtype=np.float32)
 
 
-def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True) -> dict[str, Path]:
+def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True,
+                activations: str = DEFAULT_INT8_ACTIVATIONS) -> dict[str, Path]:
     """Write ``model.onnx`` (fp32) and, with ``int8``, ``model.int8.onnx`` into ``out_dir``, atomically.
 
-    Returns the paths by runtime name (``ort``, ``ort-int8``). Raises `ExportError` on any failure.
+    ``activations`` is the int8 activation mode (`INT8_ACTIVATIONS`). Returns the paths by runtime name
+    (``ort``, ``ort-int8``). Raises `ExportError` on any failure.
     """
     import torch
+
+    if activations not in INT8_ACTIVATIONS:
+        raise ExportError(f"int8 activations must be one of {INT8_ACTIVATIONS}, got {activations!r}")
 
     try:
         import onnx  # noqa: F401  (the exporter and the quantizer need it)
@@ -214,14 +227,20 @@ def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True
                                             "past_v": {1: "b", 3: "p"}, "z": {0: "n", 1: "s"},
                                             "present_k": {1: "n", 3: "ps"}, "present_v": {1: "n", 3: "ps"}},
                               opset_version=ONNX_OPSET, do_constant_folding=True)
-        if int8:
+        if int8 and activations == "per_token":
             quantize_per_token(tmp / "model.onnx", tmp / "model.int8.onnx")
+        elif int8:
+            from onnxruntime.quantization import QuantType, quantize_dynamic
+
+            quantize_dynamic(str(tmp / "model.onnx"), str(tmp / "model.int8.onnx"), weight_type=QuantType.QInt8,
+                             op_types_to_quantize=["MatMul"])
     except Exception as exc:  # exporter / quantizer failures → one clear reason, torch fallback upstream
         shutil.rmtree(tmp, ignore_errors=True)
         raise ExportError(f"ONNX export failed ({type(exc).__name__}: {str(exc)[:300]})") from exc
     (tmp / "export.json").write_text(json.dumps({"export_version": EXPORT_VERSION, "opset": ONNX_OPSET,
                                                  "seconds": round(time.perf_counter() - t0, 1),
-                                                 "int8": int8, "layers": dec.n_layers}))
+                                                 "int8": int8, "int8_activations": activations,
+                                                 "layers": dec.n_layers}))
     if out_dir.exists():
         shutil.rmtree(out_dir)
     tmp.rename(out_dir)

@@ -440,6 +440,7 @@ class LMIntentModel:
         self.runtime = "torch"
         self.fallback_reason: str | None = None
         self._ort: Any = None
+        self.int8_activations: str | None = None  # set by the ONNX path (`fastpath.INT8_ACTIVATIONS`)
         if self.options.runtime != "torch" and self.device == "cpu" and not self.options.int8:
             try:
                 self._ort = self._load_fast_path(model, base_dir, adapter)
@@ -479,7 +480,15 @@ class LMIntentModel:
 
     def _load_fast_path(self, model: Any, base_dir: Path, adapter: Any) -> Any:
         """Export (once, cached) and open the ONNX decoder of the merged model; raises `ExportError`."""
-        from .fastpath import OrtDecoder, build_export_decoder, export_key, export_onnx, file_digest
+        from .fastpath import (
+            DEFAULT_INT8_ACTIVATIONS,
+            LEGACY_INT8_ACTIVATIONS,
+            OrtDecoder,
+            build_export_decoder,
+            export_key,
+            export_onnx,
+            file_digest,
+        )
 
         if self.options.runtime == "auto" or self.options.runtime == "ort-int8":
             want = "ort-int8"
@@ -491,6 +500,10 @@ class LMIntentModel:
         parts = {"base": file_digest(base_files), "base_id": self.base_id, "label_ids": str(self.tokens.ids),
                  "adapter": file_digest([Path(adapter) / "adapter_model.safetensors"]) if adapter else "none",
                  "merged": str(self.options.merge_lora)}
+        # an adapter keeps the int8 mode its ort-int8 τ was fitted under; the bare base takes the current one
+        mode = self.meta.get("int8_activations", LEGACY_INT8_ACTIVATIONS) if self.meta else DEFAULT_INT8_ACTIVATIONS
+        self.int8_activations = str(mode)
+        parts["int8_activations"] = self.int8_activations
         out = cache_dir() / "onnx" / f"{self.base_id}-{export_key(parts)}"
         paths = {"ort": out / "model.onnx", "ort-int8": out / "model.int8.onnx"}
         cfg = model.config
@@ -502,7 +515,7 @@ class LMIntentModel:
 
                 raise ExportError("the ONNX path needs merge_lora=True")
             dec = build_export_decoder(model, self.tokens.ids)
-            export_onnx(dec, out, int8=True)
+            export_onnx(dec, out, int8=True, activations=self.int8_activations)
             del dec
         self.onnx_path = paths[want]
         threads = self.options.threads or int(os.environ.get("INTENTGATE_THREADS", "2"))

@@ -30,6 +30,7 @@ import numpy as np
 
 from ..serialize import jitter_record
 from ..types import LABELS
+from .fastpath import DEFAULT_INT8_ACTIVATIONS, LEGACY_INT8_ACTIVATIONS
 from .lm import (
     ADAPTER_META,
     backbone,
@@ -584,6 +585,7 @@ def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_i
         "label_token_ids": list(tokens.ids),
         "label_single_token": list(tokens.single),
         "tau": 1.0,
+        "int8_activations": DEFAULT_INT8_ACTIVATIONS,  # the ort-int8 graph it is calibrated and run with
         "corpus_hash": c_hash,  # of the corpus file the train split was read from
         "train_windows": len(split.records),
         "train_label_counts": {lab: int((split.labels == i).sum()) for i, lab in enumerate(LABELS)},
@@ -669,6 +671,7 @@ def write_model_card(out: Path) -> None:
         _loss_figure(curve, out / "loss_curve.png")
     card["metrics_by_runtime"] = {rt: {k: v[k] for k in ("accuracy", "nll", "ece", "tau")}
                                   for rt, v in (meta.get("metrics_by_runtime") or {}).items()}
+    card["int8_activations"] = meta.get("int8_activations", LEGACY_INT8_ACTIVATIONS)
     (out / "model_card.json").write_text(json.dumps(card, indent=1))
     m = card["metrics"]
     lines = [f"# intentgate intent adapter `{out.name}`", "",
@@ -686,7 +689,8 @@ def write_model_card(out: Path) -> None:
             lines += [f"| {lab} | {v['n']} | {v['accuracy']:.3f} | {PAPER_PER_LABEL.get(lab, '')} |"
                       for lab, v in m["per_label"].items()]
         if card["metrics_by_runtime"]:
-            lines += ["", "| runtime | accuracy | NLL | ECE | τ |", "|---|---|---|---|---|"]
+            lines += ["", f"ort-int8 activations: {card['int8_activations']} (docs/spec.md §4)", "",
+                      "| runtime | accuracy | NLL | ECE | τ |", "|---|---|---|---|---|"]
             lines += [f"| {rt} | {v['accuracy']:.3f} | {v['nll']:.4f} | {v['ece']:.4f} | {v['tau']:.3f} |"
                       for rt, v in card["metrics_by_runtime"].items()]
     else:
