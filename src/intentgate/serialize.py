@@ -240,6 +240,13 @@ def _digits(g: dict[str, str], k: str, layout: int) -> str:
     return f"{sign}{body}{UNITS_V1[k]}"
 
 
+def _compact(ints: dict[str, str], cats: dict[str, str], layout: int) -> str:
+    """A v3 (``layout`` 3) or v4 (4, with ``tx`` derived from lon and closing) record from its field texts."""
+    if layout == 4:
+        return SCHEMA_V4.format(**ints, tx=crossing_tx(ints["lon"], ints["closing"]), **cats)
+    return SCHEMA_V3.format(**ints, **cats)
+
+
 def reencode(text: str, layout: int) -> str:
     """The same record in ``layout`` (1: keyed v1/v2, 3: compact v3, 4: v3 + the derived ``tx``), digit for
     digit; ``noise`` stays; v4's ``tx`` is computed from the digits (and dropped going back).
@@ -267,10 +274,7 @@ def reencode(text: str, layout: int) -> str:
         pi = g["pi"] if src >= 3 else MODE_WORD_V3.get(g["pi"])
         if pi not in _WORD_MODE_V3:
             raise ValueError(f"record has an unknown forecast mode: {text[:120]!r}")
-        cats = {"lane": g["lane"], "occluded": g["occ"], "phase": g["phase"], "pi_pred": pi}
-        if layout == 4:
-            return SCHEMA_V4.format(**ints, tx=crossing_tx(ints["lon"], ints["closing"]), **cats)
-        return SCHEMA_V3.format(**ints, **cats)
+        return _compact(ints, {"lane": g["lane"], "occluded": g["occ"], "phase": g["phase"], "pi_pred": pi}, layout)
     num = {k: _digits(g, k, src) for k in _FIELDS}
     if g["pi"] not in _WORD_MODE_V3:
         raise ValueError(f"record has an unknown forecast word: {text[:120]!r}")
@@ -303,7 +307,4 @@ def jitter_record(text: str, scale: float, rng: Any) -> str:
     g = m.groupdict()
     ints = {k: g[k] if g[k] == NOISE else str(int(g[k]) + int(np.rint(rng.normal(0.0, scale * JITTER_SD[k]))))
             for k in _FIELDS}
-    cats = {"lane": g["lane"], "occluded": g["occ"], "phase": g["phase"], "pi_pred": g["pi"]}
-    if layout == 4:
-        return SCHEMA_V4.format(**ints, tx=crossing_tx(ints["lon"], ints["closing"]), **cats)
-    return SCHEMA_V3.format(**ints, **cats)
+    return _compact(ints, {"lane": g["lane"], "occluded": g["occ"], "phase": g["phase"], "pi_pred": g["pi"]}, layout)
