@@ -91,6 +91,12 @@ def test_int8_mode_follows_the_adapter(cache, adapter_v3, tiny_dir, tmp_path) ->
     assert json.loads((legacy.onnx_path.parent / "export.json").read_text())["int8_activations"] == "per_call"
     recs = _cycle_v3(3)
     assert np.abs(legacy.logits(recs) - new.logits(recs)).max() < 0.5  # both int8 of the same weights
+    meta["int8_activations"] = "int4-please"  # damaged metadata: a clear reason, the torch path, no crash
+    (old / "intentgate_adapter.json").write_text(json.dumps(meta))
+    bad = LMIntentModel(adapter=old, base=tiny_dir, options=INT8)
+    assert bad.runtime == "torch" and "int8 activations must be one of" in bad.fallback_reason
+    np.testing.assert_allclose(bad.logits(recs), LMIntentModel(adapter=old, base=tiny_dir, options=TORCH).logits(recs),
+                               atol=1e-5)
 
 
 def test_per_token_quantizer_matches_a_numpy_reference(tmp_path) -> None:
@@ -126,6 +132,14 @@ def test_per_token_quantizer_matches_a_numpy_reference(tmp_path) -> None:
     others = np.ones((3, 5), bool)
     others[1, 2] = False
     assert rel(y).max() < 0.03 and rel(per_batch)[others].mean() > 5 * rel(y)[others].mean()
+    from intentgate.intent.fastpath import ExportError
+
+    nothing = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g",
+                                [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2])],
+                                [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2])])
+    onnx.save(helper.make_model(nothing, opset_imports=[helper.make_opsetid("", ONNX_OPSET)]), str(src))
+    with pytest.raises(ExportError, match="no MatMul"):
+        quantize_per_token(src, dst)
 
 
 def test_export_is_cached_and_keyed_by_the_adapter(cache, adapter_v3, tiny_dir, tmp_path) -> None:  # noqa: F811

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..types import LABELS
+from .fastpath import INT8_ACTIVATIONS
 
 #: Seconds per optimizer step of `intent train` (batch 16, SmolLM2-135M) measured on the project's
 #: 2-core CPU: 300 steps took about 27 min.
@@ -90,7 +91,7 @@ def register(subparsers: Any) -> None:
     c.add_argument("--max-windows", type=int, default=0, help="subsample val (0: all)")
     c.add_argument("--runtime", action="append", default=None, choices=("torch", "ort", "ort-int8"),
                    help="runtime(s) to fit τ for, side by side (default: torch and ort-int8)")
-    c.add_argument("--int8-activations", default=None, choices=("per_token", "per_call"),
+    c.add_argument("--int8-activations", default=None, choices=INT8_ACTIVATIONS,
                    help="switch the adapter's int8 graph before fitting: per_token (one activation scale per "
                         "token; what new adapters get) or per_call (quantize_dynamic, the mode of adapters "
                         "without the field); default: keep the adapter's")
@@ -383,7 +384,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     n_lm = kinds.count("lm")
     if len(given) > 1 and len(given) != n_lm:
         raise ValueError(f"{len(given)} --adapter for {n_lm} --model lm: give one adapter, or one per lm")
-    lm_adapters = iter(given if len(given) > 1 else given * n_lm or [None] * n_lm)
+    lm_adapters = iter(given if len(given) > 1 else (given or [None]) * n_lm)  # one adapter serves every lm
     jobs = [(k, next(lm_adapters) if k == "lm" else None) for k in kinds]
     # one row per model; several LMs are told apart by their adapter directory's name
     names = [f"lm:{Path(a).name if a else 'default'}" if k == "lm" and n_lm > 1 else k for k, a in jobs]

@@ -105,14 +105,14 @@ def _run_fold(job: LmFoldJob) -> dict[str, Any]:
     ident = _fold_identity(job, c_hash)
     out.mkdir(parents=True, exist_ok=True)
     fj = out / FOLD_JSON
-    if fj.is_file():
-        old = json.loads(fj.read_text())
+    old = json.loads(fj.read_text()) if fj.is_file() else None
+    if old is not None:
         diff = {k: (old.get(k), v) for k, v in ident.items() if old.get(k) != v}
         if set(diff) - set(SCORING_FIELDS):
             raise ValueError(f"{out} holds another fold (was → now: {diff}); use a fresh --out")
         if diff:  # same training, scored another way: score again, keep the adapter
             (out / HELDOUT).unlink(missing_ok=True)
-    if not fj.is_file() or json.loads(fj.read_text()) != ident:
+    if old != ident:
         fj.write_text(json.dumps(ident, indent=1) + "\n")
     if (out / HELDOUT).is_file():
         with np.load(out / HELDOUT, allow_pickle=False) as f:
