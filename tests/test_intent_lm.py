@@ -312,6 +312,23 @@ def test_cache_dir_override_and_base_resolution(tmp_path, monkeypatch) -> None:
         assert card["data_sources"] and all(v["licence"] for v in card["data_sources"].values())
 
 
+def test_base_cache_key_follows_content_not_mtime(tmp_path) -> None:
+    """Two installs of one wheel (new mtimes) share the dequantized cache; other bytes do not."""
+    from intentgate.intent.lm import _file_fingerprint
+
+    a, b, c = tmp_path / "a.gguf", tmp_path / "b.gguf", tmp_path / "c.gguf"
+    a.write_bytes(b"GGUF" + bytes(range(256)) * 64)
+    b.write_bytes(a.read_bytes())
+    c.write_bytes(a.read_bytes()[:-1] + b"\x00")
+    os.utime(b, (1_000_000_000, 1_000_000_000))
+    assert _file_fingerprint(a) == _file_fingerprint(b)
+    assert _file_fingerprint(a) != _file_fingerprint(c)
+    assert _file_fingerprint(a).startswith(f"{a.stat().st_size}-")
+    a.write_bytes(c.read_bytes())  # rewritten in place: new size/mtime key, so the memo is not reused
+    os.utime(a, (2_000_000_000, 2_000_000_000))
+    assert _file_fingerprint(a) == _file_fingerprint(c)
+
+
 def test_export_intermediate_checkpoint(tmp_path, tiny_dir, corpus) -> None:
     from intentgate.intent.train import export_checkpoint
 
