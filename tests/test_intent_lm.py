@@ -374,3 +374,45 @@ def test_jitter_training_resumes_exactly_and_changes_the_updates(tmp_path, tiny_
     assert max(float((a[k] - c[k]).abs().max()) for k in a) > 1e-4
     meta = json.loads((whole / "intentgate_adapter.json").read_text())
     assert meta["config"]["jitter"] == 2.0 and meta["config_hash"] == cfg.content_hash()
+
+
+def test_ema_adapter_is_the_average_and_resumes_exactly(tmp_path, tiny_dir, corpus) -> None:
+    """With `TrainConfig.ema` the adapter holds the EMA, not the last step: recomputed from the raw
+    checkpoints it matches; interrupted and resumed equals uninterrupted; an exported checkpoint holds
+    the EMA too; a checkpoint whose EMA file is lost is a clear error."""
+    from safetensors.torch import load_file
+
+    from intentgate.intent.train import EMA_FILE, CheckpointError, export_checkpoint
+
+    cfg = dataclasses.replace(TINY_CFG, ema=0.6, max_steps=6, checkpoint_every=1)
+    assert cfg.content_hash() != TINY_CFG.content_hash()
+    assert dataclasses.replace(cfg, ema=0.0).content_hash() == dataclasses.replace(TINY_CFG, checkpoint_every=1
+                                                                                   ).content_hash()
+    whole, parts, plain = tmp_path / "whole", tmp_path / "parts", tmp_path / "plain"
+    train(cfg, corpus, whole, base=tiny_dir, progress=False, eval_every=2, eval_windows=8)
+    train(cfg, corpus, parts, base=tiny_dir, progress=False, stop_after=4)
+    assert train(cfg, corpus, parts, base=tiny_dir, progress=False).resumed_from == 4
+    train(dataclasses.replace(cfg, ema=0.0), corpus, plain, base=tiny_dir, progress=False)
+    a, b, c = (load_file(str(d / "adapter_model.safetensors")) for d in (whole, parts, plain))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
+    assert max(float((a[k] - c[k]).abs().max()) for k in a) > 1e-4  # the average is not the last step
+    # the same average, recomputed from the raw weights of the kept step checkpoints (5 and 6)
+    ck = whole / "checkpoints"
+    e5 = load_file(str(ck / "step-000005" / EMA_FILE))
+    raw6 = load_file(str(ck / "step-000006" / "adapter.safetensors"))
+    e6 = load_file(str(ck / "step-000006" / EMA_FILE))
+    d = min(0.6, 6 / 15)  # the 6th update (step index 5)
+    for name, v in e6.items():
+        raw = next(t for k, t in raw6.items() if k.replace(".weight", "") in name.replace(".default", ""))
+        torch.testing.assert_close(v, d * e5[name] + (1 - d) * raw.float(), atol=1e-6, rtol=1e-5)
+    ex = export_checkpoint(ck / "step-000006", tmp_path / "ex", corpus, base=tiny_dir)
+    x = load_file(str(ex / "adapter_model.safetensors"))
+    for k in a:
+        torch.testing.assert_close(x[k], a[k], atol=1e-6, rtol=1e-5)
+    assert (ck / "best" / EMA_FILE).is_file()
+    (ck / "step-000006" / EMA_FILE).unlink()
+    with pytest.raises(CheckpointError, match="corrupt"):
+        export_checkpoint(ck / "step-000006", tmp_path / "ex2", corpus, base=tiny_dir)
+    with pytest.raises(ValueError, match="ema"):
+        TrainConfig(ema=1.0)

@@ -64,6 +64,9 @@ def register(subparsers: Any) -> None:
     t.add_argument("--jitter", type=float, default=None,
                    help="train-time Gaussian noise on the numeric fields of compact records, in multiples of "
                         f"serialize.JITTER_SD (a few printed steps), 0 = none (default: {tc.jitter})")
+    t.add_argument("--ema", type=float, default=None,
+                   help="decay of an exponential moving average of the LoRA weights; the adapter, val "
+                        f"evaluations and the best checkpoint use the average, 0 = off (default: {tc.ema})")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
     t.add_argument("--eval-every", type=int, default=0,
@@ -290,7 +293,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
                       ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
-                      ("lora_layers", "lora_layers"), ("base_layers", "base_layers"), ("jitter", "jitter")):
+                      ("lora_layers", "lora_layers"), ("base_layers", "base_layers"), ("jitter", "jitter"),
+                      ("ema", "ema")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v

@@ -21,7 +21,8 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,8 @@ BASE_LICENCES: dict[str, str] = {DEFAULT_BASE: "Apache-2.0 (SmolLM2-135M-Instruc
 TRAIN_LOG = "train_log.jsonl"
 #: Third seed word of the per-step jitter stream (beside the config seed and the step).
 JITTER_STREAM = 7
+#: The EMA of a checkpoint (`TrainConfig.ema`), beside its ``adapter.safetensors``.
+EMA_FILE = "ema.safetensors"
 #: Per-label LM accuracies the paper reports, shown beside ours in the model card.
 PAPER_PER_LABEL = {"yield": 0.05, "merge": 0.23}
 
@@ -254,6 +257,62 @@ def _lr_factor(step: int, cfg: TrainConfig) -> float:
     return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, frac)))
 
 
+class WeightEMA:
+    """Exponential moving average of a model's trainable weights (fp32 shadows), `TrainConfig.ema`.
+
+    After the n-th optimizer step (0-based) the shadow moves by ``d = min(decay, (1 + n) / (10 + n))``:
+    the warm-up keeps the average of the first steps from being mostly the initialisation. The decay
+    depends only on the step, so a resumed run continues the same average.
+
+    >>> import torch
+    >>> m = torch.nn.Linear(1, 1, bias=False)
+    >>> with torch.no_grad(): _ = m.weight.fill_(0.0)
+    >>> ema = WeightEMA(m, 0.5)
+    >>> with torch.no_grad(): _ = m.weight.fill_(1.0)
+    >>> ema.update(100)  # d = min(0.5, 101 / 110)
+    >>> float(ema.shadow["weight"][0, 0]), float(m.weight[0, 0])
+    (0.5, 1.0)
+    """
+
+    def __init__(self, model: Any, decay: float) -> None:
+        self.decay = decay
+        self.params = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+        if not self.params:
+            raise ValueError("the model has no trainable weights to average")
+        self.shadow = {n: p.detach().float().clone() for n, p in self.params}
+
+    def update(self, step: int) -> None:
+        d = min(self.decay, (1.0 + step) / (10.0 + step))
+        for n, p in self.params:
+            self.shadow[n].mul_(d).add_(p.detach().float(), alpha=1.0 - d)
+
+    @contextmanager
+    def applied(self) -> Iterator[None]:
+        """The model holds the averaged weights inside the block, its own ones again after it."""
+        import torch
+
+        saved = [p.detach().clone() for _, p in self.params]
+        with torch.no_grad():
+            for n, p in self.params:
+                p.copy_(self.shadow[n])
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for (_, p), v in zip(self.params, saved, strict=True):
+                    p.copy_(v)
+
+    def state(self) -> dict[str, Any]:
+        return {n: v.detach().cpu().contiguous() for n, v in self.shadow.items()}
+
+    def load(self, state: dict[str, Any]) -> None:
+        if set(state) != set(self.shadow):
+            missing, extra = sorted(set(self.shadow) - set(state))[:3], sorted(set(state) - set(self.shadow))[:3]
+            raise ValueError(f"EMA state does not match the model (missing {missing}, unexpected {extra})")
+        for n, v in state.items():
+            self.shadow[n].copy_(v)
+
+
 # -- checkpoints -------------------------------------------------------------------------------
 def _ckpt_dir(out: Path) -> Path:
     return out / "checkpoints"
@@ -277,10 +336,11 @@ def best_checkpoint(out: Path) -> Path | None:
 def save_checkpoint(out: Path, step: int, peft_model: Any, opt: Any, sched: Any, cfg_hash: str,
                     losses: list[float], keep: int = 2, cfg_dict: dict[str, Any] | None = None,
                     corpus_hash: str | None = None, name: str | None = None,
-                    extra: dict[str, Any] | None = None) -> Path:
+                    extra: dict[str, Any] | None = None, ema: WeightEMA | None = None) -> Path:
     """Write a checkpoint atomically (temp dir, then rename, then DONE marker).
 
     ``name`` (e.g. ``"best"``) writes a named checkpoint that the ``keep`` rotation never deletes.
+    ``ema``: its average goes into ``EMA_FILE`` beside the model's own weights.
     """
     import torch
     from peft import get_peft_model_state_dict
@@ -294,6 +354,8 @@ def save_checkpoint(out: Path, step: int, peft_model: Any, opt: Any, sched: Any,
     tmp.mkdir()
     state = {k: v.detach().cpu().contiguous() for k, v in get_peft_model_state_dict(peft_model).items()}
     save_file(state, str(tmp / "adapter.safetensors"))
+    if ema is not None:
+        save_file(ema.state(), str(tmp / EMA_FILE))
     torch.save({"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "torch_rng": torch.get_rng_state()}, tmp / "trainer.pt")
     (tmp / "state.json").write_text(json.dumps({"step": step, "config_hash": cfg_hash, "losses": losses,
@@ -316,8 +378,10 @@ def check_checkpoint_corpus(ckpt: Path, state: dict[str, Any], c_hash: str | Non
 
 
 def load_checkpoint(ckpt: Path, peft_model: Any, opt: Any, sched: Any, cfg_hash: str,
-                    c_hash: str | None = None) -> tuple[int, list[float]]:
-    """Restore a checkpoint in place; returns ``(step, losses)``. Raises `CheckpointError`."""
+                    c_hash: str | None = None, ema: WeightEMA | None = None) -> tuple[int, list[float]]:
+    """Restore a checkpoint (and ``ema``'s average) in place; returns ``(step, losses)``.
+
+    Raises `CheckpointError`."""
     import torch
     from peft import set_peft_model_state_dict
     from safetensors.torch import load_file
@@ -329,6 +393,8 @@ def load_checkpoint(ckpt: Path, peft_model: Any, opt: Any, sched: Any, cfg_hash:
                                   f"this run is {cfg_hash}; use a new --out or delete the checkpoints")
         check_checkpoint_corpus(ckpt, state, c_hash)
         set_peft_model_state_dict(peft_model, load_file(str(ckpt / "adapter.safetensors")))
+        if ema is not None:
+            ema.load(load_file(str(ckpt / EMA_FILE)))
         tr = torch.load(ckpt / "trainer.pt", weights_only=False)
         opt.load_state_dict(tr["optimizer"])
         sched.load_state_dict(tr["scheduler"])
@@ -403,11 +469,12 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     params = [p for p in peft_model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, cfg))
+    ema = WeightEMA(peft_model, cfg.ema) if cfg.ema else None
     start, losses = 0, list[float]()
     out.mkdir(parents=True, exist_ok=True)
     ck = latest_checkpoint(out) if resume else None
     if ck is not None:
-        start, losses = load_checkpoint(ck, peft_model, opt, sched, cfg_hash, c_hash)
+        start, losses = load_checkpoint(ck, peft_model, opt, sched, cfg_hash, c_hash, ema)
         if progress:
             print(f"intentgate: resuming {out} from step {start}")
     use_bf16 = cfg.autocast_bf16 and _bf16_ok(device)
@@ -447,10 +514,14 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
         torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
         opt.step()
         sched.step()
+        if ema is not None:
+            ema.update(step)
         losses.append(float(loss.detach()))
         bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
         if eval_every and val_enc and ((step + 1) % eval_every == 0 or step + 1 == cfg.max_steps):
-            v_loss, v_acc = evaluate_loss(peft_model, prefix, val_enc, val_y, tokens.ids, pad_id, use_bf16, device)
+            with ema.applied() if ema is not None else nullcontext():  # the weights the adapter will have
+                v_loss, v_acc = evaluate_loss(peft_model, prefix, val_enc, val_y, tokens.ids, pad_id, use_bf16,
+                                              device)
             peft_model.train()
             k = eval_every
             row = {"step": step + 1, "train_loss": float(np.mean(losses[-k:])), "val_loss": v_loss,
@@ -463,17 +534,20 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
                 print(f"intentgate: step {step + 1}: train {row['train_loss']:.4f} val {v_loss:.4f} acc {v_acc:.3f}")
             if v_loss < best_val:
                 best_val = v_loss
-                save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
-                                corpus_hash=c_hash, name="best", extra={"val_loss": v_loss, "val_accuracy": v_acc})
+                with ema.applied() if ema is not None else nullcontext():  # "best" holds the evaluated weights
+                    save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
+                                    corpus_hash=c_hash, name="best", extra={"val_loss": v_loss, "val_accuracy": v_acc},
+                                    ema=ema)
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.max_steps:
             save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
-                            corpus_hash=c_hash)
+                            corpus_hash=c_hash, ema=ema)
     bar.close()
     done = len(losses)
     seconds = time.perf_counter() - t0
     n_this = max(1, done - start)
     if done >= cfg.max_steps:
-        write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses)
+        with ema.applied() if ema is not None else nullcontext():
+            write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses)
     if done < cfg.max_steps and progress:
         print(f"intentgate: stopped at step {done}/{cfg.max_steps}; rerun to resume, or export the checkpoint")
     tail = losses[-max(1, len(losses) // 10):] if losses else [float("nan")]
@@ -541,6 +615,11 @@ def export_checkpoint(ckpt: str | os.PathLike[str], out: str | os.PathLike[str],
     peft_model, tok, base_id, base_dir = build_lora_model(cfg, base)
     try:
         set_peft_model_state_dict(peft_model, load_file(str(ck / "adapter.safetensors")))
+        if cfg.ema:  # the averaged weights are the ones an adapter of this run has
+            ema = WeightEMA(peft_model, cfg.ema)
+            ema.load(load_file(str(ck / EMA_FILE)))
+            for n, p in ema.params:
+                p.data.copy_(ema.shadow[n])
     except Exception as exc:
         raise CheckpointError(f"checkpoint {ck} is corrupt ({type(exc).__name__}: {exc})") from exc
     out = Path(out)
