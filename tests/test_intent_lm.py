@@ -411,6 +411,8 @@ def test_ema_adapter_is_the_average_and_resumes_exactly(tmp_path, tiny_dir, corp
     for k in a:
         torch.testing.assert_close(x[k], a[k], atol=1e-6, rtol=1e-5)
     assert (ck / "best" / EMA_FILE).is_file()
+    rows = [json.loads(ln) for ln in (whole / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4, 6] and {r["weights"] for r in rows} == {"ema"}
     (ck / "step-000006" / EMA_FILE).unlink()
     with pytest.raises(CheckpointError, match="corrupt"):
         export_checkpoint(ck / "step-000006", tmp_path / "ex2", corpus, base=tiny_dir)
