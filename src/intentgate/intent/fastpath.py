@@ -24,7 +24,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -193,6 +193,23 @@ def empty_past(dec: Any, batch: int = 1) -> np.ndarray:
     return np.zeros((dec.n_layers, batch, dec.n_kv, 0, dec.head_dim), dtype=np.float32)
 
 
+def publish_cache_dir(tmp: Path, out: Path, complete: Callable[[Path], bool]) -> bool:
+    """Move the freshly written cache directory ``tmp`` to ``out``; False where ``out`` became
+    ``complete`` meanwhile (another process wrote the same cache and may be reading it: ``tmp`` is
+    dropped, theirs stays). A stale ``out`` is renamed aside before the new one takes its name, so a
+    reader never sees a half-deleted directory under ``out``.
+    """
+    if complete(out):
+        shutil.rmtree(tmp, ignore_errors=True)
+        return False
+    if out.exists():
+        old = out.with_name(out.name + f".old{os.getpid()}")
+        out.rename(old)
+        shutil.rmtree(old, ignore_errors=True)
+    tmp.rename(out)
+    return True
+
+
 def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True,
                 activations: str = DEFAULT_INT8_ACTIVATIONS) -> dict[str, Path]:
     """Write ``model.onnx`` (fp32) and, with ``int8``, ``model.int8.onnx`` into ``out_dir``, atomically.
@@ -241,9 +258,8 @@ def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True
                                                  "seconds": round(time.perf_counter() - t0, 1),
                                                  "int8": int8, "int8_activations": activations,
                                                  "layers": dec.n_layers}))
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    tmp.rename(out_dir)
+    publish_cache_dir(tmp, out_dir, lambda d: (d / "export.json").is_file() and (d / "model.onnx").is_file()
+                      and (not int8 or (d / "model.int8.onnx").is_file()))
     if verbose:  # stderr: commands print their JSON on stdout
         import sys
 
