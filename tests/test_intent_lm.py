@@ -329,6 +329,37 @@ def test_base_cache_key_follows_content_not_mtime(tmp_path) -> None:
     assert _file_fingerprint(a) == _file_fingerprint(c)
 
 
+def test_a_cache_written_twice_never_deletes_the_one_a_reader_holds(tmp_path) -> None:
+    """Two processes that build the same cache (two trainings started together): the second finds the
+    first's complete directory and drops its own copy instead of deleting the first's under its reader;
+    a stale or half-written cache is replaced, with nothing left beside it."""
+    from intentgate.intent.fastpath import publish_cache_dir
+
+    def written(name: str, stamp: str | None) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        (d / "weights.bin").write_text(name)
+        if stamp is not None:
+            (d / "stamp").write_text(stamp)
+        return d
+
+    def complete(d: Path) -> bool:
+        return (d / "stamp").is_file() and (d / "stamp").read_text() == "v1"
+
+    out = tmp_path / "cache"
+    assert publish_cache_dir(written("tmp1", "v1"), out, complete)
+    held = (out / "weights.bin").open()  # a reader of the first cache
+    assert not publish_cache_dir(written("tmp2", "v1"), out, complete)
+    assert held.read() == "tmp1" and (out / "weights.bin").read_text() == "tmp1"
+    held.close()
+    (out / "stamp").write_text("v0")  # stale: another GGUF
+    assert publish_cache_dir(written("tmp3", "v1"), out, complete)
+    assert (out / "weights.bin").read_text() == "tmp3"
+    (out / "stamp").unlink()  # half-written
+    assert publish_cache_dir(written("tmp4", "v1"), out, complete)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
+
+
 def test_export_intermediate_checkpoint(tmp_path, tiny_dir, corpus) -> None:
     from intentgate.intent.train import export_checkpoint
 
@@ -357,23 +388,26 @@ def test_bad_depth_or_target_modules_are_clear_errors(tokenizer) -> None:
                          tokenizer=tokenizer)
 
 
-def test_jitter_training_resumes_exactly_and_changes_the_updates(tmp_path, tiny_dir, corpus, adapter) -> None:
-    """Jitter is drawn per step from the seed: interrupted and resumed equals uninterrupted; it is not a no-op."""
+@pytest.mark.parametrize(("field", "value"), [("jitter", 2.0), ("mirror", 0.5)])
+def test_augmented_training_resumes_exactly_and_changes_the_updates(tmp_path, tiny_dir, corpus, adapter,
+                                                                    field, value) -> None:
+    """Jitter and mirroring are drawn per step from the seed: interrupted and resumed equals
+    uninterrupted; neither is a no-op."""
     from safetensors.torch import load_file
 
-    cfg = dataclasses.replace(TINY_CFG, record_column="record_v4", prompt=TRAIN_V4.prompt, jitter=2.0)
+    cfg = dataclasses.replace(TINY_CFG, record_column="record_v4", prompt=TRAIN_V4.prompt, **{field: value})
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     train(cfg, corpus, whole, base=tiny_dir, progress=False)
     train(cfg, corpus, parts, base=tiny_dir, progress=False, stop_after=4)
     assert train(cfg, corpus, parts, base=tiny_dir, progress=False).resumed_from == 3
     plain = tmp_path / "plain"
-    train(dataclasses.replace(cfg, jitter=0.0), corpus, plain, base=tiny_dir, progress=False)
+    train(dataclasses.replace(cfg, **{field: 0.0}), corpus, plain, base=tiny_dir, progress=False)
     a, b, c = (load_file(str(d / "adapter_model.safetensors")) for d in (whole, parts, plain))
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
     assert max(float((a[k] - c[k]).abs().max()) for k in a) > 1e-4
     meta = json.loads((whole / "intentgate_adapter.json").read_text())
-    assert meta["config"]["jitter"] == 2.0 and meta["config_hash"] == cfg.content_hash()
+    assert meta["config"][field] == value and meta["config_hash"] == cfg.content_hash()
 
 
 def test_ema_adapter_is_the_average_and_resumes_exactly(tmp_path, tiny_dir, corpus) -> None:
