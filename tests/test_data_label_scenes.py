@@ -152,3 +152,46 @@ def test_issue_examples_on_nuscenes():
         assert res.error is None
         rows = [r for sc in res.scenes for r in sc.rows if r[2].startswith(agent) and r[3] == t]
         assert len(rows) == 1 and rows[0][5] != not_label, (scene, rows[0][5] if rows else None)
+
+
+def _mirrored(sc: Scene) -> Scene:
+    """``sc`` reflected across the world x axis (y, lateral velocity and heading change sign)."""
+    import dataclasses
+
+    def flip(tr: Track) -> Track:
+        return dataclasses.replace(tr, xy=tr.xy * [1.0, -1.0], heading=-tr.heading, velocity=tr.velocity * [1.0, -1.0])
+
+    lanes = tuple(dataclasses.replace(ln, centre=ln.centre * [1.0, -1.0],
+                                      left_line=ln.right_line, right_line=ln.left_line) for ln in sc.lanes)
+    return dataclasses.replace(sc, ego=flip(sc.ego), agents=tuple(flip(a) for a in sc.agents), lanes=lanes)
+
+
+def test_a_mirrored_scene_has_the_same_labels_and_the_mirrored_records():
+    """The premise of `TrainConfig.mirror`: reflecting a scene left for right leaves every window's label
+    as it was and turns its record into ``mirror_record`` of the original (the describer, the lane words
+    and the heading sign agree with the serializer's reflection)."""
+    from intentgate.serialize import mirror_record, reencode
+
+    agents = [straight_track("mrg", 15, 3.5, 10, T, vy=-0.7, heading=-0.07),  # merges from the left
+              straight_track("pas", -20, -3.5, 14, T),  # overtakes on the right
+              straight_track("yld", 25, 0.2, 12, T, vy=0.02),  # lead car, brakes below
+              straight_track("onc", 90, 3.6, -9, T, heading=np.pi)]  # oncoming on the left
+    yld = agents[2]
+    v = np.where(T > 4.0, np.maximum(12.0 - 3.0 * (T - 4.0), 4.0), 12.0)
+    x = 25 + np.concatenate([[0.0], np.cumsum(v[1:] * np.diff(T))])
+    agents[2] = Track("yld", "vehicle", np.c_[x, yld.xy[:, 1]], yld.heading, np.c_[v, yld.velocity[:, 1]],
+                      yld.valid, yld.length, yld.width)
+    ego = straight_track("ego", 0.0, 0.3, 10.0, T, vy=0.05, heading=0.005, length=4.7)
+    sc = Scene("test", "test/mirror", "<memory>", T, ego, tuple(agents), make_scene([], T).lanes)
+    rows, _ = label_windows(sc, scene_features(sc, CFG), CFG)
+    mrows, _ = label_windows(_mirrored(sc), scene_features(_mirrored(sc), CFG), CFG)
+    assert {r[5] for r in rows} >= {"merge", "pass", "yield"}
+    key = {(r[2], r[3]): r for r in mrows}
+    assert sorted(key) == sorted((r[2], r[3]) for r in rows)
+    lanes = set()
+    for r in rows:
+        m = key[(r[2], r[3])]
+        assert m[5] == r[5], (r[2], r[3])
+        assert reencode(m[7], 4) == mirror_record(reencode(r[7], 4)), (r[7], m[7])
+        lanes.add(r[14])
+    assert {"left", "right"} <= lanes

@@ -122,3 +122,40 @@ def test_jitter_refuses_the_keyed_layout_and_bad_scales() -> None:
         dataclasses.replace(TRAIN_V4, record_column="record_v1", jitter=1.0)
     assert dataclasses.replace(TRAIN_V4, jitter=0.0).content_hash() == TRAIN_V4.content_hash()
     assert dataclasses.replace(TRAIN_V4, jitter=1.0).content_hash() != TRAIN_V4.content_hash()
+
+
+def test_mirror_negates_the_lateral_fields_swaps_the_sides_and_is_its_own_inverse() -> None:
+    from intentgate.serialize import mirror_record, reencode
+
+    e = EgoState(15.0, 0.33, -1.25)
+    for lane, lat, heading in (("right", -3.44, -4.0), ("left", 3.5, 12.0), ("oncoming", 3.6, 180.0),
+                               ("ego", 0.2, -1.0)):
+        a = AgentDescriptor("1", 21.0, lat, 14.0, heading, lane, True, "during")
+        for cfg in (V4, dataclasses.replace(V4, version=3)):
+            rec = serialize(a, e, "closes_gap", cfg)
+            m = mirror_record(rec)
+            assert mirror_record(m) == rec
+            p, q = parse_record(rec), parse_record(m)
+            assert q.layout == p.layout
+            assert (q.ego_offset, q.ego_lat_rate, q.lat, q.heading) == (-p.ego_offset, -p.ego_lat_rate, -p.lat,
+                                                                        -p.heading)
+            assert (q.ego_speed, q.lon, q.closing, q.occluded, q.phase, q.pi_pred) == \
+                (p.ego_speed, p.lon, p.closing, p.occluded, p.phase, p.pi_pred)
+            assert q.lane == {"left": "right", "right": "left"}.get(p.lane, p.lane)
+            if p.layout == 4:
+                assert m.split()[7] == rec.split()[7]  # tx: lon and closing are unchanged
+    noisy = "150 33 -125 | noise noise 140 noise 7 right 0 pre passes"
+    assert mirror_record(noisy) == "150 -33 125 | noise noise 140 noise -7 left 0 pre passes"
+    assert mirror_record("0 0 0 | 5 0 0 99 0 ego 0 pre ambiguous") == "0 0 0 | 5 0 0 99 0 ego 0 pre ambiguous"
+    with pytest.raises(ValueError, match="compact"):
+        mirror_record(reencode(noisy, 1))
+
+
+def test_mirror_probability_is_validated_and_hash_neutral_at_zero() -> None:
+    for bad in (-0.1, 1.5, math.nan):
+        with pytest.raises(ValueError, match="mirror"):
+            dataclasses.replace(TRAIN_V4, mirror=bad)
+    with pytest.raises(ValueError, match="compact"):
+        dataclasses.replace(TRAIN_V4, record_column="record_v1", mirror=0.5)
+    assert dataclasses.replace(TRAIN_V4, mirror=0.0).content_hash() == TRAIN_V4.content_hash()
+    assert dataclasses.replace(TRAIN_V4, mirror=0.5).content_hash() != TRAIN_V4.content_hash()

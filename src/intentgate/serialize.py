@@ -281,6 +281,39 @@ def reencode(text: str, layout: int) -> str:
     return SCHEMA.format(**num, lane=g["lane"], occluded=g["occ"], phase=g["phase"], pi_pred=_WORD_MODE_V3[g["pi"]])
 
 
+#: Fields `mirror_record` negates: the lateral ones (+ left) and the heading offset.
+MIRRORED: tuple[str, ...] = ("offset", "lat_rate", "lat", "heading")
+#: Lane words `mirror_record` swaps; every other lane word (ego, oncoming, offroad, unknown) stays.
+MIRROR_LANE: dict[str, str] = {"left": "right", "right": "left"}
+
+
+def mirror_record(text: str) -> str:
+    """A compact (v3 or v4) record of the same window reflected left for right: the ego's offset and
+    lateral rate, the agent's lateral position and heading offset change sign (a printed 180° becomes
+    −180°, as the serializer prints a reflected 179.7°), ``left`` and ``right`` lanes swap; speeds, lon,
+    closing, ``tx``, the other categories and ``noise`` fields stay.
+
+    The labelling rule (docs/spec.md §3) reads lateral positions only through their magnitude and the
+    heading only through |offset|, so a window and its mirror image have the same label: train-time
+    augmentation (`TrainConfig.mirror`) that doubles the geometry the model sees without a new label.
+    Its own inverse.
+
+    >>> mirror_record('200 -10 5 | 120 35 398 3 -5 left 1 post closes')
+    '200 10 -5 | 120 -35 398 3 5 right 1 post closes'
+    >>> mirror_record('150 33 -125 | noise noise 140 noise 180 oncoming 0 pre passes')
+    '150 -33 125 | noise noise 140 noise -180 oncoming 0 pre passes'
+    """
+    layout, m = _match(text)
+    if layout < 3:
+        raise ValueError(f"mirror_record needs a compact (v3/v4) record, got layout {layout}: {text[:80]!r}")
+    g = m.groupdict()
+
+    ints = {k: str(-int(g[k])) if k in MIRRORED and g[k] != NOISE else g[k] for k in _FIELDS}
+    cats = {"lane": MIRROR_LANE.get(g["lane"], g["lane"]), "occluded": g["occ"], "phase": g["phase"],
+            "pi_pred": g["pi"]}
+    return _compact(ints, cats, layout)
+
+
 #: Standard deviation of `jitter_record`'s noise per numeric field at scale 1, in v3's printed units
 #: (0.1 m/s, 1 cm, 1 cm/s, 0.1 m, 0.1 m, 0.1 m/s, 1°): a few printed steps, below the perception noise.
 JITTER_SD: dict[str, float] = {"speed": 1.0, "offset": 2.0, "lat_rate": 1.0, "lon": 3.0, "lat": 1.0,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -64,6 +65,9 @@ def register(subparsers: Any) -> None:
     t.add_argument("--jitter", type=float, default=None,
                    help="train-time Gaussian noise on the numeric fields of compact records, in multiples of "
                         f"serialize.JITTER_SD (a few printed steps), 0 = none (default: {tc.jitter})")
+    t.add_argument("--mirror", type=float, default=None,
+                   help="probability that a sampled compact record is reflected left for right "
+                        f"(serialize.mirror_record; the label rule is symmetric), 0 = never (default: {tc.mirror})")
     t.add_argument("--ema", type=float, default=None,
                    help="decay of an exponential moving average of the LoRA weights; the adapter, val "
                         f"evaluations and the best checkpoint use the average, 0 = off (default: {tc.ema})")
@@ -73,6 +77,9 @@ def register(subparsers: Any) -> None:
                    help="steps between val-loss lines in train_log.jsonl, 0 = none (default: %(default)s)")
     t.add_argument("--eval-windows", type=int, default=0,
                    help="val windows per evaluation, 0 = all (default: %(default)s)")
+    t.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default: $INTENTGATE_THREADS or 2); two trainings side by side on 2 cores "
+                        "want 1 each: with 2 each they ran 5-7x slower here (oversubscribed)")
     t.add_argument("--no-resume", action="store_true", help="ignore existing checkpoints")
     t.add_argument("--no-calibrate", action="store_true", help="skip τ fitting on val after training")
     t.add_argument("--json", default=None, help="write the calibration metrics JSON here (default: not written)")
@@ -294,7 +301,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
                       ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
                       ("lora_layers", "lora_layers"), ("base_layers", "base_layers"), ("jitter", "jitter"),
-                      ("ema", "ema")):
+                      ("ema", "ema"), ("mirror", "mirror")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v
@@ -302,6 +309,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         changes["target_modules"] = tuple(m.strip() for m in args.target_modules.split(",") if m.strip())
     if args.base is not None:
         changes["base"] = Path(args.base).name if Path(args.base).is_dir() else args.base
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        os.environ["INTENTGATE_THREADS"] = str(args.threads)  # read by train() and the calibration runtimes
     cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], **changes)
     res = train(cfg, args.corpus, args.out, base=args.base, resume=not args.no_resume, eval_every=args.eval_every,
                 eval_windows=args.eval_windows)

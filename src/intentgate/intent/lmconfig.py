@@ -93,6 +93,8 @@ class TrainConfig:
     lora_layers: int = 0  # LoRA on the top N decoder layers only (0: every layer); backward stops below them
     base_layers: int = 0  # keep only the bottom N decoder layers of the base (0: all): N/L of the compute
     jitter: float = 0.0  # train-time noise on the numeric fields, × serialize.JITTER_SD (0: none; v3/v4 only)
+    mirror: float = 0.0  # probability that a sampled compact record is reflected left for right
+    #                      (serialize.mirror_record; the label rule is symmetric), 0: never; v3/v4 only
     ema: float = 0.0  # decay of an exponential moving average of the LoRA weights, which the adapter,
     #                   the val evaluations and the best checkpoint use (0: off, the last step's weights)
 
@@ -105,10 +107,13 @@ class TrainConfig:
             raise ValueError(f"lora_layers={self.lora_layers} exceeds base_layers={self.base_layers}")
         if not (math.isfinite(self.jitter) and self.jitter >= 0):
             raise ValueError(f"jitter must be finite and >= 0, got {self.jitter}")
+        if not (math.isfinite(self.mirror) and 0.0 <= self.mirror <= 1.0):
+            raise ValueError(f"mirror must be a probability in [0, 1], got {self.mirror}")
         if not (math.isfinite(self.ema) and 0.0 <= self.ema < 1.0):
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
-        if self.jitter and column_serializer(self.record_column).version < 3:
-            raise ValueError(f"jitter needs compact records (record_v3/record_v4), got {self.record_column!r}")
+        for name in ("jitter", "mirror"):
+            if getattr(self, name) and column_serializer(self.record_column).version < 3:
+                raise ValueError(f"{name} needs compact records (record_v3/record_v4), got {self.record_column!r}")
         if self.loss not in ("label", "vocab"):
             raise ValueError(f"loss must be 'label' or 'vocab', got {self.loss!r}")
         if self.class_weighting not in ("none", "sqrt_inv"):
@@ -155,7 +160,7 @@ class TrainConfig:
 
 
 #: TrainConfig fields added after adapters were shipped, with the default that leaves old hashes unchanged.
-ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0, "jitter": 0.0, "ema": 0.0}
+ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0, "jitter": 0.0, "ema": 0.0, "mirror": 0.0}
 
 #: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")

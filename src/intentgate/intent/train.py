@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from ..serialize import jitter_record
+from ..serialize import jitter_record, mirror_record
 from ..types import LABELS
 from .fastpath import DEFAULT_INT8_ACTIVATIONS, LEGACY_INT8_ACTIVATIONS
 from .lm import (
@@ -68,6 +68,8 @@ BASE_LICENCES: dict[str, str] = {DEFAULT_BASE: "Apache-2.0 (SmolLM2-135M-Instruc
 TRAIN_LOG = "train_log.jsonl"
 #: Third seed word of the per-step jitter stream (beside the config seed and the step).
 JITTER_STREAM = 7
+#: Third seed word of the per-step mirror stream (`TrainConfig.mirror`).
+MIRROR_STREAM = 8
 #: The EMA of a checkpoint (`TrainConfig.ema`), beside its ``adapter.safetensors``.
 EMA_FILE = "ema.safetensors"
 #: Per-label LM accuracies the paper reports, shown beside ours in the model card.
@@ -499,9 +501,15 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
             break
         idx = batch_indices(len(enc_all), cfg.batch_size, step, cfg.seed)
         y = torch.from_numpy(split.labels[idx]).to(device)
-        if cfg.jitter:  # seeded by step, so a resumed run sees the same digits
-            rng = np.random.default_rng([cfg.seed, step, JITTER_STREAM])
-            batch = encode_records(tok, [jitter_record(split.records[i], cfg.jitter, rng) for i in idx], cfg.prompt)
+        if cfg.jitter or cfg.mirror:  # seeded by step, so a resumed run sees the same records
+            recs = [split.records[i] for i in idx]
+            if cfg.mirror:
+                flip = np.random.default_rng([cfg.seed, step, MIRROR_STREAM]).random(len(recs)) < cfg.mirror
+                recs = [mirror_record(r) if f else r for r, f in zip(recs, flip, strict=True)]
+            if cfg.jitter:
+                rng = np.random.default_rng([cfg.seed, step, JITTER_STREAM])
+                recs = [jitter_record(r, cfg.jitter, rng) for r in recs]
+            batch = encode_records(tok, recs, cfg.prompt)
         else:
             batch = [enc_all[i] for i in idx]
         with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=use_bf16):
