@@ -146,3 +146,15 @@ def test_doc_commands_run(shared_data: Path, tmp_path: Path) -> None:
             log.append(f"ran: {cmd}")
             ran += 1
     assert ran >= 3, "\n".join(log)
+
+
+def test_ci_runs_the_readme_set_up_and_test_commands() -> None:
+    """`.ci/run` installs with the README's one set-up command (quiet flags aside) and runs its test command."""
+    text = (REPO / "README.md").read_text()
+    cmds = [c for lang, body in blocks(text) if lang == "bash" for c in commands(body)]
+    setup = [c for c in cmds if c.startswith("python3 -m venv")]
+    tests = [c for c in cmds if c.startswith(".venv/bin/python -m pytest -m")]
+    assert len(setup) == 1 and tests, "the README names one set-up command and a test command"
+    ci = [ln.strip() for ln in (REPO / ".ci" / "run").read_text().splitlines()]
+    assert setup[0] in [ln.replace(" -q ", " ") for ln in ci]
+    assert tests[0] in ci
