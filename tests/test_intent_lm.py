@@ -357,7 +357,26 @@ def test_a_cache_written_twice_never_deletes_the_one_a_reader_holds(tmp_path) ->
     assert (out / "weights.bin").read_text() == "tmp3"
     (out / "stamp").unlink()  # half-written
     assert publish_cache_dir(written("tmp4", "v1"), out, complete)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "cache.lock"]
+
+
+def test_writers_finishing_together_publish_one_cache(tmp_path) -> None:
+    """Eight writers publishing the same complete cache at once: exactly one moves its copy in."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from intentgate.intent.fastpath import publish_cache_dir
+
+    for i in range(8):
+        d = tmp_path / f"tmp{i}"
+        d.mkdir()
+        (d / "stamp").write_text(str(i))
+    tmps = sorted(tmp_path.glob("tmp*"))
+    out = tmp_path / "cache"
+    with ThreadPoolExecutor(8) as ex:
+        won = list(ex.map(lambda d: publish_cache_dir(d, out, lambda o: (o / "stamp").is_file()), tmps))
+    assert sum(won) == 1
+    assert (out / "stamp").read_text() == str(won.index(True))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "cache.lock"]
 
 
 def test_export_intermediate_checkpoint(tmp_path, tiny_dir, corpus) -> None:

@@ -295,8 +295,9 @@ def mirror_record(text: str) -> str:
 
     The labelling rule (docs/spec.md §3) reads lateral positions only through their magnitude and the
     heading only through |offset|, so a window and its mirror image have the same label: train-time
-    augmentation (`TrainConfig.mirror`) that doubles the geometry the model sees without a new label.
-    Its own inverse.
+    augmentation (`TrainConfig.mirror`) that doubles the geometry the model sees without a new label
+    (traffic itself is not symmetric: on fast8's recipe it cost val accuracy, README "Measured"). Its own
+    inverse.
 
     >>> mirror_record('200 -10 5 | 120 35 398 3 -5 left 1 post closes')
     '200 10 -5 | 120 -35 398 3 5 right 1 post closes'
@@ -307,7 +308,6 @@ def mirror_record(text: str) -> str:
     if layout < 3:
         raise ValueError(f"mirror_record needs a compact (v3/v4) record, got layout {layout}: {text[:80]!r}")
     g = m.groupdict()
-
     ints = {k: str(-int(g[k])) if k in MIRRORED and g[k] != NOISE else g[k] for k in _FIELDS}
     cats = {"lane": MIRROR_LANE.get(g["lane"], g["lane"]), "occluded": g["occ"], "phase": g["phase"],
             "pi_pred": g["pi"]}

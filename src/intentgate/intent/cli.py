@@ -67,7 +67,8 @@ def register(subparsers: Any) -> None:
                         f"serialize.JITTER_SD (a few printed steps), 0 = none (default: {tc.jitter})")
     t.add_argument("--mirror", type=float, default=None,
                    help="probability that a sampled compact record is reflected left for right "
-                        f"(serialize.mirror_record; the label rule is symmetric), 0 = never (default: {tc.mirror})")
+                        "(serialize.mirror_record; the label rule is symmetric, traffic is not: 0.5 cost "
+                        f"fast8's recipe 0.028 val accuracy, README), 0 = never (default: {tc.mirror})")
     t.add_argument("--ema", type=float, default=None,
                    help="decay of an exponential moving average of the LoRA weights; the adapter, val "
                         f"evaluations and the best checkpoint use the average, 0 = off (default: {tc.ema})")

@@ -197,17 +197,22 @@ def publish_cache_dir(tmp: Path, out: Path, complete: Callable[[Path], bool]) ->
     """Move the freshly written cache directory ``tmp`` to ``out``; False where ``out`` became
     ``complete`` meanwhile (another process wrote the same cache and may be reading it: ``tmp`` is
     dropped, theirs stays). A stale ``out`` is renamed aside before the new one takes its name, so a
-    reader never sees a half-deleted directory under ``out``.
+    reader never sees a half-deleted directory under ``out``. The check and the move hold an exclusive
+    lock on ``out``'s ``.lock`` file beside it, so two writers finishing together cannot both replace.
     """
-    if complete(out):
-        shutil.rmtree(tmp, ignore_errors=True)
-        return False
-    if out.exists():
-        old = out.with_name(out.name + f".old{os.getpid()}")
-        out.rename(old)
-        shutil.rmtree(old, ignore_errors=True)
-    tmp.rename(out)
-    return True
+    import fcntl
+
+    with open(out.with_name(out.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if complete(out):
+            shutil.rmtree(tmp, ignore_errors=True)
+            return False
+        if out.exists():
+            old = out.with_name(out.name + f".old{os.getpid()}")
+            out.rename(old)
+            shutil.rmtree(old, ignore_errors=True)
+        tmp.rename(out)
+        return True
 
 
 def export_onnx(dec: Any, out_dir: Path, int8: bool = True, verbose: bool = True,
