@@ -98,6 +98,9 @@ def test_eval_prints_several_models_side_by_side(tmp_path, corpus, capsys) -> No
                 "ece_floor_p95", "ece_crossfit", "crossfit_groups"} <= set(v)
         assert 0.0 <= v["ece_floor"] <= v["ece_floor_p95"] <= 1.0
         assert v["crossfit_groups"] < 2 or 0.0 <= v["ece_crossfit"] <= 1.0
+        assert v["scenes"] == v["crossfit_groups"] >= 1 and 0 < v["largest_share"] <= 1
+        assert v["largest_windows"] == round(v["largest_share"] * v["n"])
+    assert f"holds {v['largest_windows']} (" in cap.err and v["largest_scene"] in cap.err
     # the first model against each other one, on the same windows
     assert set(blob["paired"]) == {"gbm-classical", "gbm-heuristic"}
     for name in ("classical", "heuristic"):

@@ -392,7 +392,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     import sys
 
     from .calibration import calibration_checks, evaluate_logits, reliability_diagram
-    from .cv import HeldOut, paired_accuracy
+    from .cv import HeldOut, paired_accuracy, scene_composition
     from .train import load_split
 
     kinds = args.model or ["lm"]
@@ -415,13 +415,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
         held.append(HeldOut((args.split,), z, split.labels, split.scenes))
         m = evaluate_logits(z, split.labels, model.tau)
         out = {"model": model.model_id, "adapter": adapter} | m.to_dict() | {"split": args.split} | \
-            calibration_checks(z, split.labels, model.tau, split.scenes)
+            calibration_checks(z, split.labels, model.tau, split.scenes) | scene_composition(split.scenes)
         if kind == "lm":
             out["runtime"] = getattr(model, "runtime", None)
         if args.png and len(names) == 1:
             reliability_diagram(z, split.labels, model.tau, args.png)
         print(summary_line(name, out), file=sys.stderr)
         rows.append((name, out))
+    comp = rows[0][1]
+    if comp["scenes"]:
+        print(f"{args.split}: {comp['n']} windows from {comp['scenes']} scenes; the largest, {comp['largest_scene']}, "
+              f"holds {comp['largest_windows']} ({100 * comp['largest_share']:.0f} %) of them"
+              + (" — a figure here is largely that scene's; `intent cv` is the wider check"
+                 if comp["largest_share"] >= 0.25 else ""), file=sys.stderr)
     if len(rows) == 1:
         _dump(rows[0][1], args.json)
         return 0

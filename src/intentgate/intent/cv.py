@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ import numpy as np
 from ..types import LABELS
 
 __all__ = ["HELDOUT", "HeldOut", "LmFoldJob", "cv_rows", "lm_cv_rows", "lm_grouped_cv", "lm_heldout", "paired_accuracy",
-           "summarize_folds"]
+           "scene_composition", "summarize_folds"]
 
 #: Held-out logits of one finished fold (``z`` (n, 5), ``y`` (n,), ``scenes`` (n,)).
 HELDOUT = "heldout.npz"
@@ -188,6 +189,23 @@ def cv_rows(scores: list[HeldOut], by: str) -> list[dict[str, Any]]:
     for row, h in zip(rows, scores, strict=True):
         row["held_out"] = list(h.held) if by == "source" else f"{len(h.held)} scenes"
     return rows
+
+
+def scene_composition(scenes: Sequence[str]) -> dict[str, Any]:
+    """How many scenes a split's windows come from and how much of it the largest one is.
+
+    The val split's figures are means over windows, so a scene holding half the windows is half of
+    every figure (the shared corpus's val split: 546 of 1,178 windows from one nuScenes scene).
+
+    >>> scene_composition(["a", "a", "a", "b"])
+    {'scenes': 2, 'largest_scene': 'a', 'largest_windows': 3, 'largest_share': 0.75}
+    """
+    if len(scenes) == 0:
+        return {"scenes": 0, "largest_scene": None, "largest_windows": 0, "largest_share": 0.0}
+    names, counts = np.unique(np.asarray(scenes, dtype=object).astype(str), return_counts=True)
+    i = int(np.argmax(counts))
+    return {"scenes": len(names), "largest_scene": str(names[i]), "largest_windows": int(counts[i]),
+            "largest_share": round(float(counts[i]) / len(scenes), 4)}
 
 
 def paired_accuracy(a: list[HeldOut], b: list[HeldOut], draws: int = 2000, seed: int = 0) -> dict[str, Any]:
