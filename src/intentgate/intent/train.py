@@ -22,7 +22,7 @@ import os
 import shutil
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager, nullcontext
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -316,6 +316,11 @@ class WeightEMA:
             self.shadow[n].copy_(v)
 
 
+def _averaged(ema: WeightEMA | None) -> AbstractContextManager[None]:
+    """``ema.applied()``, or nothing to swap without an average."""
+    return ema.applied() if ema is not None else nullcontext()
+
+
 # -- checkpoints -------------------------------------------------------------------------------
 def _ckpt_dir(out: Path) -> Path:
     return out / "checkpoints"
@@ -528,7 +533,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
         losses.append(float(loss.detach()))
         bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
         if eval_every and val_enc and ((step + 1) % eval_every == 0 or step + 1 == cfg.max_steps):
-            with ema.applied() if ema is not None else nullcontext():  # the weights the adapter will have
+            with _averaged(ema):  # the weights the adapter will have
                 v_loss, v_acc = evaluate_loss(peft_model, prefix, val_enc, val_y, tokens.ids, pad_id, use_bf16,
                                               device)
             peft_model.train()
@@ -544,10 +549,9 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
                 print(f"intentgate: step {step + 1}: train {row['train_loss']:.4f} val {v_loss:.4f} acc {v_acc:.3f}")
             if v_loss < best_val:
                 best_val = v_loss
-                with ema.applied() if ema is not None else nullcontext():  # "best" holds the evaluated weights
-                    save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
-                                    corpus_hash=c_hash, name="best", extra={"val_loss": v_loss, "val_accuracy": v_acc},
-                                    ema=ema)
+                save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
+                                corpus_hash=c_hash, name="best", extra={"val_loss": v_loss, "val_accuracy": v_acc},
+                                ema=ema)  # its EMA file holds the evaluated weights; export_checkpoint writes those
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.max_steps:
             save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
                             corpus_hash=c_hash, ema=ema)
@@ -556,7 +560,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     seconds = time.perf_counter() - t0
     n_this = max(1, done - start)
     if done >= cfg.max_steps:
-        with ema.applied() if ema is not None else nullcontext():
+        with _averaged(ema):
             write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses)
     if done < cfg.max_steps and progress:
         print(f"intentgate: stopped at step {done}/{cfg.max_steps}; rerun to resume, or export the checkpoint")
