@@ -274,6 +274,23 @@ def test_real_default_model_scores_a_record() -> None:
     assert all(m.tokens.single)
 
 
+def test_cli_train_refuses_bad_threads_and_mirror_before_training(tmp_path, tiny_dir, corpus, capsys,
+                                                                   monkeypatch) -> None:
+    """A thread count below 1 or a mirror probability outside [0, 1] is a clear error (rc 2), no run dir."""
+    monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("INTENTGATE_THREADS", raising=False)
+    from intentgate.cli import main
+
+    base = ["intent", "train", "--corpus", str(corpus), "--base", str(tiny_dir), "--max-steps", "2",
+            "--preset", "v4"]
+    assert main(base + ["--out", str(tmp_path / "t"), "--threads", "0"]) == 2
+    assert "--threads must be >= 1" in capsys.readouterr().err
+    assert main(base + ["--out", str(tmp_path / "m"), "--mirror", "1.5"]) == 2
+    assert "mirror must be a probability" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists() and not (tmp_path / "m").exists()
+    assert "INTENTGATE_THREADS" not in os.environ
+
+
 def test_cli_train_and_bench_contract(tmp_path, tiny_dir, corpus, capsys, monkeypatch) -> None:
     monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
     from intentgate.cli import main

@@ -199,6 +199,8 @@ def scene_composition(scenes: Sequence[str]) -> dict[str, Any]:
 
     >>> scene_composition(["a", "a", "a", "b"])
     {'scenes': 2, 'largest_scene': 'a', 'largest_windows': 3, 'largest_share': 0.75}
+    >>> scene_composition([])["scenes"]
+    0
     """
     if len(scenes) == 0:
         return {"scenes": 0, "largest_scene": None, "largest_windows": 0, "largest_share": 0.0}
