@@ -424,11 +424,11 @@ def test_bad_depth_or_target_modules_are_clear_errors(tokenizer) -> None:
                          tokenizer=tokenizer)
 
 
-@pytest.mark.parametrize(("field", "value"), [("jitter", 2.0), ("mirror", 0.5)])
+@pytest.mark.parametrize(("field", "value"), [("jitter", 2.0), ("mirror", 0.5), ("distill", 0.5)])
 def test_augmented_training_resumes_exactly_and_changes_the_updates(tmp_path, tiny_dir, corpus, adapter,
                                                                     field, value) -> None:
-    """Jitter and mirroring are drawn per step from the seed: interrupted and resumed equals
-    uninterrupted; neither is a no-op."""
+    """Jitter and mirroring are drawn per step from the seed, the distillation teacher from the split:
+    interrupted and resumed equals uninterrupted; none is a no-op."""
     from safetensors.torch import load_file
 
     cfg = dataclasses.replace(TINY_CFG, record_column="record_v4", prompt=TRAIN_V4.prompt, **{field: value})
@@ -444,6 +444,9 @@ def test_augmented_training_resumes_exactly_and_changes_the_updates(tmp_path, ti
     assert max(float((a[k] - c[k]).abs().max()) for k in a) > 1e-4
     meta = json.loads((whole / "intentgate_adapter.json").read_text())
     assert meta["config"][field] == value and meta["config_hash"] == cfg.content_hash()
+    assert ("teacher" in meta) == (field == "distill")
+    if field == "distill":
+        assert meta["teacher"]["kind"] == "gbm" and 0.0 <= meta["teacher"]["oof_accuracy"] <= 1.0
 
 
 def test_ema_adapter_is_the_average_and_resumes_exactly(tmp_path, tiny_dir, corpus) -> None:
@@ -488,3 +491,41 @@ def test_ema_adapter_is_the_average_and_resumes_exactly(tmp_path, tiny_dir, corp
         export_checkpoint(ck / "step-000006", tmp_path / "ex2", corpus, base=tiny_dir)
     with pytest.raises(ValueError, match="ema"):
         TrainConfig(ema=1.0)
+
+
+def test_distillation_teacher_is_out_of_fold(corpus) -> None:
+    """`teacher_targets` scores every window by a gbm that never saw its scene: relabelling one scene
+    leaves that scene's own targets unchanged and moves other scenes'; the targets are a temperature-scaled
+    distribution, reproducible from the seed; a split without scenes is refused."""
+    from intentgate.intent.classical import GBM_CONFIG, ClassicalIntentModel, group_folds
+    from intentgate.intent.train import Split, load_split, teacher_targets
+
+    sp = load_split(corpus, "train", "record_v4")
+    t = teacher_targets(sp, seed=3)
+    np.testing.assert_allclose(t.probs.sum(axis=1), 1.0, atol=1e-9)
+    assert t.folds == 5 and t.tau > 0 and 0.0 < t.accuracy <= 1.0
+    np.testing.assert_array_equal(teacher_targets(sp, seed=3).probs, t.probs)
+    keys = np.array(sp.scenes, dtype=object)
+    held = group_folds(keys.tolist(), "scene", 5, 3)[0]
+    test = np.isin(keys, held)
+    m = ClassicalIntentModel.fit(sp.subset(np.flatnonzero(~test)).records, sp.labels[~test],
+                                 dataclasses.replace(GBM_CONFIG, seed=3))
+    from intentgate.intent.calibration import softmax
+
+    np.testing.assert_allclose(t.probs[test], softmax(m.logits(sp.subset(np.flatnonzero(test)).records), t.tau),
+                               atol=1e-9)
+    one = held[0]
+    y2 = sp.labels.copy()
+    mine = keys == one
+    y2[mine] = (y2[mine] + 1) % 5  # another label for every window of one scene
+    t2 = teacher_targets(Split(sp.records, y2, sp.sources, sp.scenes), seed=3)
+    # its own windows are scored by the same trees (only τ, fitted on the pooled labels, moves)
+    np.testing.assert_allclose(np.log(t2.probs[mine]) * t2.tau - np.log(t.probs[mine]) * t.tau
+                               - (np.log(t2.probs[mine]) * t2.tau - np.log(t.probs[mine]) * t.tau)[:, :1], 0.0,
+                               atol=1e-6)
+    assert np.abs(t2.probs[~test] - t.probs[~test]).max() > 1e-3  # the folds that trained on it change
+    with pytest.raises(ValueError, match="scenes"):
+        teacher_targets(Split(sp.records, sp.labels, sp.sources), seed=0)
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="distill"):
+            TrainConfig(distill=bad)

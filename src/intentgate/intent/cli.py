@@ -72,6 +72,10 @@ def register(subparsers: Any) -> None:
     t.add_argument("--ema", type=float, default=None,
                    help="decay of an exponential moving average of the LoRA weights; the adapter, val "
                         f"evaluations and the best checkpoint use the average, 0 = off (default: {tc.ema})")
+    t.add_argument("--distill", type=float, default=None,
+                   help="weight of a gradient-boosting teacher's soft targets in the loss, in [0, 1] (out-of-fold "
+                        "over the train split's scenes, temperature-scaled; train.teacher_targets), 0 = hard labels "
+                        f"only (default: {tc.distill})")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
     t.add_argument("--eval-every", type=int, default=0,
@@ -302,7 +306,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
                       ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
                       ("lora_layers", "lora_layers"), ("base_layers", "base_layers"), ("jitter", "jitter"),
-                      ("ema", "ema"), ("mirror", "mirror")):
+                      ("ema", "ema"), ("mirror", "mirror"), ("distill", "distill")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v

@@ -97,6 +97,8 @@ class TrainConfig:
     #                      (serialize.mirror_record; the label rule is symmetric), 0: never; v3/v4 only
     ema: float = 0.0  # decay of an exponential moving average of the LoRA weights, which the adapter,
     #                   the val evaluations and the best checkpoint use (0: off, the last step's weights)
+    distill: float = 0.0  # weight of a gradient-boosting teacher's soft targets in the loss (train.teacher_targets:
+    #                       out-of-fold over the train split's scenes, temperature-scaled), 0: hard labels only
 
     def __post_init__(self) -> None:
         if self.lora_layers < 0:
@@ -109,6 +111,8 @@ class TrainConfig:
             raise ValueError(f"jitter must be finite and >= 0, got {self.jitter}")
         if not (math.isfinite(self.mirror) and 0.0 <= self.mirror <= 1.0):
             raise ValueError(f"mirror must be a probability in [0, 1], got {self.mirror}")
+        if not (math.isfinite(self.distill) and 0.0 <= self.distill <= 1.0):
+            raise ValueError(f"distill must be in [0, 1], got {self.distill}")
         if not (math.isfinite(self.ema) and 0.0 <= self.ema < 1.0):
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
         for name in ("jitter", "mirror"):
@@ -160,7 +164,8 @@ class TrainConfig:
 
 
 #: TrainConfig fields added after adapters were shipped, with the default that leaves old hashes unchanged.
-ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0, "jitter": 0.0, "ema": 0.0, "mirror": 0.0}
+ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0, "jitter": 0.0, "ema": 0.0, "mirror": 0.0,
+                               "distill": 0.0}
 
 #: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")

@@ -15,6 +15,7 @@ True
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -243,6 +244,60 @@ def class_weights(labels: np.ndarray, mode: str) -> np.ndarray:
         mean = float((w[labels]).mean()) if len(labels) else 1.0
         w = w / mean if mean > 0 else np.ones(len(LABELS))
     return w
+
+
+#: Scene folds of the distillation teacher's out-of-fold fit (`teacher_targets`).
+TEACHER_FOLDS = 5
+
+
+@dataclass(frozen=True)
+class Teacher:
+    """Soft targets of the gradient-boosting teacher for the windows of one train split."""
+
+    probs: np.ndarray  # (n, 5) out-of-fold class probabilities at ``tau``, LABELS order
+    tau: float  # temperature fitted on the out-of-fold logits against the split's labels
+    accuracy: float  # out-of-fold accuracy on the split
+    nll: float  # out-of-fold NLL at ``tau``
+    folds: int  # scene folds actually fitted
+    seconds: float
+
+    def summary(self) -> dict[str, Any]:
+        return {"kind": "gbm", "folds": self.folds, "tau": round(self.tau, 4), "oof_accuracy": round(self.accuracy, 4),
+                "oof_nll": round(self.nll, 4), "fit_s": round(self.seconds, 1)}
+
+
+def teacher_targets(split: Split, seed: int, folds: int = TEACHER_FOLDS) -> Teacher:
+    """Out-of-fold gradient-boosting probabilities for every window of ``split`` (the LM's distillation
+    targets): the split's scenes are cut into ``folds`` seeded groups (`classical.group_folds`), each
+    group is scored by `GBM_CONFIG` fitted on the others, and one temperature is fitted on the pooled
+    out-of-fold logits. Fitted in-sample the teacher would be useless (gbm scores its own train windows
+    at accuracy 1.0); out of fold it says how sure a cheap model can be about a window it has not seen.
+
+    Raises ValueError without scenes, with fewer than two scenes or with fewer than two labels.
+    """
+    from .calibration import fit_temperature, nll, softmax
+    from .classical import GBM_CONFIG, ClassicalIntentModel, group_folds
+
+    if not split.scenes or len(set(split.scenes)) < 2:
+        raise ValueError("distillation needs the train split's scenes (at least two) for its out-of-fold teacher")
+    if len(set(split.labels.tolist())) < 2:
+        raise ValueError("distillation needs at least two labels in the train split")
+    t0 = time.perf_counter()
+    keys = np.array(split.scenes, dtype=object)
+    z = np.zeros((len(split.records), len(LABELS)))
+    done = 0
+    for g in group_folds(keys.tolist(), "scene", folds, seed):
+        test = np.isin(keys, g)
+        tr = split.subset(np.flatnonzero(~test))
+        if len(set(tr.labels.tolist())) < 2:  # a degenerate fold: its windows keep a uniform target
+            continue
+        m = ClassicalIntentModel.fit(tr.records, tr.labels, dataclasses.replace(GBM_CONFIG, seed=seed))
+        z[test] = m.logits(split.subset(np.flatnonzero(test)).records)
+        done += 1
+    fit = fit_temperature(z, split.labels, refuse_bound=False)
+    acc = float((z.argmax(axis=1) == split.labels).mean())
+    return Teacher(softmax(z, fit.tau), fit.tau, acc, nll(z, split.labels, fit.tau), done,
+                   time.perf_counter() - t0)
 
 
 def batch_indices(n: int, batch_size: int, step: int, seed: int) -> np.ndarray:
@@ -474,6 +529,11 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     enc_all = encode_records(tok, split.records, cfg.prompt)
     pad_id = tok.pad_token_id if tok.pad_token_id is not None else 0
     weights = torch.tensor(class_weights(split.labels, cfg.class_weighting), dtype=torch.float32, device=device)
+    teacher = teacher_targets(split, cfg.seed) if cfg.distill else None
+    soft = torch.from_numpy(teacher.probs).float().to(device) if teacher is not None else None
+    if teacher is not None and progress:
+        print(f"intentgate: distillation teacher (gbm, {teacher.folds} scene folds out of fold): accuracy "
+              f"{teacher.accuracy:.3f}, NLL {teacher.nll:.3f} at tau {teacher.tau:.2f} ({teacher.seconds:.0f} s)")
     params = [p for p in peft_model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, cfg))
@@ -522,6 +582,10 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
                               tokens.ids if cfg.loss == "label" else None, pad_id)
         target = y if cfg.loss == "label" else target_ids[y]
         per = torch.nn.functional.cross_entropy(z.float(), target, reduction="none")
+        if soft is not None:  # cross-entropy to the teacher's distribution over the 5 labels
+            zl = z.float() if cfg.loss == "label" else z.float()[:, target_ids]
+            kd = -(soft[torch.from_numpy(idx).to(device)] * torch.log_softmax(zl, dim=-1)).sum(-1)
+            per = (1.0 - cfg.distill) * per + cfg.distill * kd
         loss = (per * weights[y]).sum() / weights[y].sum()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -562,6 +626,8 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     if done >= cfg.max_steps:
         with _averaged(ema):
             write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses)
+        if teacher is not None:
+            update_adapter_meta(out, teacher=teacher.summary())
     if done < cfg.max_steps and progress:
         print(f"intentgate: stopped at step {done}/{cfg.max_steps}; rerun to resume, or export the checkpoint")
     tail = losses[-max(1, len(losses) // 10):] if losses else [float("nan")]
