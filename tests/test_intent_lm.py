@@ -447,6 +447,9 @@ def test_augmented_training_resumes_exactly_and_changes_the_updates(tmp_path, ti
     assert ("teacher" in meta) == (field == "distill")
     if field == "distill":
         assert meta["teacher"]["kind"] == "gbm" and 0.0 <= meta["teacher"]["oof_accuracy"] <= 1.0
+        card = json.loads((whole / "model_card.json").read_text())
+        assert card["teacher"] == meta["teacher"]
+        assert "0.5 × CE to a gbm teacher scored out of fold" in (whole / "README.md").read_text()
 
 
 def test_ema_adapter_is_the_average_and_resumes_exactly(tmp_path, tiny_dir, corpus) -> None:
@@ -529,3 +532,24 @@ def test_distillation_teacher_is_out_of_fold(corpus) -> None:
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="distill"):
             TrainConfig(distill=bad)
+
+
+def test_every_shipped_adapter_names_a_configuration_that_hashes_to_its_hash() -> None:
+    """Each adapter under ``intentgate/adapters`` is frozen: its recorded config hashes to the recorded
+    hash (fields added later count only off their defaults), its card names the data and licences, its
+    τ per runtime is positive, and it names a teacher exactly when it was distilled."""
+    import intentgate
+    from intentgate.intent.lm import read_adapter_meta
+
+    root = Path(intentgate.__file__).resolve().parent / "adapters"
+    found = sorted(p.parent for p in root.glob("*/intentgate_adapter.json"))
+    assert {p.name for p in found} >= {"default", "fast8", "fast8kd"}
+    for d in found:
+        meta = read_adapter_meta(d)
+        cfg = TrainConfig.from_dict(meta["config"])
+        assert cfg.content_hash() == meta["config_hash"], d.name
+        assert meta["corpus_hash"] and meta["tau"] > 0 and all(t > 0 for t in meta.get("tau_by_runtime", {}).values())
+        card = json.loads((d / "model_card.json").read_text())
+        assert card["config_hash"] == meta["config_hash"] and card["data_sources"], d.name
+        assert all(v["licence"] for v in card["data_sources"].values())
+        assert ("teacher" in meta) == bool(cfg.distill), d.name

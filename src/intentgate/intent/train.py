@@ -823,6 +823,8 @@ def write_model_card(out: Path) -> None:
         "metrics": meta.get("metrics", {}),
         "usage": "non-commercial research only (inherits the most restrictive data licence)",
     }
+    if meta.get("teacher"):
+        card["teacher"] = meta["teacher"]
     log = out / TRAIN_LOG
     curve = [json.loads(ln) for ln in log.read_text().splitlines() if ln.strip()] if log.is_file() else []
     if curve:
@@ -838,7 +840,14 @@ def write_model_card(out: Path) -> None:
              f"- Adapter: {card['adapter']}; loss on the label tokens only ({meta['config']['loss']})",
              f"- Configuration hash: `{card['config_hash']}`; corpus hash: `{card['corpus_hash']}`",
              f"- Input: `{card['record_column']}`; train windows: {card['train_windows']}; steps {card['steps']}",
-             f"- Temperature τ = {card['tau']}", "", "## Data sources and licences", ""]
+             f"- Temperature τ = {card['tau']}"]
+    if card.get("teacher"):
+        t = card["teacher"]
+        lines.append(f"- Distillation: loss = {1 - meta['config']['distill']:g} × label CE + "
+                     f"{meta['config']['distill']:g} × CE to a {t['kind']} teacher scored out of fold over "
+                     f"{t['folds']} scene folds of the train split (τ {t['tau']}, out-of-fold accuracy "
+                     f"{t['oof_accuracy']}, NLL {t['oof_nll']})")
+    lines += ["", "## Data sources and licences", ""]
     lines += [f"- {s}: {v['train_windows']} train windows — {v['licence']}" for s, v in card["data_sources"].items()]
     lines += ["", f"Use: {card['usage']}.", "", "## Metrics (validation split)", ""]
     if m:
