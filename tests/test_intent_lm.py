@@ -276,7 +276,8 @@ def test_real_default_model_scores_a_record() -> None:
 
 def test_cli_train_refuses_bad_threads_and_mirror_before_training(tmp_path, tiny_dir, corpus, capsys,
                                                                    monkeypatch) -> None:
-    """A thread count below 1 or a mirror probability outside [0, 1] is a clear error (rc 2), no run dir."""
+    """A thread count below 1, a mirror probability or a distillation weight outside [0, 1] is a clear
+    error (rc 2), no run dir."""
     monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("INTENTGATE_THREADS", raising=False)
     from intentgate.cli import main
@@ -287,7 +288,9 @@ def test_cli_train_refuses_bad_threads_and_mirror_before_training(tmp_path, tiny
     assert "--threads must be >= 1" in capsys.readouterr().err
     assert main(base + ["--out", str(tmp_path / "m"), "--mirror", "1.5"]) == 2
     assert "mirror must be a probability" in capsys.readouterr().err
-    assert not (tmp_path / "t").exists() and not (tmp_path / "m").exists()
+    assert main(base + ["--out", str(tmp_path / "d"), "--distill", "nan"]) == 2
+    assert "distill must be in [0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists() and not (tmp_path / "m").exists() and not (tmp_path / "d").exists()
     assert "INTENTGATE_THREADS" not in os.environ
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -296,17 +296,27 @@ def grouped_cv_heldout(corpus: str | os.PathLike[str], config: ClassicalConfig, 
     from .train import load_split
 
     sp = load_split(corpus, "all", config.record_column)
-    keys = np.array(sp.scenes if by == "scene" else sp.sources, dtype=object)
+    keys = sp.scenes if by == "scene" else sp.sources
     out = []
-    for g in group_folds(keys.tolist(), by, folds, seed):
-        test = np.isin(keys, g)
-        tr = sp.subset(np.flatnonzero(~test))
+    for g, test, m in out_of_fold(sp, keys, config, by, folds, seed):
         te = sp.subset(np.flatnonzero(test))
-        if len(set(tr.labels.tolist())) < 2 or len(te.records) == 0:
-            continue
-        m = ClassicalIntentModel.fit(tr.records, tr.labels, config)
         out.append(HeldOut(tuple(g), m.logits(te.records), te.labels, te.scenes))
     return out
+
+
+def out_of_fold(sp: Any, keys: Sequence[str], config: ClassicalConfig, by: str = "scene", folds: int = 5,
+                seed: int = 0) -> Iterator[tuple[list[str], np.ndarray, ClassicalIntentModel]]:
+    """``(held-out groups, held-out mask (n,), model fitted on the rest)`` for each `group_folds` fold of
+    the split ``sp`` (a `train.Split`; ``keys`` its windows' scenes or sources). A fold is skipped where
+    the rest holds fewer than two labels or the held-out part is empty."""
+    arr = np.array(keys, dtype=object)
+    for g in group_folds(list(keys), by, folds, seed):
+        test = np.isin(arr, g)
+        rest = np.flatnonzero(~test)
+        if len(set(sp.labels[rest].tolist())) < 2 or not test.any():
+            continue
+        tr = sp.subset(rest)
+        yield g, test, ClassicalIntentModel.fit(tr.records, tr.labels, config)
 
 
 #: The gradient-boosting comparison model (``--model gbm``): HistGradientBoosting on the same features.

@@ -276,22 +276,17 @@ def teacher_targets(split: Split, seed: int, folds: int = TEACHER_FOLDS) -> Teac
     Raises ValueError without scenes, with fewer than two scenes or with fewer than two labels.
     """
     from .calibration import fit_temperature, nll, softmax
-    from .classical import GBM_CONFIG, ClassicalIntentModel, group_folds
+    from .classical import GBM_CONFIG, out_of_fold
 
     if not split.scenes or len(set(split.scenes)) < 2:
         raise ValueError("distillation needs the train split's scenes (at least two) for its out-of-fold teacher")
     if len(set(split.labels.tolist())) < 2:
         raise ValueError("distillation needs at least two labels in the train split")
     t0 = time.perf_counter()
-    keys = np.array(split.scenes, dtype=object)
-    z = np.zeros((len(split.records), len(LABELS)))
+    z = np.zeros((len(split.records), len(LABELS)))  # a skipped (degenerate) fold keeps a uniform target
     done = 0
-    for g in group_folds(keys.tolist(), "scene", folds, seed):
-        test = np.isin(keys, g)
-        tr = split.subset(np.flatnonzero(~test))
-        if len(set(tr.labels.tolist())) < 2:  # a degenerate fold: its windows keep a uniform target
-            continue
-        m = ClassicalIntentModel.fit(tr.records, tr.labels, dataclasses.replace(GBM_CONFIG, seed=seed))
+    for _, test, m in out_of_fold(split, split.scenes, dataclasses.replace(GBM_CONFIG, seed=seed), "scene", folds,
+                                  seed):
         z[test] = m.logits(split.subset(np.flatnonzero(test)).records)
         done += 1
     fit = fit_temperature(z, split.labels, refuse_bound=False)
@@ -625,9 +620,8 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     n_this = max(1, done - start)
     if done >= cfg.max_steps:
         with _averaged(ema):
-            write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses)
-        if teacher is not None:
-            update_adapter_meta(out, teacher=teacher.summary())
+            write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses,
+                          teacher=teacher.summary() if teacher is not None else None)
     if done < cfg.max_steps and progress:
         print(f"intentgate: stopped at step {done}/{cfg.max_steps}; rerun to resume, or export the checkpoint")
     tail = losses[-max(1, len(losses) // 10):] if losses else [float("nan")]
@@ -722,8 +716,10 @@ def _bf16_ok(device: str) -> bool:
 
 
 def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_id: str, base_dir: Path | None,
-                  tokens: Any, c_hash: str | None, split: Split, losses: list[float]) -> None:
-    """Save the adapter (peft safetensors), its metadata and the model card into ``out``."""
+                  tokens: Any, c_hash: str | None, split: Split, losses: list[float],
+                  teacher: dict[str, Any] | None = None) -> None:
+    """Save the adapter (peft safetensors), its metadata (with the distillation ``teacher``'s summary,
+    if any) and the model card into ``out``."""
     peft_model.save_pretrained(str(out), safe_serialization=True)
     acfg_p = out / "adapter_config.json"  # peft writes the base's local path; keep the artefact portable
     acfg = json.loads(acfg_p.read_text())
@@ -754,6 +750,8 @@ def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_i
         "final_loss": float(np.mean(losses[-max(1, len(losses) // 10):])) if losses else None,
         "metrics": {},
     }
+    if teacher is not None:
+        meta["teacher"] = teacher
     (out / ADAPTER_META).write_text(json.dumps(meta, indent=1))
     write_model_card(out)
 
