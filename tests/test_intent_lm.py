@@ -453,6 +453,12 @@ def test_augmented_training_resumes_exactly_and_changes_the_updates(tmp_path, ti
         card = json.loads((whole / "model_card.json").read_text())
         assert card["teacher"] == meta["teacher"]
         assert "0.5 × CE to a gbm teacher scored out of fold" in (whole / "README.md").read_text()
+        from intentgate.intent.train import export_checkpoint
+
+        ex = export_checkpoint(parts / "checkpoints" / "step-000006", tmp_path / "ex", corpus, base=tiny_dir)
+        ex_meta = json.loads((ex / "intentgate_adapter.json").read_text())
+        assert {k: v for k, v in ex_meta["teacher"].items() if k != "fit_s"} == \
+            {k: v for k, v in meta["teacher"].items() if k != "fit_s"}
 
 
 def test_ema_adapter_is_the_average_and_resumes_exactly(tmp_path, tiny_dir, corpus) -> None:

@@ -526,6 +526,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     weights = torch.tensor(class_weights(split.labels, cfg.class_weighting), dtype=torch.float32, device=device)
     teacher = teacher_targets(split, cfg.seed) if cfg.distill else None
     soft = torch.from_numpy(teacher.probs).float().to(device) if teacher is not None else None
+    ck_extra = {"teacher": teacher.summary()} if teacher is not None else {}  # so an export names it too
     if teacher is not None and progress:
         print(f"intentgate: distillation teacher (gbm, {teacher.folds} scene folds out of fold): accuracy "
               f"{teacher.accuracy:.3f}, NLL {teacher.nll:.3f} at tau {teacher.tau:.2f} ({teacher.seconds:.0f} s)")
@@ -609,11 +610,12 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
             if v_loss < best_val:
                 best_val = v_loss
                 save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
-                                corpus_hash=c_hash, name="best", extra={"val_loss": v_loss, "val_accuracy": v_acc},
-                                ema=ema)  # its EMA file holds the evaluated weights; export_checkpoint writes those
+                                corpus_hash=c_hash, name="best",
+                                extra={"val_loss": v_loss, "val_accuracy": v_acc} | ck_extra, ema=ema)
+                # its EMA file holds the evaluated weights; export_checkpoint writes those
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.max_steps:
             save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
-                            corpus_hash=c_hash, ema=ema)
+                            corpus_hash=c_hash, extra=ck_extra, ema=ema)
     bar.close()
     done = len(losses)
     seconds = time.perf_counter() - t0
@@ -703,7 +705,7 @@ def export_checkpoint(ckpt: str | os.PathLike[str], out: str | os.PathLike[str],
         rows = [ln for ln in log.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= state["step"]]
         (out / TRAIN_LOG).write_text("\n".join(rows) + ("\n" if rows else ""))
     write_adapter(out, peft_model, tok, cfg, base_id, base_dir, label_token_ids(tok, cfg.prompt), c_hash, split,
-                  list(state.get("losses", [])))
+                  list(state.get("losses", [])), teacher=state.get("teacher"))
     update_adapter_meta(out, steps_done=int(state["step"]), checkpoint=ck.name,
                         checkpoint_val_loss=state.get("val_loss"))
     return out
