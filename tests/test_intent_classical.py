@@ -79,6 +79,34 @@ def test_gbm_is_registered_and_conforms(tmp_path, corpus) -> None:
         create_model("gbm", path=tmp_path / "lr")
 
 
+def test_blend_is_registered_conforms_and_is_the_mean_of_its_members_log_probabilities(corpus) -> None:
+    """``gbm+logreg``: the IntentModel contract; its logits are the mean of gbm's and logistic
+    regression's log-probabilities fitted on the same train split; τ is fitted on val; members that read
+    different record columns are refused."""
+    from intentgate.intent import IntentModel
+    from intentgate.intent.calibration import fit_temperature
+    from intentgate.intent.classical import GBM_CONFIG, BlendIntentModel, log_softmax
+
+    assert "gbm+logreg" in model_names()
+    m = create_model("gbm+logreg", corpus=corpus)
+    assert isinstance(m, IntentModel) and m.model_id.startswith("blend(classical-hgb+fit@") and m.tau > 0
+    val = load_split(corpus, "val")
+    z = m.logits(val.records)
+    assert z.shape == (len(val.records), 5) and np.all(np.isfinite(z)) and m.logits([]).shape == (0, 5)
+    np.testing.assert_allclose(np.exp(z).sum(axis=1) <= 1.0 + 1e-9, True)  # a geometric mean sums to <= 1
+    recs, labels = _train(corpus)
+    g, lr = ClassicalIntentModel.fit(recs, labels, GBM_CONFIG), ClassicalIntentModel.fit(recs, labels)
+    np.testing.assert_allclose(z, (log_softmax(g.logits(val.records)) + log_softmax(lr.logits(val.records))) / 2,
+                               atol=1e-9)
+    assert m.tau == pytest.approx(fit_temperature(z, val.labels).tau)
+    majority = np.bincount(val.labels, minlength=5).max() / len(val.labels)
+    assert evaluate_logits(z, val.labels, m.tau).accuracy > majority + 0.05
+    with pytest.raises(ValueError, match="same record column"):
+        BlendIntentModel([g, ClassicalIntentModel.fit(recs, labels, ClassicalConfig(record_column="record_v3"))])
+    with pytest.raises(ValueError, match="corpus"):
+        create_model("gbm+logreg")
+
+
 def test_eval_prints_several_models_side_by_side(tmp_path, corpus, capsys) -> None:
     import json
 

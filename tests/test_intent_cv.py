@@ -93,6 +93,29 @@ def test_cheap_model_cv_holds_every_window_out_once(tmp_path) -> None:
     assert sorted(sum((r["held_out"] for r in by_source), [])) == ["commonroad", "nuscenes"]
 
 
+def test_blend_cv_averages_its_members_folds(tmp_path, capsys) -> None:
+    """``intent cv --model gbm+logreg``: per fold, the mean of gbm's and logistic regression's held-out
+    log-probabilities on the same windows; members scored on other folds are refused."""
+    from intentgate.cli import main
+    from intentgate.intent.classical import BLEND_CONFIGS, blend_heldout, grouped_cv_heldout, log_softmax
+
+    corpus = make_corpus(tmp_path / "c")
+    parts = [grouped_cv_heldout(corpus, c, folds=3) for c in BLEND_CONFIGS]
+    b = blend_heldout(parts)
+    assert [f.held for f in b] == [f.held for f in parts[0]]
+    for f, g, lr in zip(b, *parts, strict=True):
+        np.testing.assert_allclose(f.z, (log_softmax(g.z) + log_softmax(lr.z)) / 2)
+        np.testing.assert_array_equal(f.y, g.y)
+    with pytest.raises(ValueError, match="different folds"):
+        blend_heldout([parts[0], parts[1][::-1]])
+    out = tmp_path / "cv.json"
+    assert main(["intent", "cv", "--corpus", str(corpus), "--model", "gbm", "--model", "gbm+logreg",
+                 "--folds", "3", "--json", str(out)]) == 0
+    assert "gbm+logreg: grouped-by-scene CV accuracy" in capsys.readouterr().out
+    rows = json.loads(out.read_text())["folds"]["gbm+logreg"]
+    assert len(rows) == 3 and sum(r["n"] for r in rows) == sum(len(f.y) for f in b)
+
+
 # -- the LM recipe's CV on a tiny random Llama (needs torch, transformers, peft and the SmolLM2 tokenizer) --
 @pytest.fixture(scope="module")
 def tiny_setup(tmp_path_factory):

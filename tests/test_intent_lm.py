@@ -290,7 +290,9 @@ def test_cli_train_refuses_bad_threads_and_mirror_before_training(tmp_path, tiny
     assert "mirror must be a probability" in capsys.readouterr().err
     assert main(base + ["--out", str(tmp_path / "d"), "--distill", "nan"]) == 2
     assert "distill must be in [0, 1]" in capsys.readouterr().err
-    assert not (tmp_path / "t").exists() and not (tmp_path / "m").exists() and not (tmp_path / "d").exists()
+    assert main(base + ["--out", str(tmp_path / "e"), "--teacher", "gbm+logreg"]) == 2
+    assert "has no effect without distill" in capsys.readouterr().err
+    assert not any((tmp_path / d).exists() for d in "tmde")
     assert "INTENTGATE_THREADS" not in os.environ
 
 
@@ -541,6 +543,42 @@ def test_distillation_teacher_is_out_of_fold(corpus) -> None:
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="distill"):
             TrainConfig(distill=bad)
+
+
+def test_ensemble_teacher_is_the_geometric_mean_of_its_out_of_fold_members(corpus) -> None:
+    """``teacher="gbm+logreg"``: every window's target is softmax at one τ of the mean log-probability of
+    a gbm and a logistic regression both fitted without its scene fold; the summary names the kind and
+    each member's own out-of-fold accuracy; the field counts in the config hash only off its default and
+    is refused where it would do nothing."""
+    from intentgate.intent.calibration import softmax
+    from intentgate.intent.classical import GBM_CONFIG, ClassicalConfig, ClassicalIntentModel, group_folds, log_softmax
+    from intentgate.intent.train import load_split, teacher_targets
+
+    sp = load_split(corpus, "train", "record_v4")
+    t = teacher_targets(sp, seed=3, kind="gbm+logreg")
+    g = teacher_targets(sp, seed=3)
+    assert t.kind == "gbm+logreg" and t.folds == 5 and t.tau > 0
+    assert set(t.summary()["member_oof_accuracy"]) == {"gbm", "logreg"} and "member_oof_accuracy" not in g.summary()
+    assert t.summary()["member_oof_accuracy"]["gbm"] == pytest.approx(g.accuracy, abs=1e-4)
+    keys = np.array(sp.scenes, dtype=object)
+    test = np.isin(keys, group_folds(keys.tolist(), "scene", 5, 3)[2])
+    rest, held = sp.subset(np.flatnonzero(~test)), sp.subset(np.flatnonzero(test))
+    gbm = dataclasses.replace(GBM_CONFIG, seed=3)
+    zg = ClassicalIntentModel.fit(rest.records, rest.labels, gbm).logits(held.records)
+    zl = ClassicalIntentModel.fit(rest.records, rest.labels, ClassicalConfig(seed=3)).logits(held.records)
+    want = softmax(0.5 * (log_softmax(zg) + log_softmax(zl)), t.tau)
+    np.testing.assert_allclose(t.probs[test], want, atol=1e-9)
+    assert np.abs(t.probs - g.probs).max() > 1e-2  # the logistic member moves the targets
+    with pytest.raises(ValueError, match="teacher"):
+        teacher_targets(sp, seed=3, kind="knn")
+    with pytest.raises(ValueError, match="teacher"):
+        TrainConfig(teacher="knn", distill=0.5)
+    with pytest.raises(ValueError, match="no effect"):
+        TrainConfig(teacher="gbm+logreg")
+    base = TrainConfig(distill=0.9)
+    assert dataclasses.replace(base, teacher="gbm").content_hash() == base.content_hash()
+    assert dataclasses.replace(base, teacher="gbm+logreg").content_hash() != base.content_hash()
+    assert TrainConfig.from_dict(base.to_dict()).content_hash() == base.content_hash()
 
 
 def test_every_shipped_adapter_names_a_configuration_that_hashes_to_its_hash() -> None:

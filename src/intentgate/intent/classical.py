@@ -345,5 +345,75 @@ def _gbm_factory(path: str | os.PathLike[str] | None = None,
     return fit_on_corpus(corpus, GBM_CONFIG, name="gbm")[0]
 
 
+def log_softmax(z: np.ndarray) -> np.ndarray:
+    """Row-wise log-probabilities of logits ``z`` (n, k)."""
+    m = z.max(axis=1, keepdims=True)
+    return z - m - np.log(np.exp(z - m).sum(axis=1, keepdims=True))
+
+
+#: The members of the ``gbm+logreg`` blend, in order (equal weights).
+BLEND_CONFIGS: tuple[ClassicalConfig, ...] = (GBM_CONFIG, ClassicalConfig())
+
+
+class BlendIntentModel:
+    """``gbm+logreg``: the geometric mean, with equal weights (not tuned), of the probabilities of
+    classical models fitted on the same windows; logits are the mean of the members' log-probabilities
+    (each member at τ 1), and `tau` applies to them as for any model. The cheapest strong baseline: on
+    the shared corpus it beats each member alone (README), and `intent train --teacher gbm+logreg` is
+    distilled from it."""
+
+    def __init__(self, members: Sequence[ClassicalIntentModel], tau: float = 1.0) -> None:
+        if len(members) < 2 or len({m.record_column for m in members}) != 1:
+            raise ValueError("a blend needs two or more members that read the same record column")
+        self.members = list(members)
+        self.tau = float(tau)
+        self.model_id = "blend(" + "+".join(m.model_id for m in self.members) + ")"
+
+    @staticmethod
+    def fit(records: Sequence[str], labels: np.ndarray,
+            configs: Sequence[ClassicalConfig] = BLEND_CONFIGS) -> BlendIntentModel:
+        return BlendIntentModel([ClassicalIntentModel.fit(records, labels, c) for c in configs])
+
+    def logits(self, records: Sequence[str]) -> np.ndarray:
+        if len(records) == 0:
+            return np.zeros((0, len(LABELS)))
+        return np.mean([log_softmax(m.logits(records)) for m in self.members], axis=0)
+
+    @property
+    def record_column(self) -> str:
+        return self.members[0].record_column
+
+
+def blend_heldout(parts: Sequence[Sequence[Any]]) -> list[Any]:
+    """The blend's `cv.HeldOut` scores from its members' (`grouped_cv_heldout` of each of
+    `BLEND_CONFIGS`, same corpus, grouping and folds): per fold, the mean of the log-probabilities."""
+    from .cv import HeldOut
+
+    out = []
+    for folds in zip(*parts, strict=True):
+        f0 = folds[0]
+        if any(f.held != f0.held or not np.array_equal(f.y, f0.y) for f in folds):
+            raise ValueError("blend members were cross-validated on different folds")
+        out.append(HeldOut(f0.held, np.mean([log_softmax(f.z) for f in folds], axis=0), f0.y, f0.scenes))
+    return out
+
+
+def _blend_factory(corpus: str | os.PathLike[str] | None = None) -> BlendIntentModel:
+    """``gbm+logreg``: `BLEND_CONFIGS` fitted now on ``corpus``'s train split, τ on its val split."""
+    from .calibration import fit_temperature
+    from .train import load_split
+
+    if corpus is None:
+        raise ValueError("gbm+logreg is fitted on a corpus: pass corpus=")
+    col = BLEND_CONFIGS[0].record_column
+    tr, val = load_split(corpus, "train", col), load_split(corpus, "val", col)
+    if len(tr.records) == 0 or len(val.records) == 0:
+        raise ValueError(f"corpus {corpus}: the train or val split is empty")
+    m = BlendIntentModel.fit(tr.records, tr.labels)
+    m.tau = fit_temperature(m.logits(val.records), val.labels).tau
+    return m
+
+
 register_model("classical", _factory)
 register_model("gbm", _gbm_factory)
+register_model("gbm+logreg", _blend_factory)

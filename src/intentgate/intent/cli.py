@@ -22,6 +22,7 @@ TRAIN_S_PER_STEP_2CORE = 5.4
 
 
 def register(subparsers: Any) -> None:
+    from .lmconfig import TEACHER_KINDS
     from .train import TrainConfig
 
     tc = TrainConfig()
@@ -73,9 +74,12 @@ def register(subparsers: Any) -> None:
                    help="decay of an exponential moving average of the LoRA weights; the adapter, val "
                         f"evaluations and the best checkpoint use the average, 0 = off (default: {tc.ema})")
     t.add_argument("--distill", type=float, default=None,
-                   help="weight of a gradient-boosting teacher's soft targets in the loss, in [0, 1] (out-of-fold "
+                   help="weight of the teacher's soft targets (--teacher) in the loss, in [0, 1] (out-of-fold "
                         "over the train split's scenes, temperature-scaled; train.teacher_targets), 0 = hard labels "
                         f"only (default: {tc.distill})")
+    t.add_argument("--teacher", choices=TEACHER_KINDS, default=None,
+                   help="the distillation teacher: gradient boosting, or the geometric mean of gradient boosting's "
+                        f"and logistic regression's probabilities (needs --distill > 0; default: {tc.teacher})")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
     t.add_argument("--eval-every", type=int, default=0,
@@ -118,7 +122,7 @@ def register(subparsers: Any) -> None:
                         "the k-th adapter for the k-th lm")
     e.add_argument("--model", action="append", default=None,
                    help="registered intent model, repeatable for a side-by-side table: lm (default), gbm, "
-                        "classical, heuristic")
+                        "classical, gbm+logreg (their blend, fitted now on the corpus train split), heuristic")
     e.add_argument("--classical", default=None, help="classical model dir (default: the shipped logreg)")
     e.add_argument("--gbm", default=None, help="saved gbm dir (default: fitted now on the corpus train split)")
     e.add_argument("--runtime", default="auto", choices=("auto", "torch", "ort", "ort-int8"),
@@ -134,8 +138,9 @@ def register(subparsers: Any) -> None:
     v = sub.add_parser("cv", help="grouped cross-validation (by scene, or leave one dataset out) of the cheap "
                                   "models and, with --model lm, of an adapter's training recipe (hours)")
     v.add_argument("--corpus", required=True, help="corpus directory")
-    v.add_argument("--model", action="append", default=None, choices=("gbm", "classical", "lm"),
-                   help="repeatable (default: gbm and classical); lm retrains --adapter's recipe on every fold")
+    v.add_argument("--model", action="append", default=None, choices=("gbm", "classical", "gbm+logreg", "lm"),
+                   help="repeatable (default: gbm and classical); gbm+logreg blends the two on the same folds; "
+                        "lm retrains --adapter's recipe on every fold")
     v.add_argument("--adapter", default=None, help="lm: adapter whose training config each fold trains "
                                                    "(default: the shipped adapter)")
     v.add_argument("--out", default=None, help="lm: run directory (one resumable fold{k}/ each; required)")
@@ -306,7 +311,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
                       ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
                       ("lora_layers", "lora_layers"), ("base_layers", "base_layers"), ("jitter", "jitter"),
-                      ("ema", "ema"), ("mirror", "mirror"), ("distill", "distill")):
+                      ("ema", "ema"), ("mirror", "mirror"), ("distill", "distill"), ("teacher", "teacher")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v
@@ -385,6 +390,9 @@ def _make_model(name: str, args: argparse.Namespace, adapter: str | None = None)
             raise FileNotFoundError("no classical model given or shipped; fit one with `intent classical`")
         m = ClassicalIntentModel.load(path)
         return m, str(path), m.config.record_column
+    if name == "gbm+logreg":
+        m = create_model(name, corpus=args.corpus)
+        return m, f"fitted on the train split of {args.corpus}", m.record_column  # type: ignore[attr-defined]
     return create_model(name), "none", "record_v1"
 
 
@@ -468,7 +476,7 @@ def _fmt3(v: float | None) -> str:
 
 
 def cmd_cv(args: argparse.Namespace) -> int:
-    from .classical import GBM_CONFIG, ClassicalConfig, grouped_cv_heldout
+    from .classical import BLEND_CONFIGS, GBM_CONFIG, ClassicalConfig, blend_heldout, grouped_cv_heldout
     from .cv import cv_rows, paired_accuracy
 
     cfgs = {"gbm": GBM_CONFIG, "classical": ClassicalConfig()}
@@ -488,9 +496,17 @@ def cmd_cv(args: argparse.Namespace) -> int:
                                           workers=args.workers, threads=args.threads, base=args.base,
                                           runtime=args.runtime, max_steps=args.max_steps)
         res["lm"] = lm_cv_rows(scores["lm"], idents, args.by)
+    done: dict[ClassicalConfig, list[Any]] = {}  # each config's folds fitted once (the blend reuses its members)
+
+    def heldout(c: ClassicalConfig) -> list[Any]:
+        if c not in done:
+            done[c] = grouped_cv_heldout(args.corpus, c, by=args.by, folds=args.folds)
+        return done[c]
+
     for name in names:
         if name != "lm":
-            scores[name] = grouped_cv_heldout(args.corpus, cfgs[name], by=args.by, folds=args.folds)
+            scores[name] = blend_heldout([heldout(c) for c in BLEND_CONFIGS]) if name == "gbm+logreg" \
+                else heldout(cfgs[name])
             res[name] = cv_rows(scores[name], args.by)
     for name, rows in res.items():
         print(cv_line(name, args.by, rows))

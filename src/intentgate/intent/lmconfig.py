@@ -67,6 +67,10 @@ def prompt_from_dict(d: dict[str, Any]) -> PromptConfig:
 PROMPT_V3 = PromptConfig(cue=" intent:", max_record_tokens=64)
 
 
+#: Distillation teachers (`TrainConfig.teacher`, `train.teacher_targets`).
+TEACHER_KINDS: tuple[str, ...] = ("gbm", "gbm+logreg")
+
+
 @dataclass(frozen=True, slots=True)
 class TrainConfig:
     """Everything that determines an adapter; its content hash names the adapter."""
@@ -97,8 +101,10 @@ class TrainConfig:
     #                      (serialize.mirror_record; the label rule is symmetric), 0: never; v3/v4 only
     ema: float = 0.0  # decay of an exponential moving average of the LoRA weights, which the adapter,
     #                   the val evaluations and the best checkpoint use (0: off, the last step's weights)
-    distill: float = 0.0  # weight of a gradient-boosting teacher's soft targets in the loss (train.teacher_targets:
+    distill: float = 0.0  # weight of the teacher's (`teacher`) soft targets in the loss (train.teacher_targets:
     #                       out-of-fold over the train split's scenes, temperature-scaled), 0: hard labels only
+    teacher: str = "gbm"  # the distillation teacher (TEACHER_KINDS): "gbm", or "gbm+logreg" (the geometric
+    #                       mean of gradient boosting's and logistic regression's probabilities, equal weights)
 
     def __post_init__(self) -> None:
         if self.lora_layers < 0:
@@ -113,6 +119,10 @@ class TrainConfig:
             raise ValueError(f"mirror must be a probability in [0, 1], got {self.mirror}")
         if not (math.isfinite(self.distill) and 0.0 <= self.distill <= 1.0):
             raise ValueError(f"distill must be in [0, 1], got {self.distill}")
+        if self.teacher not in TEACHER_KINDS:
+            raise ValueError(f"teacher must be one of {TEACHER_KINDS}, got {self.teacher!r}")
+        if self.teacher != "gbm" and not self.distill:
+            raise ValueError(f"teacher={self.teacher!r} has no effect without distill > 0")
         if not (math.isfinite(self.ema) and 0.0 <= self.ema < 1.0):
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
         for name in ("jitter", "mirror"):
@@ -165,7 +175,7 @@ class TrainConfig:
 
 #: TrainConfig fields added after adapters were shipped, with the default that leaves old hashes unchanged.
 ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0, "jitter": 0.0, "ema": 0.0, "mirror": 0.0,
-                               "distill": 0.0}
+                               "distill": 0.0, "teacher": "gbm"}
 
 #: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")

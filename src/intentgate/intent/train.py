@@ -24,7 +24,7 @@ import shutil
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager, nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -252,7 +252,7 @@ TEACHER_FOLDS = 5
 
 @dataclass(frozen=True)
 class Teacher:
-    """Soft targets of the gradient-boosting teacher for the windows of one train split."""
+    """Soft targets of the distillation teacher for the windows of one train split."""
 
     probs: np.ndarray  # (n, 5) out-of-fold class probabilities at ``tau``, LABELS order
     tau: float  # temperature fitted on the out-of-fold logits against the split's labels
@@ -260,39 +260,59 @@ class Teacher:
     nll: float  # out-of-fold NLL at ``tau``
     folds: int  # scene folds actually fitted
     seconds: float
+    kind: str = "gbm"  # TEACHER_KINDS
+    members: dict[str, float] = field(default_factory=dict)  # an ensemble member's own out-of-fold accuracy
 
     def summary(self) -> dict[str, Any]:
-        return {"kind": "gbm", "folds": self.folds, "tau": round(self.tau, 4), "oof_accuracy": round(self.accuracy, 4),
-                "oof_nll": round(self.nll, 4), "fit_s": round(self.seconds, 1)}
+        d = {"kind": self.kind, "folds": self.folds, "tau": round(self.tau, 4),
+             "oof_accuracy": round(self.accuracy, 4), "oof_nll": round(self.nll, 4), "fit_s": round(self.seconds, 1)}
+        if self.members:
+            d["member_oof_accuracy"] = {k: round(v, 4) for k, v in self.members.items()}
+        return d
 
 
-def teacher_targets(split: Split, seed: int, folds: int = TEACHER_FOLDS) -> Teacher:
-    """Out-of-fold gradient-boosting probabilities for every window of ``split`` (the LM's distillation
-    targets): the split's scenes are cut into ``folds`` seeded groups (`classical.group_folds`), each
-    group is scored by `GBM_CONFIG` fitted on the others, and one temperature is fitted on the pooled
-    out-of-fold logits. Fitted in-sample the teacher would be useless (gbm scores its own train windows
-    at accuracy 1.0); out of fold it says how sure a cheap model can be about a window it has not seen.
+def teacher_targets(split: Split, seed: int, folds: int = TEACHER_FOLDS, kind: str = "gbm") -> Teacher:
+    """Out-of-fold teacher probabilities for every window of ``split`` (the LM's distillation targets):
+    the split's scenes are cut into ``folds`` seeded groups (`classical.group_folds`), each group is
+    scored by models fitted on the others, and one temperature is fitted on the pooled out-of-fold
+    logits. ``kind="gbm"``: `GBM_CONFIG`; ``kind="gbm+logreg"``: the mean of the log-probabilities of
+    `GBM_CONFIG` and the default logistic regression (a geometric mean with equal weights, not tuned),
+    both fitted on the same folds. Fitted in-sample the teacher would be useless (gbm scores its own
+    train windows at accuracy 1.0); out of fold it says how sure a cheap model can be about a window it
+    has not seen.
 
-    Raises ValueError without scenes, with fewer than two scenes or with fewer than two labels.
+    Raises ValueError without scenes, with fewer than two scenes, with fewer than two labels or for an
+    unknown ``kind``.
     """
     from .calibration import fit_temperature, nll, softmax
-    from .classical import GBM_CONFIG, out_of_fold
+    from .classical import BLEND_CONFIGS, GBM_CONFIG, log_softmax, out_of_fold
+    from .lmconfig import TEACHER_KINDS
 
+    if kind not in TEACHER_KINDS:
+        raise ValueError(f"teacher must be one of {TEACHER_KINDS}, got {kind!r}")
     if not split.scenes or len(set(split.scenes)) < 2:
         raise ValueError("distillation needs the train split's scenes (at least two) for its out-of-fold teacher")
     if len(set(split.labels.tolist())) < 2:
         raise ValueError("distillation needs at least two labels in the train split")
     t0 = time.perf_counter()
-    z = np.zeros((len(split.records), len(LABELS)))  # a skipped (degenerate) fold keeps a uniform target
+    cfgs = {"gbm": dataclasses.replace(GBM_CONFIG, seed=seed)}
+    if kind == "gbm+logreg":
+        cfgs["logreg"] = dataclasses.replace(BLEND_CONFIGS[1], seed=seed)
+    zs = {}
     done = 0
-    for _, test, m in out_of_fold(split, split.scenes, dataclasses.replace(GBM_CONFIG, seed=seed), "scene", folds,
-                                  seed):
-        z[test] = m.logits(split.subset(np.flatnonzero(test)).records)
-        done += 1
+    for name, ccfg in cfgs.items():
+        z = np.zeros((len(split.records), len(LABELS)))  # a skipped (degenerate) fold keeps a uniform target
+        done = 0
+        for _, test, m in out_of_fold(split, split.scenes, ccfg, "scene", folds, seed):
+            z[test] = log_softmax(m.logits(split.subset(np.flatnonzero(test)).records))
+            done += 1
+        zs[name] = z
+    z = np.mean(list(zs.values()), axis=0)
     fit = fit_temperature(z, split.labels, refuse_bound=False)
     acc = float((z.argmax(axis=1) == split.labels).mean())
+    members = {n: float((v.argmax(axis=1) == split.labels).mean()) for n, v in zs.items()} if len(zs) > 1 else {}
     return Teacher(softmax(z, fit.tau), fit.tau, acc, nll(z, split.labels, fit.tau), done,
-                   time.perf_counter() - t0)
+                   time.perf_counter() - t0, kind, members)
 
 
 def batch_indices(n: int, batch_size: int, step: int, seed: int) -> np.ndarray:
@@ -524,11 +544,11 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     enc_all = encode_records(tok, split.records, cfg.prompt)
     pad_id = tok.pad_token_id if tok.pad_token_id is not None else 0
     weights = torch.tensor(class_weights(split.labels, cfg.class_weighting), dtype=torch.float32, device=device)
-    teacher = teacher_targets(split, cfg.seed) if cfg.distill else None
+    teacher = teacher_targets(split, cfg.seed, kind=cfg.teacher) if cfg.distill else None
     soft = torch.from_numpy(teacher.probs).float().to(device) if teacher is not None else None
     ck_extra = {"teacher": teacher.summary()} if teacher is not None else {}  # so an export names it too
     if teacher is not None and progress:
-        print(f"intentgate: distillation teacher (gbm, {teacher.folds} scene folds out of fold): accuracy "
+        print(f"intentgate: distillation teacher ({teacher.kind}, {teacher.folds} scene folds out of fold): accuracy "
               f"{teacher.accuracy:.3f}, NLL {teacher.nll:.3f} at tau {teacher.tau:.2f} ({teacher.seconds:.0f} s)")
     params = [p for p in peft_model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
