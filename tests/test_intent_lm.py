@@ -590,7 +590,7 @@ def test_every_shipped_adapter_names_a_configuration_that_hashes_to_its_hash() -
 
     root = Path(intentgate.__file__).resolve().parent / "adapters"
     found = sorted(p.parent for p in root.glob("*/intentgate_adapter.json"))
-    assert {p.name for p in found} >= {"default", "fast8", "fast8kd"}
+    assert {p.name for p in found} >= {"default", "fast8", "fast8kd", "fast8blend"}
     for d in found:
         meta = read_adapter_meta(d)
         cfg = TrainConfig.from_dict(meta["config"])
