@@ -351,6 +351,13 @@ def log_softmax(z: np.ndarray) -> np.ndarray:
     return z - m - np.log(np.exp(z - m).sum(axis=1, keepdims=True))
 
 
+def blend_logits(zs: Sequence[np.ndarray]) -> np.ndarray:
+    """The blend of members' logits ``zs`` (each (n, k)): the mean of their log-probabilities, i.e. a
+    geometric mean of their probabilities with equal weights. `BlendIntentModel`, `blend_heldout` and the
+    ``gbm+logreg`` distillation teacher (`train.teacher_targets`) all blend this way."""
+    return np.mean([log_softmax(z) for z in zs], axis=0)
+
+
 #: The members of the ``gbm+logreg`` blend, in order (equal weights).
 BLEND_CONFIGS: tuple[ClassicalConfig, ...] = (GBM_CONFIG, ClassicalConfig())
 
@@ -377,7 +384,7 @@ class BlendIntentModel:
     def logits(self, records: Sequence[str]) -> np.ndarray:
         if len(records) == 0:
             return np.zeros((0, len(LABELS)))
-        return np.mean([log_softmax(m.logits(records)) for m in self.members], axis=0)
+        return blend_logits([m.logits(records) for m in self.members])
 
     @property
     def record_column(self) -> str:
@@ -394,7 +401,7 @@ def blend_heldout(parts: Sequence[Sequence[Any]]) -> list[Any]:
         f0 = folds[0]
         if any(f.held != f0.held or not np.array_equal(f.y, f0.y) for f in folds):
             raise ValueError("blend members were cross-validated on different folds")
-        out.append(HeldOut(f0.held, np.mean([log_softmax(f.z) for f in folds], axis=0), f0.y, f0.scenes))
+        out.append(HeldOut(f0.held, blend_logits([f.z for f in folds]), f0.y, f0.scenes))
     return out
 
 

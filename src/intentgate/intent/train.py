@@ -285,7 +285,7 @@ def teacher_targets(split: Split, seed: int, folds: int = TEACHER_FOLDS, kind: s
     unknown ``kind``.
     """
     from .calibration import fit_temperature, nll, softmax
-    from .classical import BLEND_CONFIGS, GBM_CONFIG, log_softmax, out_of_fold
+    from .classical import BLEND_CONFIGS, GBM_CONFIG, blend_logits, out_of_fold
     from .lmconfig import TEACHER_KINDS
 
     if kind not in TEACHER_KINDS:
@@ -295,24 +295,22 @@ def teacher_targets(split: Split, seed: int, folds: int = TEACHER_FOLDS, kind: s
     if len(set(split.labels.tolist())) < 2:
         raise ValueError("distillation needs at least two labels in the train split")
     t0 = time.perf_counter()
-    cfgs = {"gbm": dataclasses.replace(GBM_CONFIG, seed=seed)}
-    if kind == "gbm+logreg":
-        cfgs["logreg"] = dataclasses.replace(BLEND_CONFIGS[1], seed=seed)
+    members = dict(zip(("gbm", "logreg"), BLEND_CONFIGS, strict=True)) if kind == "gbm+logreg" else {"gbm": GBM_CONFIG}
     zs = {}
-    done = 0
-    for name, ccfg in cfgs.items():
+    for name, ccfg in members.items():
         z = np.zeros((len(split.records), len(LABELS)))  # a skipped (degenerate) fold keeps a uniform target
-        done = 0
-        for _, test, m in out_of_fold(split, split.scenes, ccfg, "scene", folds, seed):
-            z[test] = log_softmax(m.logits(split.subset(np.flatnonzero(test)).records))
+        done = 0  # the skip rule depends on the labels only: every member fits the same folds
+        for _, test, m in out_of_fold(split, split.scenes, dataclasses.replace(ccfg, seed=seed), "scene", folds,
+                                      seed):
+            z[test] = m.logits(split.subset(np.flatnonzero(test)).records)
             done += 1
         zs[name] = z
-    z = np.mean(list(zs.values()), axis=0)
+    z = blend_logits(list(zs.values()))
     fit = fit_temperature(z, split.labels, refuse_bound=False)
     acc = float((z.argmax(axis=1) == split.labels).mean())
-    members = {n: float((v.argmax(axis=1) == split.labels).mean()) for n, v in zs.items()} if len(zs) > 1 else {}
+    own = {n: float((v.argmax(axis=1) == split.labels).mean()) for n, v in zs.items()} if len(zs) > 1 else {}
     return Teacher(softmax(z, fit.tau), fit.tau, acc, nll(z, split.labels, fit.tau), done,
-                   time.perf_counter() - t0, kind, members)
+                   time.perf_counter() - t0, kind, own)
 
 
 def batch_indices(n: int, batch_size: int, step: int, seed: int) -> np.ndarray:
