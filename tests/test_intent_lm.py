@@ -292,7 +292,9 @@ def test_cli_train_refuses_bad_threads_and_mirror_before_training(tmp_path, tiny
     assert "distill must be in [0, 1]" in capsys.readouterr().err
     assert main(base + ["--out", str(tmp_path / "e"), "--teacher", "gbm+logreg"]) == 2
     assert "has no effect without distill" in capsys.readouterr().err
-    assert not any((tmp_path / d).exists() for d in "tmde")
+    assert main(base + ["--out", str(tmp_path / "r"), "--distill", "0.9", "--relabel"]) == 2
+    assert "relabel needs distill > 0 and an augmentation" in capsys.readouterr().err
+    assert not any((tmp_path / d).exists() for d in "tmder")
     assert "INTENTGATE_THREADS" not in os.environ
 
 
@@ -579,6 +581,71 @@ def test_ensemble_teacher_is_the_geometric_mean_of_its_out_of_fold_members(corpu
     assert dataclasses.replace(base, teacher="gbm").content_hash() == base.content_hash()
     assert dataclasses.replace(base, teacher="gbm+logreg").content_hash() != base.content_hash()
     assert TrainConfig.from_dict(base.to_dict()).content_hash() == base.content_hash()
+
+
+def test_relabel_scores_augmented_records_with_the_fold_models_that_never_saw_their_window(
+        tmp_path, tiny_dir, corpus, monkeypatch) -> None:
+    """``relabel``: `Teacher.targets_for` gives the split's own records exactly their out-of-fold targets,
+    and a jittered copy of a window the softmax at the teacher's τ of the blend of the members refitted
+    without that window's fold; training with it hands the loss the teacher's view of the jittered records
+    actually shown (not the original windows' targets), which changes the adapter; the field is refused
+    where it would do nothing and counts in the hash only when on."""
+    from safetensors.torch import load_file
+
+    from intentgate.intent import train as train_mod
+    from intentgate.intent.calibration import softmax
+    from intentgate.intent.classical import GBM_CONFIG, ClassicalConfig, ClassicalIntentModel, group_folds, log_softmax
+    from intentgate.intent.train import Teacher, load_split, teacher_targets
+    from intentgate.serialize import jitter_record
+
+    sp = load_split(corpus, "train", "record_v4")
+    t = teacher_targets(sp, seed=3, kind="gbm+logreg")
+    idx = np.arange(len(sp.records))
+    np.testing.assert_array_equal(t.targets_for(sp.records, idx), t.probs)
+    keys = np.array(sp.scenes, dtype=object)
+    test = np.isin(keys, group_folds(keys.tolist(), "scene", 5, 3)[1])
+    rest = sp.subset(np.flatnonzero(~test))
+    rng = np.random.default_rng(0)
+    win = np.flatnonzero(test)[:6]
+    recs = [jitter_record(sp.records[i], 2.0, rng) for i in win]
+    assert recs != [sp.records[i] for i in win]
+    zg = ClassicalIntentModel.fit(rest.records, rest.labels, dataclasses.replace(GBM_CONFIG, seed=3)).logits(recs)
+    zl = ClassicalIntentModel.fit(rest.records, rest.labels, ClassicalConfig(seed=3)).logits(recs)
+    np.testing.assert_allclose(t.targets_for(recs, win), softmax(0.5 * (log_softmax(zg) + log_softmax(zl)), t.tau),
+                               atol=1e-9)
+    assert np.abs(t.targets_for(recs, win) - t.probs[win]).max() > 1e-4  # the jittered copies are rescored
+    with pytest.raises(ValueError, match="indices"):
+        t.targets_for(recs, win[:2])
+    with pytest.raises(ValueError, match="fold models"):
+        Teacher(t.probs, t.tau, t.accuracy, t.nll, t.folds, t.seconds).targets_for(recs, win)
+    # in training: every step's kd targets are the teacher's scores of that step's jittered records
+    seen: list[tuple[list[str], np.ndarray]] = []
+    real = Teacher.targets_for
+
+    def spy(self, records, ix):
+        seen.append((list(records), np.asarray(ix).copy()))
+        return real(self, records, ix)
+
+    monkeypatch.setattr(Teacher, "targets_for", spy)
+    cfg = dataclasses.replace(TINY_CFG, record_column="record_v4", max_steps=3, jitter=2.0, distill=0.9,
+                              teacher="gbm+logreg")
+    train(dataclasses.replace(cfg, relabel=True), corpus, tmp_path / "rl", base=tiny_dir, progress=False)
+    assert len(seen) == 3
+    full = train_mod.load_split(corpus, "train", "record_v4")
+    for records, ix in seen:
+        assert len(records) == len(ix) == cfg.batch_size
+        assert records != [full.records[i] for i in ix]  # jittered, not the stored records
+    assert "rescored by the teacher's fold models" in (tmp_path / "rl" / "README.md").read_text()
+    train(cfg, corpus, tmp_path / "plain", base=tiny_dir, progress=False)
+    assert "rescored" not in (tmp_path / "plain" / "README.md").read_text()
+    assert len(seen) == 3  # without relabel the stored targets pass to the jittered records
+    a, b = (load_file(str(tmp_path / d / "adapter_model.safetensors")) for d in ("rl", "plain"))
+    assert max(float((a[k] - b[k]).abs().max()) for k in a) > 1e-6
+    for bad in ({"relabel": True}, {"relabel": True, "distill": 0.9}, {"relabel": True, "jitter": 1.0}):
+        with pytest.raises(ValueError, match="relabel"):
+            dataclasses.replace(cfg, **{"distill": 0.0, "jitter": 0.0, "teacher": "gbm"} | bad)
+    assert dataclasses.replace(cfg, relabel=False).content_hash() == cfg.content_hash()
+    assert dataclasses.replace(cfg, relabel=True).content_hash() != cfg.content_hash()
 
 
 def test_every_shipped_adapter_names_a_configuration_that_hashes_to_its_hash() -> None:

@@ -80,6 +80,10 @@ def register(subparsers: Any) -> None:
     t.add_argument("--teacher", choices=TEACHER_KINDS, default=None,
                    help="the distillation teacher: gradient boosting, or the geometric mean of gradient boosting's "
                         f"and logistic regression's probabilities (needs --distill > 0; default: {tc.teacher})")
+    t.add_argument("--relabel", action="store_true", default=None,
+                   help="the teacher scores each jittered or mirrored record itself (with the fold models that "
+                        "did not see its window) instead of handing it the original window's target (needs "
+                        "--distill and --jitter or --mirror; default: off)")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
     t.add_argument("--eval-every", type=int, default=0,
@@ -311,7 +315,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
                       ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
                       ("lora_layers", "lora_layers"), ("base_layers", "base_layers"), ("jitter", "jitter"),
-                      ("ema", "ema"), ("mirror", "mirror"), ("distill", "distill"), ("teacher", "teacher")):
+                      ("ema", "ema"), ("mirror", "mirror"), ("distill", "distill"), ("teacher", "teacher"),
+                      ("relabel", "relabel")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v

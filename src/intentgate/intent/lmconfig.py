@@ -105,6 +105,10 @@ class TrainConfig:
     #                       out-of-fold over the train split's scenes, temperature-scaled), 0: hard labels only
     teacher: str = "gbm"  # the distillation teacher (TEACHER_KINDS): "gbm", or "gbm+logreg" (the geometric
     #                       mean of gradient boosting's and logistic regression's probabilities, equal weights)
+    relabel: bool = False  # the teacher scores each augmented (jittered or mirrored) record itself, with the
+    #                        fold models that did not see its window (Teacher.targets_for), instead of the
+    #                        original window's target passing to it: the student learns the teacher's function
+    #                        around the data, not its values at the data (Bucilă et al., 2006)
 
     def __post_init__(self) -> None:
         if self.lora_layers < 0:
@@ -123,6 +127,8 @@ class TrainConfig:
             raise ValueError(f"teacher must be one of {TEACHER_KINDS}, got {self.teacher!r}")
         if self.teacher != "gbm" and not self.distill:
             raise ValueError(f"teacher={self.teacher!r} has no effect without distill > 0")
+        if self.relabel and not (self.distill and (self.jitter or self.mirror)):
+            raise ValueError("relabel needs distill > 0 and an augmentation (jitter or mirror > 0) to relabel")
         if not (math.isfinite(self.ema) and 0.0 <= self.ema < 1.0):
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
         for name in ("jitter", "mirror"):
@@ -175,7 +181,7 @@ class TrainConfig:
 
 #: TrainConfig fields added after adapters were shipped, with the default that leaves old hashes unchanged.
 ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0, "jitter": 0.0, "ema": 0.0, "mirror": 0.0,
-                               "distill": 0.0, "teacher": "gbm"}
+                               "distill": 0.0, "teacher": "gbm", "relabel": False}
 
 #: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")

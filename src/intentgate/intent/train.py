@@ -262,6 +262,29 @@ class Teacher:
     seconds: float
     kind: str = "gbm"  # TEACHER_KINDS
     members: dict[str, float] = field(default_factory=dict)  # an ensemble member's own out-of-fold accuracy
+    fold_of: np.ndarray | None = None  # (n,) the fold that scored each window, -1 where none did (uniform)
+    fold_models: tuple[tuple[Any, ...], ...] = ()  # per fold, its members fitted without that fold's scenes
+
+    def targets_for(self, records: Sequence[str], idx: np.ndarray) -> np.ndarray:
+        """(len(records), 5) teacher probabilities at ``tau`` for ``records``, each an augmented copy of
+        window ``idx[i]``, scored by the fold models that did not see that window's scene — so an
+        augmented record is as far out of sample for the teacher as its window. A window no fold scored
+        keeps the uniform target. Raises ValueError on a teacher without its fold models."""
+        from .calibration import softmax
+        from .classical import blend_logits
+
+        if self.fold_of is None or not self.fold_models:
+            raise ValueError("this teacher kept no fold models to relabel augmented records with")
+        idx = np.asarray(idx)
+        if len(idx) != len(records):
+            raise ValueError(f"{len(records)} records for {len(idx)} window indices")
+        out = np.full((len(records), len(LABELS)), 1.0 / len(LABELS))
+        folds = self.fold_of[idx]
+        for f in np.unique(folds[folds >= 0]):
+            rows = np.flatnonzero(folds == f)
+            recs = [records[int(i)] for i in rows]
+            out[rows] = softmax(blend_logits([m.logits(recs) for m in self.fold_models[f]]), self.tau)
+        return out
 
     def summary(self) -> dict[str, Any]:
         d = {"kind": self.kind, "folds": self.folds, "tau": round(self.tau, 4),
@@ -297,20 +320,26 @@ def teacher_targets(split: Split, seed: int, folds: int = TEACHER_FOLDS, kind: s
     t0 = time.perf_counter()
     members = dict(zip(("gbm", "logreg"), BLEND_CONFIGS, strict=True)) if kind == "gbm+logreg" else {"gbm": GBM_CONFIG}
     zs = {}
+    fold_of = np.full(len(split.records), -1, dtype=np.int64)
+    fitted: list[list[Any]] = []  # per member, its fold models in fold order
     for name, ccfg in members.items():
         z = np.zeros((len(split.records), len(LABELS)))  # a skipped (degenerate) fold keeps a uniform target
         done = 0  # the skip rule depends on the labels only: every member fits the same folds
+        models = []
         for _, test, m in out_of_fold(split, split.scenes, dataclasses.replace(ccfg, seed=seed), "scene", folds,
                                       seed):
             z[test] = m.logits(split.subset(np.flatnonzero(test)).records)
+            fold_of[test] = done
+            models.append(m)
             done += 1
         zs[name] = z
+        fitted.append(models)
     z = blend_logits(list(zs.values()))
     fit = fit_temperature(z, split.labels, refuse_bound=False)
     acc = float((z.argmax(axis=1) == split.labels).mean())
     own = {n: float((v.argmax(axis=1) == split.labels).mean()) for n, v in zs.items()} if len(zs) > 1 else {}
     return Teacher(softmax(z, fit.tau), fit.tau, acc, nll(z, split.labels, fit.tau), done,
-                   time.perf_counter() - t0, kind, own)
+                   time.perf_counter() - t0, kind, own, fold_of, tuple(zip(*fitted, strict=True)))
 
 
 def batch_indices(n: int, batch_size: int, step: int, seed: int) -> np.ndarray:
@@ -580,8 +609,8 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
             break
         idx = batch_indices(len(enc_all), cfg.batch_size, step, cfg.seed)
         y = torch.from_numpy(split.labels[idx]).to(device)
+        recs = [split.records[i] for i in idx]
         if cfg.jitter or cfg.mirror:  # seeded by step, so a resumed run sees the same records
-            recs = [split.records[i] for i in idx]
             if cfg.mirror:
                 flip = np.random.default_rng([cfg.seed, step, MIRROR_STREAM]).random(len(recs)) < cfg.mirror
                 recs = [mirror_record(r) if f else r for r, f in zip(recs, flip, strict=True)]
@@ -598,7 +627,11 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
         per = torch.nn.functional.cross_entropy(z.float(), target, reduction="none")
         if soft is not None:  # cross-entropy to the teacher's distribution over the 5 labels
             zl = z.float() if cfg.loss == "label" else z.float()[:, target_ids]
-            kd = -(soft[torch.from_numpy(idx).to(device)] * torch.log_softmax(zl, dim=-1)).sum(-1)
+            if cfg.relabel and teacher is not None:  # the teacher's view of the records actually shown
+                st = torch.from_numpy(teacher.targets_for(recs, idx)).float().to(device)
+            else:
+                st = soft[torch.from_numpy(idx).to(device)]
+            kd = -(st * torch.log_softmax(zl, dim=-1)).sum(-1)
             per = (1.0 - cfg.distill) * per + cfg.distill * kd
         loss = (per * weights[y]).sum() / weights[y].sum()
         opt.zero_grad(set_to_none=True)
@@ -865,6 +898,11 @@ def write_model_card(out: Path) -> None:
                      f"{meta['config']['distill']:g} × CE to a {t['kind']} teacher scored out of fold over "
                      f"{t['folds']} scene folds of the train split (τ {t['tau']}, out-of-fold accuracy "
                      f"{t['oof_accuracy']}, NLL {t['oof_nll']})")
+        c = meta["config"]
+        if c.get("relabel"):
+            lines.append(f"- Augmented records (jitter {c.get('jitter', 0):g} × JITTER_SD, mirror "
+                         f"{c.get('mirror', 0):g}) rescored by the teacher's fold models that did not see their "
+                         "window (`--relabel`)")
     lines += ["", "## Data sources and licences", ""]
     lines += [f"- {s}: {v['train_windows']} train windows — {v['licence']}" for s, v in card["data_sources"].items()]
     lines += ["", f"Use: {card['usage']}.", "", "## Metrics (validation split)", ""]
