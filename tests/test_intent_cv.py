@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -177,3 +178,29 @@ def test_lm_cv_trains_one_adapter_per_fold_and_resumes(tmp_path, tiny_setup, mon
     assert set(blob["folds"]) == {"lm", "classical"} and len(blob["folds"]["lm"]) == 2
     assert set(blob["paired"]) == {"lm-classical"} and blob["paired"]["lm-classical"]["n"] == 24 * 4 * 4
     assert "lm − classical: accuracy" in capsys.readouterr().out
+    # two recipes on the same folds: each named by its directory, each against the cheap models and each other
+    twin = tmp_path / "twin"
+    shutil.copytree(adapter, twin, ignore=shutil.ignore_patterns("checkpoints"))
+    two = ["intent", "cv", "--corpus", str(corpus), "--model", "lm", "--model", "classical", "--adapter",
+           str(adapter), "--adapter", str(twin), "--folds", "2", "--workers", "1", "--base", str(base),
+           "--runtime", "torch", "--max-steps", "2"]
+    assert main(two + ["--out", str(out), "--out", str(tmp_path / "run2"), "--json", str(js)]) == 0
+    blob = json.loads(js.read_text())
+    a, b = f"lm:{adapter.name}", "lm:twin"
+    assert set(blob["folds"]) == {a, b, "classical"}
+    assert set(blob["paired"]) == {f"{a}-classical", f"{b}-classical", f"{a}-{b}"}
+    pooled = {k: sum(r["accuracy"] * r["n"] for r in v) / sum(r["n"] for r in v) for k, v in blob["folds"].items()}
+    assert blob["paired"][f"{a}-{b}"]["diff"] == pytest.approx(pooled[a] - pooled[b], abs=1e-9)
+    assert (out / "fold0" / HELDOUT).is_file() and (tmp_path / "run2" / "fold1" / HELDOUT).is_file()
+    capsys.readouterr()
+    for bad, msg in ((["--out", str(out)], "one run directory per recipe"),
+                     (["--out", str(out), "--out", str(out)], "share a run directory")):
+        assert main(two + bad) != 0
+        assert msg in capsys.readouterr().err
+    namesake = tmp_path / "o" / adapter.name
+    shutil.copytree(twin, namesake)
+    assert main(["intent", "cv", "--corpus", str(corpus), "--model", "lm", "--adapter", str(adapter), "--adapter",
+                 str(namesake), "--out", str(out), "--out", str(tmp_path / "run3")]) != 0
+    assert "same name" in capsys.readouterr().err
+    assert main(["intent", "cv", "--corpus", str(corpus), "--model", "gbm", "--adapter", str(adapter)]) != 0
+    assert "belong to --model lm" in capsys.readouterr().err

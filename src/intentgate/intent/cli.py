@@ -145,9 +145,11 @@ def register(subparsers: Any) -> None:
     v.add_argument("--model", action="append", default=None, choices=("gbm", "classical", "gbm+logreg", "lm"),
                    help="repeatable (default: gbm and classical); gbm+logreg blends the two on the same folds; "
                         "lm retrains --adapter's recipe on every fold")
-    v.add_argument("--adapter", default=None, help="lm: adapter whose training config each fold trains "
-                                                   "(default: the shipped adapter)")
-    v.add_argument("--out", default=None, help="lm: run directory (one resumable fold{k}/ each; required)")
+    v.add_argument("--adapter", action="append", default=None,
+                   help="lm: adapter whose training config each fold trains (default: the shipped adapter); "
+                        "repeatable, one --out each: the recipes are compared on the same folds")
+    v.add_argument("--out", action="append", default=None,
+                   help="lm: run directory (one resumable fold{k}/ each; required, one per --adapter)")
     v.add_argument("--workers", type=int, default=2, help="lm: folds trained at once (default: %(default)s)")
     v.add_argument("--threads", type=int, default=1, help="lm: torch threads per fold (default: %(default)s)")
     v.add_argument("--max-steps", type=int, default=None, help="lm: override the recipe's steps (new config hash)")
@@ -488,19 +490,16 @@ def cmd_cv(args: argparse.Namespace) -> int:
     names = args.model or ["gbm", "classical"]
     scores: dict[str, Any] = {}
     res: dict[str, list[dict[str, Any]]] = {}
-    if "lm" in names:
+    lms = _cv_recipes(names, args.adapter, args.out)
+    if lms:
         from .cv import lm_cv_rows, lm_heldout
-        from .lm import default_adapter_path
 
-        if not args.out:
-            raise ValueError("--model lm trains one adapter per fold: give --out DIR (resumable)")
-        adapter = Path(args.adapter) if args.adapter else default_adapter_path()
-        if adapter is None:
-            raise FileNotFoundError("no adapter given and none shipped: pass --adapter (its recipe is retrained)")
-        scores["lm"], idents = lm_heldout(args.corpus, adapter, args.out, by=args.by, folds=args.folds,
-                                          workers=args.workers, threads=args.threads, base=args.base,
-                                          runtime=args.runtime, max_steps=args.max_steps)
-        res["lm"] = lm_cv_rows(scores["lm"], idents, args.by)
+        for name, adapter, out in lms:
+            scores[name], idents = lm_heldout(args.corpus, adapter, out, by=args.by, folds=args.folds,
+                                              workers=args.workers, threads=args.threads, base=args.base,
+                                              runtime=args.runtime, max_steps=args.max_steps)
+            res[name] = lm_cv_rows(scores[name], idents, args.by)
+        names = [n for n in names if n != "lm"]
     done: dict[ClassicalConfig, list[Any]] = {}  # each config's folds fitted once (the blend reuses its members)
 
     def heldout(c: ClassicalConfig) -> list[Any]:
@@ -516,11 +515,11 @@ def cmd_cv(args: argparse.Namespace) -> int:
     for name, rows in res.items():
         print(cv_line(name, args.by, rows))
     paired = {}
-    if "lm" in scores:  # what the LM adds over each cheap model, on the same windows
-        for name in scores:
-            if name != "lm":
-                paired[f"lm-{name}"] = p = paired_accuracy(scores["lm"], scores[name])
-                print(paired_line("lm", name, p))
+    lm_names = [n for n, _, _ in lms]
+    for i, a in enumerate(lm_names):  # what each recipe adds over the cheap models and the later recipes
+        for b in [n for n in scores if n not in lm_names] + lm_names[i + 1:]:
+            paired[f"{a}-{b}"] = p = paired_accuracy(scores[a], scores[b])
+            print(paired_line(a, b, p))
     if args.png:
         _cv_figure(res, args.by, args.png)
     if args.json:
@@ -528,6 +527,41 @@ def cmd_cv(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps({"by": args.by, "folds": res, "paired": paired}, indent=1,
                                               default=str) + "\n")
     return 0
+
+
+def _cv_recipes(names: Sequence[str], adapters: Sequence[str] | None,
+                outs: Sequence[str] | None) -> list[tuple[str, Path, str]]:
+    """``(name, adapter, run dir)`` of each LM recipe an ``intent cv`` cross-validates: none without
+    ``--model lm``; one named ``lm`` (the given or shipped adapter); several, one per ``--adapter`` with
+    its own ``--out`` in the same order, named ``lm:<adapter directory name>`` like `cmd_eval`'s rows."""
+    from .lm import default_adapter_path
+
+    if "lm" not in names:
+        if adapters or outs:
+            raise ValueError("--adapter and --out belong to --model lm")
+        return []
+    given = [Path(a) for a in adapters or []]
+    if not given:
+        shipped = default_adapter_path()
+        if shipped is None:
+            raise FileNotFoundError("no adapter given and none shipped: pass --adapter (its recipe is retrained)")
+        given = [shipped]
+    outs = list(outs or [])
+    if not outs:
+        raise ValueError("--model lm trains one adapter per fold: give --out DIR (resumable)")
+    if len(outs) != len(given):
+        raise ValueError(f"{len(given)} --adapter for {len(outs)} --out: give one run directory per recipe")
+    n_lm = list(names).count("lm")
+    if n_lm > 1 and n_lm != len(given):
+        raise ValueError(f"{n_lm} --model lm for {len(given)} --adapter: give one lm, or one per adapter")
+    if len({str(Path(o).resolve()) for o in outs}) != len(outs):
+        raise ValueError("two recipes would share a run directory: give each --adapter its own --out")
+    if len(given) == 1:
+        return [("lm", given[0], outs[0])]
+    tags = [f"lm:{a.name}" for a in given]
+    if len(set(tags)) != len(tags):
+        raise ValueError(f"two recipes would have the same name: {tags} (adapter directories need distinct names)")
+    return list(zip(tags, given, outs, strict=True))
 
 
 def paired_line(a: str, b: str, p: dict[str, Any]) -> str:
