@@ -112,7 +112,15 @@ def test_blend_cv_averages_its_members_folds(tmp_path, capsys) -> None:
     out = tmp_path / "cv.json"
     assert main(["intent", "cv", "--corpus", str(corpus), "--model", "gbm", "--model", "gbm+logreg",
                  "--folds", "3", "--json", str(out)]) == 0
-    assert "gbm+logreg: grouped-by-scene CV accuracy" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "gbm+logreg: grouped-by-scene CV accuracy" in printed
+    # the paper's per-label figures, pooled over the folds, on the printed line
+    zs, ys = np.concatenate([f.z for f in b]), np.concatenate([f.y for f in b])
+    for lab in ("yield", "merge"):
+        k = LABELS.index(lab)
+        if (ys == k).any():
+            want = f"{lab} {float((zs[ys == k].argmax(axis=1) == k).mean()):.3f} of {int((ys == k).sum())}"
+            assert want in next(ln for ln in printed.splitlines() if ln.startswith("gbm+logreg:"))
     rows = json.loads(out.read_text())["folds"]["gbm+logreg"]
     assert len(rows) == 3 and sum(r["n"] for r in rows) == sum(len(f.y) for f in b)
 

@@ -579,8 +579,16 @@ def cv_line(name: str, by: str, rows: Sequence[dict[str, Any]]) -> str:
     pooled = sum(r["accuracy"] * wi for r, wi in zip(rows, w, strict=True))
     nll = sum(r["nll"] * wi for r, wi in zip(rows, w, strict=True))
     ece = sum(r["ece"] * wi for r, wi in zip(rows, w, strict=True))
+    rare = []
+    for lab in PAPER_PER_LABEL:  # the labels the paper reports per label, pooled over the folds
+        k = sum(r.get("per_label", {}).get(lab, {}).get("n", 0) for r in rows)
+        if k:
+            hit = sum(r["per_label"][lab]["accuracy"] * r["per_label"][lab]["n"] for r in rows
+                      if lab in r.get("per_label", {}))
+            rare.append(f"{lab} {hit / k:.3f} of {k}")
     return (f"{name}: grouped-by-{by} CV accuracy {pooled:.3f} pooled, {np.mean(accs):.3f} ± {np.std(accs):.3f} "
-            f"over {len(rows)} folds (n {n}; NLL {nll:.3f}, ECE {ece:.3f}, n-weighted); " +
+            f"over {len(rows)} folds (n {n}; NLL {nll:.3f}, ECE {ece:.3f}, n-weighted" +
+            (f"; {', '.join(rare)}" if rare else "") + "); " +
             ", ".join(f"{r['held_out'] if by == 'source' else i}: {r['accuracy']:.3f}" for i, r in enumerate(rows)))
 
 
