@@ -422,7 +422,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     lm_adapters = iter(given if len(given) > 1 else (given or [None]) * n_lm)  # one adapter serves every lm
     jobs = [(k, next(lm_adapters) if k == "lm" else None) for k in kinds]
     # one row per model; several LMs are told apart by their adapter directory's name
-    names = [f"lm:{Path(a).name if a else 'default'}" if k == "lm" and n_lm > 1 else k for k, a in jobs]
+    names = [lm_row_name(a) if k == "lm" and n_lm > 1 else k for k, a in jobs]
     if len(set(names)) != len(names):
         raise ValueError(f"two models of this eval would have the same name: {names}")
     rows = []
@@ -529,6 +529,11 @@ def cmd_cv(args: argparse.Namespace) -> int:
     return 0
 
 
+def lm_row_name(adapter: str | os.PathLike[str] | None) -> str:
+    """The row name of one of several LMs in `cmd_eval` and `cmd_cv`: ``lm:<adapter directory name>``."""
+    return f"lm:{Path(adapter).name if adapter else 'default'}"
+
+
 def _cv_recipes(names: Sequence[str], adapters: Sequence[str] | None,
                 outs: Sequence[str] | None) -> list[tuple[str, Path, str]]:
     """``(name, adapter, run dir)`` of each LM recipe an ``intent cv`` cross-validates: none without
@@ -558,7 +563,7 @@ def _cv_recipes(names: Sequence[str], adapters: Sequence[str] | None,
         raise ValueError("two recipes would share a run directory: give each --adapter its own --out")
     if len(given) == 1:
         return [("lm", given[0], outs[0])]
-    tags = [f"lm:{a.name}" for a in given]
+    tags = [lm_row_name(a) for a in given]
     if len(set(tags)) != len(tags):
         raise ValueError(f"two recipes would have the same name: {tags} (adapter directories need distinct names)")
     return list(zip(tags, given, outs, strict=True))
