@@ -304,9 +304,10 @@ def test_cli_train_and_bench_contract(tmp_path, tiny_dir, corpus, capsys, monkey
 
     out = tmp_path / "ad"
     assert main(["intent", "train", "--corpus", str(corpus), "--out", str(out), "--base", str(tiny_dir),
-                 "--max-steps", "2", "--batch-size", "4"]) == 0
+                 "--max-steps", "2", "--batch-size", "4", "--class-weighting", "none"]) == 0
     meta = json.loads((out / "intentgate_adapter.json").read_text())
     assert meta["config"]["max_steps"] == 2 and meta["base_id"] == "tiny-llama"
+    assert meta["config"]["class_weighting"] == "none" != TrainConfig().class_weighting  # the flag, not v1's
     assert "nll" in meta["metrics"] or "not calibrated" in capsys.readouterr().err  # a degenerate τ is refused
     bench = tmp_path / "bench.json"
     assert main(["bench", "intent", "--adapter", str(out), "--base", str(tiny_dir), "--calls", "6", "--agents", "3",

@@ -84,6 +84,10 @@ def register(subparsers: Any) -> None:
                    help="the teacher scores each jittered or mirrored record itself (with the fold models that "
                         "did not see its window) instead of handing it the original window's target (needs "
                         "--distill and --jitter or --mirror; default: off)")
+    t.add_argument("--class-weighting", default=None, choices=("none", "sqrt_inv"),
+                   help="loss weight of each window by its label: none, or ∝ 1/sqrt(label frequency in the train "
+                        "split), mean 1 (train.class_weights; default: the preset's, "
+                        f"{tc.class_weighting} for v1, none for v3/v4)")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
     t.add_argument("--eval-every", type=int, default=0,
@@ -318,7 +322,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       ("seed", "seed"), ("warmup_steps", "warmup_steps"), ("checkpoint_every", "checkpoint_every"),
                       ("lora_layers", "lora_layers"), ("base_layers", "base_layers"), ("jitter", "jitter"),
                       ("ema", "ema"), ("mirror", "mirror"), ("distill", "distill"), ("teacher", "teacher"),
-                      ("relabel", "relabel")):
+                      ("relabel", "relabel"), ("class_weighting", "class_weighting")):
         v = getattr(args, arg)
         if v is not None:
             changes[name] = v
