@@ -113,6 +113,30 @@ def test_focal_agent_is_the_most_divergent():
     assert layer_step(CycleState().layer, inp, intent, CFG)[1].decision.focal_agent == "1"
 
 
+def test_a_model_that_reads_v5_records_gets_them_from_the_layer():
+    """The rates are in no older record, so the layer itself writes v5 for a v5 reader (the config's bounds);
+    every other model keeps the config's serializer."""
+    from intentgate.serialize import parse_record
+
+    seen = []
+
+    class V5Reader(Fixed):
+        record_layout = 5
+
+        def logits(self, records):
+            seen.extend(records)
+            return super().logits(records)
+
+    agents = (_agent("1", speed_rate=-2.5, closing_rate=None),)
+    inp = CycleInput(0, 0.0, EgoState(20.0, 0.0, 0.0, accel=0.4), agents, 0.0, True, EgoSim(0.0, 0.0, 0.0, 20.0))
+    _, out = layer_step(CycleState().layer, inp, DeadlineIntent(V5Reader([_onehot("pass")]), 60.0), CFG)
+    r = parse_record(seen[0])
+    assert out.records == tuple(seen) and r.layout == 5 and r.speed_rate == -2.5 and r.closing_rate is None
+    assert r.ego_accel == pytest.approx(0.4)
+    _, plain = layer_step(CycleState().layer, inp, DeadlineIntent(Fixed([_onehot("pass")]), 60.0), CFG)
+    assert parse_record(plain.records[0]).layout == (1 if CFG.serializer.version < 3 else CFG.serializer.version)
+
+
 def test_closed_loop_is_the_replay():
     case = build_case("main-case")
     r = run_replay(case, CFG, "full", HEUR)

@@ -123,3 +123,75 @@ def test_full_corpus_on_shared_data(tmp_path: Path):
     assert len(s["by_source"]) >= 4 and all(s["by_label"][lab] > 0 for lab in LABELS)
     assert s["windows"] >= 3000 and s["nominal_scenes"] >= 1 and rep.interactions > 100
     assert not set(s["split"]["train_scenes"]) & set(s["split"]["val_scenes"])
+
+
+V5_COLUMNS = (("record_v5", "string"), ("speed_rate", "float64"), ("closing_rate", "float64"),
+              ("ego_accel", "float64"))
+
+
+def test_v5_columns_are_appended_after_the_v1_schema():
+    from test_intent_synth import COLUMNS as V1_COLUMNS  # the pre-v5 schema, in order
+
+    assert tuple(c for c, _ in WINDOW_COLUMNS[:len(V1_COLUMNS)]) == V1_COLUMNS
+    assert WINDOW_COLUMNS[len(V1_COLUMNS):] == V5_COLUMNS
+    assert SCHEMA_VERSION == "1.1"
+
+
+def test_built_corpus_has_v5_columns(built: Path):
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pf = pq.ParquetFile(built / "windows.parquet")
+    types = {f.name: f.type for f in pf.schema_arrow}
+    assert types["record_v5"] == pa.string()
+    assert all(types[c] == pa.float64() for c in ("speed_rate", "closing_rate", "ego_accel"))
+    t = pf.read(columns=["record_v5", "speed_rate", "closing_rate", "ego_accel", "history_s"]).to_pydict()
+    sr, cr, ea = (np.array(t[c], float) for c in ("speed_rate", "closing_rate", "ego_accel"))
+    assert all(isinstance(r, str) and r for r in t["record_v5"])
+    assert (np.isnan(sr) == np.isnan(cr)).all()  # both need the same past state
+    assert 0.0 < np.isnan(sr).mean() < 0.5 and np.isfinite(ea).mean() > 0.5
+    assert (np.array(t["history_s"])[np.isfinite(sr)] >= 0.5 - 1e-9).all()  # a known rate has a full window
+    assert np.nanmax(np.abs(sr)) < 50  # m/s², finite differences of resampled speeds, not garbage
+
+
+def test_label_windows_writes_v5_record_and_rates():
+    import math
+
+    import numpy as np
+
+    from intentgate.config import SerializerConfig
+    from intentgate.data.config import SceneConfig
+    from intentgate.data.corpus import label_windows
+    from intentgate.data.descriptors import describe, scene_features
+    from intentgate.data.scene import grid
+    from intentgate.serialize import serialize
+    from test_data_helpers import make_scene, straight_track
+
+    cfg = CorpusConfig()
+    t = grid(12.0, SceneConfig())
+    young = np.zeros(len(t), bool)
+    young[3:] = True  # first seen at 0.3 s: the window at t = 0.5 s has no full rate window yet
+    sc = make_scene([straight_track("lead", 20, 0.0, 12, t, valid=young)], t)
+    f = scene_features(sc, cfg)
+    rows, _ = label_windows(sc, f, cfg)
+    names = [c for c, _ in WINDOW_COLUMNS]
+    assert rows and all(len(r) == len(names) for r in rows)
+    by_t = {r[3]: dict(zip(names, r, strict=True)) for r in rows}
+    first, later = by_t[0.5], by_t[2.0]
+    assert all(math.isnan(first[c]) for c in ("speed_rate", "closing_rate")) and first["ego_accel"] == 0.0
+    assert later["speed_rate"] == 0.0 and later["closing_rate"] == 0.0 and later["ego_accel"] == 0.0
+    k = int(round(2.0 / cfg.scene.dt))
+    agent, ego, pi = describe(f, 0, k, cfg)
+    assert later["record_v5"] == serialize(agent, ego, pi, SerializerConfig(version=5))
+    assert later["record_v2"] == serialize(agent, ego, pi, SerializerConfig(version=2))
+
+
+def test_old_corpus_refuses_record_v5_but_still_derives_v3(tmp_path: Path):
+    from intentgate.intent.train import load_split
+    from test_intent_synth import make_corpus
+
+    old = make_corpus(tmp_path / "old")  # the pre-v5 schema: no record_v5 column
+    with pytest.raises(ValueError, match=r"predates record_v5.*rebuild it with `intentgate corpus build`"):
+        load_split(old, "train", "record_v5")
+    assert len(load_split(old, "train", "record_v3").records) == len(load_split(old, "train").records) > 0

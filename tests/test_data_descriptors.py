@@ -98,3 +98,80 @@ def test_ego_lane_offset_and_lateral_rate():
     f = scene_features(sc, CFG)
     np.testing.assert_allclose(f.ego_lat_rate[:20], 0.3, atol=1e-9)
     np.testing.assert_allclose(f.ego_lane_offset[0], 0.5, atol=1e-9)
+
+
+def _accel_track(tid: str, x0: float, v0: float, a: float, t: np.ndarray, valid: np.ndarray | None = None,
+                 length: float = 4.5):
+    """A track along +x (y = 0) at constant acceleration ``a`` (m/s²) from speed ``v0``."""
+    from intentgate.data.scene import Track
+
+    ok = np.ones(len(t), bool) if valid is None else valid
+    x, vx = x0 + v0 * t + 0.5 * a * t**2, v0 + a * t
+    return Track(tid, "vehicle", np.where(ok[:, None], np.c_[x, np.zeros(len(t))], np.nan),
+                 np.where(ok, 0.0, np.nan), np.where(ok[:, None], np.c_[vx, np.zeros(len(t))], np.nan), ok,
+                 length, 1.8)
+
+
+def test_v5_rates_are_past_finite_differences():
+    from intentgate.data.descriptors import rate_lag
+    from intentgate.types import RATE_WINDOW_S
+
+    t = grid(6.0, SceneConfig())  # 6 s: the braking ego (10 m/s, -1 m/s²) keeps moving
+    lag = rate_lag(CFG.scene.dt)
+    assert lag == 5 and abs(lag * CFG.scene.dt - RATE_WINDOW_S) < 1e-12
+    young = np.zeros(len(t), bool)
+    young[20:] = True  # first observed at step 20: no rate until step 20 + lag
+    ego = _accel_track("ego", 0.0, 10.0, -1.0, t, length=4.7)
+    sc = make_scene([], t)
+    sc = type(sc)(sc.source, sc.scene_id, sc.path, t, ego,
+                  (_accel_track("acc", 15.0, 8.0, 2.0, t), _accel_track("yng", 40.0, 10.0, 0.0, t, valid=young)),
+                  sc.lanes)
+    f = scene_features(sc, CFG)
+    assert f.speed_rate.shape == f.closing_rate.shape == f.speed.shape and f.ego_accel.shape == t.shape
+    # the first lag cycles have no past: unknown for everyone
+    assert np.isnan(f.speed_rate[:, :lag]).all() and np.isnan(f.closing_rate[:, :lag]).all()
+    assert np.isnan(f.ego_accel[:lag]).all()
+    # hand-computed finite differences equal the known accelerations
+    hand = (f.speed[0, lag:] - f.speed[0, :-lag]) / (lag * CFG.scene.dt)
+    np.testing.assert_allclose(f.speed_rate[0, lag:], hand, atol=1e-12)
+    np.testing.assert_allclose(f.speed_rate[0, lag:], 2.0, atol=1e-9)
+    np.testing.assert_allclose(f.ego_accel[lag:], -1.0, atol=1e-9)  # braking ego: negative
+    # the agent ahead speeds up while the ego brakes: the closing speed falls by 2 + 1 m/s per second
+    assert (f.x[0] > 0).all()
+    np.testing.assert_allclose(f.closing_rate[0, lag:], -3.0, atol=1e-9)
+    # the young track: NaN until its history covers the window, then its (zero) acceleration
+    assert np.isnan(f.speed_rate[1, :20 + lag]).all() and np.isnan(f.closing_rate[1, :20 + lag]).all()
+    np.testing.assert_allclose(f.speed_rate[1, 20 + lag:], 0.0, atol=1e-9)
+    np.testing.assert_allclose(f.closing_rate[1, 20 + lag:], -1.0, atol=1e-9)  # ego decelerates, agent does not
+    # describe(): floats where known, None where not
+    agent, eg, _ = describe(f, 0, 30, CFG)
+    assert agent.speed_rate is not None and abs(agent.speed_rate - 2.0) < 1e-9
+    assert agent.closing_rate is not None and abs(agent.closing_rate + 3.0) < 1e-9
+    assert eg.accel is not None and abs(eg.accel + 1.0) < 1e-9
+    agent, eg, _ = describe(f, 0, lag - 1, CFG)
+    assert agent.speed_rate is None and agent.closing_rate is None and eg.accel is None
+    agent, _, _ = describe(f, 1, 20 + lag - 1, CFG)
+    assert agent.speed_rate is None and agent.closing_rate is None
+
+
+def test_v5_rates_need_presence_at_the_window_start_and_a_valid_ego():
+    t = T
+    valid = np.ones(len(t), bool)
+    valid[40:80] = False  # unseen for 4 s: held for hold_s = 3 s, then absent
+    ego_valid = np.ones(len(t), bool)
+    ego_valid[60] = False
+    ego = straight_track("ego", 0.0, 0.0, 10.0, t, valid=ego_valid, length=4.7)
+    sc = make_scene([], t)
+    sc = type(sc)(sc.source, sc.scene_id, sc.path, t, ego, (straight_track("gap", 20, 0.0, 12, t, valid=valid),),
+                  sc.lanes)
+    f = scene_features(sc, CFG)
+    absent = ~f.present[0]
+    assert absent[75] and f.present[0, 80]
+    # ego invalid at 60: its accel is unknown at 60 (now) and 65 (the window start), known at 59, 61..64, 66
+    nan_ego = np.flatnonzero(np.isnan(f.ego_accel[5:])) + 5
+    assert list(nan_ego) == [60, 65]
+    assert not f.present[0, 60] and np.isnan(f.speed_rate[0, [60, 65]]).all()  # no agent state without the ego
+    assert np.isnan(f.closing_rate[0, [60, 65]]).all() and np.isfinite(f.speed_rate[0, [59, 61, 66]]).all()
+    # the agent is back at step 80 with a history of 8 s, but was absent at 75: unknown until 85
+    assert np.isnan(f.speed_rate[0, 80:85]).all() and np.isfinite(f.speed_rate[0, 85])
+    assert np.isnan(f.speed_rate[0][absent]).all()

@@ -138,6 +138,56 @@ def test_eval_prints_several_models_side_by_side(tmp_path, corpus, capsys) -> No
     assert "gbm − heuristic: accuracy" in cap.out
 
 
+def test_v5_features_carry_the_rates_and_a_model_reads_one_layout_family(tmp_path) -> None:
+    from intentgate.intent.classical import FEATURE_NAMES_V5, cheap_spec, feature_names
+
+    rec5 = "150 -31 33 -125 | 210 -34 140 15 noise 12 -4 right 0 pre passes"
+    f = dict(zip(FEATURE_NAMES_V5, features([rec5])[0], strict=True))
+    assert f["ego_accel"] == pytest.approx(-3.1) and f["closing_rate"] == pytest.approx(1.2)
+    assert f["speed_rate"] == 0 and f["speed_rate_noise"] == 1 and f["ego_accel_noise"] == 0
+    rec4 = "150 33 -125 | 210 -34 140 15 -4 right 0 pre passes"
+    np.testing.assert_array_equal(features([rec5])[0, :len(FEATURE_NAMES)], features([rec4])[0])
+    with pytest.raises(ValueError, match="mix v5"):
+        features([rec5, rec4])
+    assert feature_names("record_v5") == FEATURE_NAMES_V5 and feature_names("record_v2") == FEATURE_NAMES
+    assert cheap_spec("gbm@record_v5") == ("gbm", "record_v5")
+    for bad in ("gbm@record_v9", "lm@record_v5", "gbm+x"):
+        with pytest.raises(ValueError, match="expected one of"):
+            cheap_spec(bad)
+    corpus = make_corpus(tmp_path / "c5", n_scenes=40, rates=True)
+    tr, val = load_split(corpus, "train", "record_v5"), load_split(corpus, "val", "record_v5")
+    m = ClassicalIntentModel.fit(tr.records, tr.labels, ClassicalConfig(record_column="record_v5"))
+    m.save(tmp_path / "m5")
+    back = ClassicalIntentModel.load(tmp_path / "m5")
+    np.testing.assert_allclose(back.logits(val.records), m.logits(val.records))
+    with pytest.raises(ValueError, match="fitted on record_v5"):
+        m.logits(load_split(corpus, "val", "record_v4").records)
+
+
+def test_cv_and_eval_of_a_cheap_model_on_v5_records_pair_it_with_its_default(tmp_path, capsys) -> None:
+    """On a corpus whose yield depends on a braking rate, gbm@record_v5 beats gbm (which reads v1 records,
+    without rates) under scene CV, and `intent cv` prints and stores the pair."""
+    import json
+
+    corpus = make_corpus(tmp_path / "c5", n_scenes=60, rates=True)
+    out = tmp_path / "cv.json"
+    assert main(["intent", "cv", "--corpus", str(corpus), "--model", "gbm", "--model", "gbm@record_v5",
+                 "--model", "gbm+logreg@record_v5", "--folds", "3", "--json", str(out)]) == 0
+    cap = capsys.readouterr().out
+    blob = json.loads(out.read_text())
+    p = blob["paired"]["gbm@record_v5-gbm"]
+    assert p["diff"] > 0.05 and p["ci95"][0] > 0, p
+    assert "gbm@record_v5 − gbm: accuracy +" in cap and "gbm+logreg@record_v5: grouped-by-scene" in cap
+    assert set(blob["paired"]) == {"gbm@record_v5-gbm"}  # gbm+logreg itself was not run: no pair
+    with pytest.raises(SystemExit):
+        main(["intent", "cv", "--corpus", str(corpus), "--model", "gbm@record_v7"])
+    ev = tmp_path / "ev.json"
+    assert main(["intent", "eval", "--corpus", str(corpus), "--model", "gbm+logreg@record_v5", "--model", "gbm+logreg",
+                 "--json", str(ev)]) == 0
+    e = json.loads(ev.read_text())
+    assert e["paired"]["gbm+logreg@record_v5-gbm+logreg"]["diff"] > 0
+
+
 def _train(corpus):
     tr = load_split(corpus, "train")
     return tr.records, tr.labels

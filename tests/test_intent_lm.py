@@ -319,6 +319,38 @@ def test_cli_train_and_bench_contract(tmp_path, tiny_dir, corpus, capsys, monkey
     assert b["p90_ms"] >= b["median_ms"] and meta["config_hash"] in b["model"]
 
 
+def test_a_v5_adapter_trains_scores_v5_records_and_benches_on_them(tmp_path, tiny_dir, capsys, monkeypatch) -> None:
+    """`--preset v5` reads record_v5 (v4 + the rates); the adapter scores v5 records, refuses to turn an older
+    record into v5 (the rates are not in it), and `bench intent` times it on v5 records of the same cycles
+    its naive v1 baseline reads."""
+    monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
+    from intentgate.cli import main
+    from intentgate.serialize import parse_record, record_layout
+
+    c5 = make_corpus(tmp_path / "c5", rates=True)
+    out = tmp_path / "ad5"
+    assert main(["intent", "train", "--corpus", str(c5), "--out", str(out), "--base", str(tiny_dir),
+                 "--max-steps", "2", "--batch-size", "4", "--preset", "v5", "--jitter", "1", "--no-calibrate"]) == 0
+    meta = json.loads((out / "intentgate_adapter.json").read_text())
+    assert meta["config"]["record_column"] == "record_v5"
+    m = LMIntentModel(adapter=out, base=tiny_dir, options=FP32)
+    assert m.record_layout == 5
+    v5 = load_split(c5, "val", "record_v5").records[:3]
+    assert m.logits(v5).shape == (3, 5)
+    with pytest.raises(ValueError, match="no past-acceleration rates"):
+        m.logits(load_split(c5, "val", "record_v2").records[:1])
+    bench = tmp_path / "b.json"
+    assert main(["bench", "intent", "--adapter", str(out), "--base", str(tiny_dir), "--calls", "4", "--agents", "2",
+                 "--naive-calls", "2", "--dtype", "float32", "--runtime", "torch", "--json", str(bench)]) == 0
+    b = json.loads(bench.read_text())
+    assert b["tokens_per_record"] > 0 and b["naive_tokens_per_record"] > b["tokens_per_record"]
+    from intentgate.intent.cli import _bench_records
+
+    v1c, v5c = _bench_records(None, 2, 3), _bench_records(None, 2, 3, "record_v5")
+    assert {record_layout(r) for c in v5c for r in c} == {5} and {record_layout(r) for c in v1c for r in c} == {1}
+    assert [[parse_record(r).lon for r in c] for c in v1c] == [[parse_record(r).lon for r in c] for c in v5c]
+
+
 def test_cache_dir_override_and_base_resolution(tmp_path, monkeypatch) -> None:
     from intentgate.intent.lm import default_adapter_path, read_adapter_meta, resolve_base
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +29,13 @@ def _label(lane: str, x: float, closing: float, heading: float, y: float) -> str
     return "uncertain"
 
 
-def make_corpus(root: Path, n_scenes: int = 24, agents: int = 4, steps: int = 4, seed: int = 0) -> Path:
-    """Write ``root/windows.parquet`` + ``manifest.json``; labels follow a simple causal rule."""
+def make_corpus(root: Path, n_scenes: int = 24, agents: int = 4, steps: int = 4, seed: int = 0,
+                rates: bool = False) -> Path:
+    """Write ``root/windows.parquet`` + ``manifest.json``; labels follow a simple causal rule.
+
+    With ``rates`` the descriptors also carry the v5 past-acceleration rates and a ``record_v5`` column, and an
+    agent ahead that is braking (speed_rate < -1 m/s²) is ``yield`` whatever the rest says:
+    information only the v5 records hold."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -48,12 +54,21 @@ def make_corpus(root: Path, n_scenes: int = 24, agents: int = 4, steps: int = 4,
                 heading = float(rng.normal(0, 8)) + (180.0 if lane == "oncoming" else 0.0)
                 heading = (heading + 180) % 360 - 180
                 ag = AgentDescriptor(str(a), x, y, closing, heading, lane, False, "pre")
+                label = _label(lane, x, closing, heading, y)
+                if rates:
+                    sr = float(rng.normal(0, 1.5))
+                    ag = dataclasses.replace(ag, speed_rate=sr, closing_rate=float(rng.normal(0, 1.0)))
+                    ego = dataclasses.replace(ego, accel=float(rng.normal(0, 0.5)))
+                    if x > 0 and sr < -1.0:
+                        label = "yield"
+                    rows.setdefault("record_v5", []).append(
+                        serialize(ag, ego, "ambiguous", SerializerConfig(version=5)))
                 rows["source"].append("nuscenes" if s % 2 else "commonroad")
                 rows["scene_id"].append(f"scene-{s:03d}")
                 rows["agent_id"].append(str(a))
                 rows["t"].append(0.5 * k)
                 rows["split"].append(split)
-                rows["label"].append(_label(lane, x, closing, heading, y))
+                rows["label"].append(label)
                 rows["record_v1"].append(serialize(ag, ego, "ambiguous", SerializerConfig(version=1)))
                 rows["record_v2"].append(serialize(ag, ego, "ambiguous", SerializerConfig(version=2)))
                 for c, v in (("x", x), ("y", y), ("closing_speed", closing), ("heading_offset", heading),

@@ -14,7 +14,7 @@ from intentgate.perception.detect import COCO_CLASSES
 from intentgate.perception.ground import GroundPlane
 from intentgate.perception.lanes import LaneFrame, LineFit
 from intentgate.perception.track import Tracks
-from intentgate.types import LANES, PHASES, AgentDescriptor
+from intentgate.types import LANES, PHASES, RATE_WINDOW_S, AgentDescriptor
 
 H, W = 540, 960
 GP = GroundPlane(fx=800.0, fy=800.0, cx=480.0, horizon_v=300.0, height_m=1.2, max_range_m=50.0)
@@ -144,7 +144,8 @@ def test_json_record_schema_and_agent_descriptors() -> None:
                              "agents"]
         for a in obj["agents"]:
             assert list(a) == ["agent_id", "x", "y", "closing_speed", "heading_offset", "lane", "occluded",
-                               "phase", "length", "width", "history_s", "lateral_rate"]
+                               "phase", "length", "width", "history_s", "lateral_rate", "speed_rate",
+                               "closing_rate"]
             d = AgentDescriptor(**a)
             assert d.lane in LANES and d.phase in PHASES and all(
                 math.isfinite(v) for v in (d.x, d.y, d.closing_speed))
@@ -241,3 +242,65 @@ def test_theil_sen_and_config_choices() -> None:
     from intentgate.perception.config import PERCEPTION_V1, PERCEPTION_V2
     assert PERCEPTION_V1.content_hash() != PERCEPTION_V2.content_hash()
     assert PERCEPTION_V2.descriptors.lateral_contact == "outer-corner"
+
+
+def decelerating_lead(n: int, decel: float = 3.0, x0: float = 40.0) -> list[Tracks]:
+    """A car ahead in the ego lane, 5 m/s slower than the nominal 25 m/s ego at t = 0 and braking at ``decel``
+    m/s²: contact range x0 - 5 t - decel t² / 2, closing speed 5 + decel t, own speed 20 - decel t."""
+    return [tracks((4, box_at(x0 - 5.0 * (i / FPS) - 0.5 * decel * (i / FPS) ** 2, 0.0), "car")) for i in range(n)]
+
+
+def test_v5_rates_of_a_braking_lead_car() -> None:
+    recs = run(decelerating_lead(50))
+    ds = [r.agents[0].descriptor for r in recs]
+    # the closing-speed fit has its full 0.6 s window from frame 15; that history spans RATE_WINDOW_S 0.5 s
+    # = 12.5 frame periods later, so frame 28 (t = 1.12 s) is the first with known rates
+    first = math.ceil(CFG.rate_window_s * FPS) + math.ceil(RATE_WINDOW_S * FPS)
+    assert first == 28
+    assert all(d.speed_rate is None and d.closing_rate is None for d in ds[:first])
+    assert all(d.speed_rate is not None and d.closing_rate is not None for d in ds[first:])
+    # noise-free boxes: the closing speed (a least-squares slope of a quadratic range) grows at exactly the
+    # braking rate; tolerance 0.05 m/s² (float round-off of the ground-plane inversion only)
+    for d in ds[first:]:
+        assert d.closing_rate == pytest.approx(3.0, abs=0.05)  # + = closing faster
+        assert d.speed_rate == pytest.approx(-3.0, abs=0.05)  # the lead car slows down
+        assert d.heading_offset == 0.0 and d.lane == "ego"
+    assert ds[-1].closing_speed == pytest.approx(5.0 + 3.0 * (49 / FPS - 0.5 * CFG.rate_window_s), abs=0.05)
+    # a constant-speed lead has zero rates
+    steady = run([tracks((4, box_at(40.0 - 5.0 * i / FPS, 0.0), "car")) for i in range(30)])[-1].agents[0].descriptor
+    assert steady.closing_rate == pytest.approx(0.0, abs=0.05) and steady.speed_rate == pytest.approx(0.0, abs=0.05)
+
+
+def test_v5_speed_rate_sign_of_an_oncoming_car_and_json() -> None:
+    # oncoming car accelerating toward us at 2 m/s²: closing 30 + 2 t, own speed |25 - closing| = 5 + 2 t
+    frames = [tracks((5, box_at(55.0 - 30.0 * (i / FPS) - (i / FPS) ** 2, 3.6), "car")) for i in range(35)]
+    recs = run(frames)
+    a = recs[-1].agents[0].descriptor
+    assert a.heading_offset == 180.0
+    assert a.closing_rate == pytest.approx(2.0, abs=0.1) and a.speed_rate == pytest.approx(2.0, abs=0.1)
+    obj = json.loads(json.dumps(recs[-1].to_json(), allow_nan=False))["agents"][0]
+    assert obj["speed_rate"] == round(a.speed_rate, desc.DECIMALS)
+    assert json.loads(json.dumps(recs[0].to_json()))["agents"][0]["closing_rate"] is None  # unknown → null
+
+
+def test_v5_rates_are_held_while_the_track_is_out_of_view() -> None:
+    frames = decelerating_lead(35, x0=20.0)
+    b = list(frames[-1].xyxy[0])
+    b[3] = H - 1.0  # last box touches the bottom border: the car leaves the view
+    frames[-1] = tracks((4, b, "car"))
+    frames += [tracks() for _ in range(5)]
+    recs = run(frames)
+    last_seen = recs[34].agents[0].descriptor
+    assert last_seen.closing_rate is not None and last_seen.speed_rate is not None
+    held = [r.agents[0].descriptor for r in recs[35:]]
+    assert held and all(d.occluded and d.phase == "post" for d in held)
+    assert all(d.closing_rate == last_seen.closing_rate and d.speed_rate == last_seen.speed_rate for d in held)
+
+
+def test_past_rate_window_rules() -> None:
+    line = [(i / 30.0, 2.0 * i / 30.0) for i in range(31)]
+    assert desc.past_rate(line, 1.0) == pytest.approx(2.0)
+    assert desc.past_rate(line[-15:], 1.0) is None  # spans 14/30 s < RATE_WINDOW_S
+    assert desc.past_rate([(0.0, 0.0), (0.5, 1.0)], 0.5) is None  # fewer than 3 samples in the window
+    jitter = [(t, v + (5.0 if k == 20 else 0.0)) for k, (t, v) in enumerate(line)]
+    assert desc.past_rate(jitter, 1.0) == pytest.approx(2.0)  # one outlier: Theil-Sen keeps the slope

@@ -59,7 +59,7 @@ def test_bad_v3_text_is_rejected() -> None:
         with pytest.raises(ValueError):
             parse_record(bad)
     with pytest.raises(ValueError):
-        SerializerConfig(version=5)
+        SerializerConfig(version=6)
 
 
 def test_v2d_preset_selects_v3_with_a_new_hash() -> None:

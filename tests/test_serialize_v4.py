@@ -99,6 +99,8 @@ def test_jitter_moves_only_the_numbers_by_the_stated_noise() -> None:
         assert p.layout == 4 and (p.lane, p.occluded, p.phase, p.pi_pred) == ("right", False, "pre", "passes_clear")
     vals = {k: np.array([nums(r)[k] for r in moved]) for k in fields}
     for k, sd in JITTER_SD.items():
+        if k not in vals:  # a v5 rate: tests/test_serialize_v5.py
+            continue
         d = vals[k] - base[k]
         assert abs(d.mean()) < 0.15 * sd and d.std() == pytest.approx(2.0 * sd, rel=0.1), k
     assert vals["tx"].min() < base["tx"] < vals["tx"].max()

@@ -119,14 +119,15 @@ class SerializerConfig(Hashable):
     """Fixed-schema text record (docs/spec.md §2)."""
 
     version: int = 1  # 1: paper's frozen serializer (prints everything); 2: marks noise; 3: v2, compact layout;
-    # 4: v3 + the derived crossing time tx
+    # 4: v3 + the derived crossing time tx; 5: v4 + the past-acceleration rates (ego accel, agent speed and
+    # closing rates)
     max_abs_closing_speed: float = 60.0  # m/s, v2 plausibility bound
     max_range: float = 80.0  # m, v2 plausibility bound on |x|, |y| (monocular)
     max_abs_lateral: float = 30.0  # m, v2 plausibility bound on |y|
 
     def __post_init__(self) -> None:
-        if self.version not in (1, 2, 3, 4):
-            raise ValueError(f"serializer version must be 1, 2, 3 or 4, got {self.version}")
+        if self.version not in (1, 2, 3, 4, 5):
+            raise ValueError(f"serializer version must be 1, 2, 3, 4 or 5, got {self.version}")
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,6 +5,11 @@ lane centre). One interaction agent moves on its own track; the generator conver
 `AgentDescriptor` s as a front monocular camera would report them (occluded outside the field of
 view, range noise growing with range², closing speed from range differences), and it writes the
 *perceived* lane-centre position, which a post-interaction disturbance displaces for a few frames.
+The v5 past-acceleration cues come from the simulated kinematics, noise-free (`true_speeds`): ``speed_rate``
+and ``closing_rate`` are the changes of the agent's true speed and true closing speed (one-frame
+differences of its true position and range) over the past `RATE_WINDOW_S`, None while the agent's track
+is younger than that window. The ego drives at the constant ``ego_speed``; its accel is filled by the
+cycle (`intentgate.cycle.frame_input`) from the executed ego speed.
 
 - ``main-case`` — the paper's incident: a rural two-lane road; an oncoming pickup passes; for
   ``disturb_s`` after it clears, the lane estimate latches onto the oncoming lane (displaced by one
@@ -32,9 +37,10 @@ import numpy as np
 
 from .anchors import interaction_t0
 from .config import content_hash
-from .types import POST_WINDOW_S, AgentDescriptor, PerceptionFrame
+from .types import POST_WINDOW_S, RATE_WINDOW_S, AgentDescriptor, PerceptionFrame
 
-__all__ = ["Case", "CaseParams", "PerceptionFrame", "build_case", "case_names", "generate", "register_case"]
+__all__ = ["Case", "CaseParams", "PerceptionFrame", "build_case", "case_names", "generate", "register_case",
+           "true_speeds"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,6 +121,24 @@ def _agent_world(p: CaseParams, t: float) -> tuple[float, float, float]:
     return ego_x + x_rel, p.agent_lane_y, h
 
 
+def true_speeds(p: CaseParams, t: float) -> tuple[float, float]:
+    """(agent speed m/s, closing speed m/s, + = range shrinking) of the simulated, noise-free agent at ``t``:
+    one-frame backward differences of its trusted-frame position and of its range to the ego."""
+    dt = 1.0 / p.frame_rate_hz
+    (x1, y1, _), (x0, y0, _) = _agent_world(p, t), _agent_world(p, t - dt)
+    r1 = math.hypot(x1 - p.ego_speed * t, y1)
+    r0 = math.hypot(x0 - p.ego_speed * (t - dt), y0)
+    return math.hypot(x1 - x0, y1 - y0) / dt, -(r1 - r0) / dt
+
+
+def _past_rates(p: CaseParams, t: float, history_s: float) -> tuple[float | None, float | None]:
+    """(speed_rate, closing_rate) m/s² over the past `RATE_WINDOW_S`; Nones while ``history_s`` is shorter."""
+    if history_s < RATE_WINDOW_S - 1e-9:
+        return None, None
+    (v1, c1), (v0, c0) = true_speeds(p, t), true_speeds(p, t - RATE_WINDOW_S)
+    return (v1 - v0) / RATE_WINDOW_S, (c1 - c0) / RATE_WINDOW_S
+
+
 def _lane_of(y: float, heading_deg: float, half: float, width: float) -> str:
     if abs(y) <= half:
         return "ego"
@@ -168,11 +192,13 @@ def generate(name: str, description: str, p: CaseParams) -> Case:
                 heading_deg = 180.0
             keep = not (post_until is not None and t > post_until)
             if keep:
+                speed_rate, closing_rate = _past_rates(p, t, t - first_seen)
                 agents = (AgentDescriptor(
                     agent_id=agent_id, x=x_rel * scale, y=ay * scale, closing_speed=closing,
                     heading_offset=heading_deg, lane=_lane_of(ay, heading_deg, half, p.lane_width),
                     occluded=occluded, phase=phase, length=p.agent_length, width=p.agent_width,
-                    history_s=t - first_seen, lateral_rate=lat_rate),)
+                    history_s=t - first_seen, lateral_rate=lat_rate, speed_rate=speed_rate,
+                    closing_rate=closing_rate),)
         ds = t0 + p.disturb_delay_s
         disturbed = p.disturb_offset != 0.0 and ds - 1e-9 <= t < ds + p.disturb_s
         frames.append(PerceptionFrame(f, t, p.disturb_offset if disturbed else 0.0, True, agents))

@@ -17,6 +17,13 @@ or more, or not closing at all), ``noise`` where lon or closing is. The cheap mo
 carries the same quantity (``ttc_inv``); the labelling rule's `pass` asks whether that crossing
 happens within 2 s, a division an LM reading digits otherwise has to learn.
 
+Version 5 (ours) is v4 plus the past-acceleration cues, which no earlier version carries: the ego's
+``accel`` after its speed, and the agent's ``speed_rate`` and ``closing_rate`` after ``tx``, each the change
+over the past `~intentgate.types.RATE_WINDOW_S` in 0.1 m/s² (`AgentDescriptor.speed_rate` …), ``noise``
+where the describer does not know it (a track younger than the window) or beyond `MAX_ABS_RATE`. The §3
+``yield`` rule reads a future speed drop; a record without any rate of change shows a braking agent only
+through where it is. A v5 record re-encodes to v1–v4 by dropping the rates; the reverse is refused.
+
 >>> from intentgate.types import AgentDescriptor, EgoState
 >>> a = AgentDescriptor("7", 12.0, 3.5, 39.8, 180.0, "oncoming", False, "pre")
 >>> e = EgoState(20.0, -0.1, 0.0)
@@ -28,6 +35,10 @@ pi_pred=passes_clear
 '200 -10 0 | 120 35 398 180 oncoming 0 pre passes'
 >>> serialize(a, e, "passes_clear", SerializerConfig(version=4))
 '200 -10 0 | 120 35 398 3 180 oncoming 0 pre passes'
+>>> import dataclasses
+>>> a5, e5 = dataclasses.replace(a, speed_rate=-2.04, closing_rate=None), dataclasses.replace(e, accel=0.3)
+>>> serialize(a5, e5, "passes_clear", SerializerConfig(version=5))
+'200 3 -10 0 | 120 35 398 3 -20 noise 180 oncoming 0 pre passes'
 """
 
 from __future__ import annotations
@@ -50,6 +61,15 @@ SCHEMA = "ego speed={speed} offset={offset} lat_rate={lat_rate} | agent lon={lon
 SCHEMA_V3 = "{speed} {offset} {lat_rate} | {lon} {lat} {closing} {heading} {lane} {occluded} {phase} {pi_pred}"
 #: v4 layout: v3 with the derived crossing time ``tx`` (0.1 s, capped) after the closing speed.
 SCHEMA_V4 = "{speed} {offset} {lat_rate} | {lon} {lat} {closing} {tx} {heading} {lane} {occluded} {phase} {pi_pred}"
+#: v5 layout: v4 with the ego's ``accel`` after its speed and the agent's ``speed_rate`` and ``closing_rate``
+#: after ``tx`` (0.1 m/s² each).
+SCHEMA_V5 = "{speed} {accel} {offset} {lat_rate} | {lon} {lat} {closing} {tx} {speed_rate} {closing_rate} " \
+            "{heading} {lane} {occluded} {phase} {pi_pred}"
+#: m/s², v5 plausibility bound on each rate: beyond it the value is printed as ``noise`` (a car's braking peaks
+#: near 10 m/s²; a larger finite difference is a tracking or ranging jump, not a manoeuvre).
+MAX_ABS_RATE = 15.0
+#: The v5 rate fields, in printed order, each with one decimal in m/s² (printed as 0.1 m/s² integers).
+RATE_FIELDS: tuple[str, ...] = ("accel", "speed_rate", "closing_rate")
 #: v4 cap of ``tx`` in 0.1 s: "9.9 s or more, or never" (an agent holding its gap or receding).
 TX_CAP = 99
 #: v3 word of each forecast mode (its first word; a bijection with MODES).
@@ -99,6 +119,17 @@ def _values(agent: AgentDescriptor, ego: EgoState) -> dict[str, float]:
             "lon": agent.x, "lat": agent.y, "closing": agent.closing_speed, "heading": agent.heading_offset}
 
 
+def rate_digits(v: float | None) -> str:
+    """A v5 rate (m/s²) as printed: 0.1 m/s² integer, ``noise`` where unknown or beyond `MAX_ABS_RATE`.
+
+    >>> rate_digits(-2.04), rate_digits(0.04), rate_digits(None), rate_digits(16.0)
+    ('-20', '0', 'noise', 'noise')
+    """
+    if v is None or not math.isfinite(v) or abs(v) > MAX_ABS_RATE:
+        return NOISE
+    return _int_digits(v, 1)
+
+
 def serialize(agent: AgentDescriptor, ego: EgoState, pi_pred: str, cfg: SerializerConfig) -> str:
     """One agent's record as fixed-schema text (no trailing newline)."""
     if pi_pred not in MODES:
@@ -118,6 +149,10 @@ def serialize(agent: AgentDescriptor, ego: EgoState, pi_pred: str, cfg: Serializ
         f = {k: field(k) for k in _FIELDS}
         cats = {"lane": agent.lane, "occluded": int(agent.occluded), "phase": agent.phase,
                 "pi_pred": MODE_WORD_V3[pi_pred]}
+        if cfg.version == 5:
+            rates = {"accel": rate_digits(ego.accel), "speed_rate": rate_digits(agent.speed_rate),
+                     "closing_rate": rate_digits(agent.closing_rate)}
+            return _compact(f, cats, 5, rates)
         if cfg.version == 4:
             return SCHEMA_V4.format(**f, tx=crossing_tx(f["lon"], f["closing"]), **cats)
         return SCHEMA_V3.format(**f, **cats)
@@ -140,7 +175,11 @@ class ParsedRecord:
     occluded: bool
     phase: str
     pi_pred: str
-    layout: int = 1  # 1: the v1/v2 keyed layout; 3: the v3 positional layout; 4: v3 + tx
+    layout: int = 1  # 1: the v1/v2 keyed layout; 3: the v3 positional layout; 4: v3 + tx; 5: v4 + rates
+    # v5 only (None before v5, or a ``noise`` rate), m/s²:
+    ego_accel: float | None = None
+    speed_rate: float | None = None
+    closing_rate: float | None = None
 
 
 _RE = re.compile(
@@ -159,7 +198,14 @@ _RE_V4 = re.compile(
     rf"(?P<closing>noise|{_INT}) (?P<tx>noise|\d+) (?P<heading>{_INT}) (?P<lane>\w+) (?P<occ>[01]) (?P<phase>\w+) "
     rf"(?P<pi>\w+)$"
 )
-_LAYOUTS = ((1, _RE), (3, _RE_V3), (4, _RE_V4))
+_RE_V5 = re.compile(
+    rf"(?P<speed>{_INT}) (?P<accel>noise|{_INT}) (?P<offset>{_INT}) (?P<lat_rate>{_INT}) \| (?P<lon>noise|{_INT}) "
+    rf"(?P<lat>noise|{_INT}) (?P<closing>noise|{_INT}) (?P<tx>noise|\d+) (?P<speed_rate>noise|{_INT}) "
+    rf"(?P<closing_rate>noise|{_INT}) (?P<heading>{_INT}) (?P<lane>\w+) (?P<occ>[01]) (?P<phase>\w+) (?P<pi>\w+)$"
+)
+_LAYOUTS = ((1, _RE), (3, _RE_V3), (4, _RE_V4), (5, _RE_V5))
+#: Compact layouts (`mirror_record`, `jitter_record`, the LM's compact presets).
+COMPACT_LAYOUTS: tuple[int, ...] = (3, 4, 5)
 
 
 def _tx_follows(m: re.Match[str]) -> bool:
@@ -187,12 +233,16 @@ def _f(tok: str, unit: str) -> float | None:
 
 
 def record_layout(text: str) -> int:
-    """1 for the keyed v1/v2 layout (``ego speed=…``), 4 for a positional record with a consistent ``tx``
-    (v4), 3 for any other positional one (v3; malformed ones fail later, in parsing); raises if neither."""
+    """1 for the keyed v1/v2 layout (``ego speed=…``), 5 for a positional record with four ego fields and a
+    consistent ``tx``, 4 for one with three ego fields and a consistent ``tx`` (v4), 3 for any other positional
+    one (v3; malformed ones fail later, in parsing); raises if neither."""
     s = text.strip()
     if s.startswith("ego speed="):
         return 1
     if re.match(r"-?\d", s):
+        m5 = _RE_V5.match(s)
+        if m5 is not None and _tx_follows(m5):
+            return 5
         m = _RE_V4.match(s)
         return 4 if m is not None and _tx_follows(m) else 3
     raise ValueError(f"record is in no known serializer layout: {text[:120]!r}")
@@ -207,7 +257,7 @@ def parse_record(text: str) -> ParsedRecord:
         pi = _WORD_MODE_V3.get(pi, "?")
     if lane not in LANES or phase not in PHASES or pi not in MODES:
         raise ValueError(f"record has an unknown category: {text[:120]!r}")
-    if layout == 4 and not _tx_follows(m):
+    if layout >= 4 and not _tx_follows(m):
         raise ValueError(f"record's derived tx={g['tx']} does not follow from lon={g['lon']} and "
                          f"closing={g['closing']} (expected {crossing_tx(g['lon'], g['closing'])}): {text[:120]!r}")
     if layout >= 3:
@@ -218,9 +268,11 @@ def parse_record(text: str) -> ParsedRecord:
     for k in ("speed", "offset", "lat_rate", "heading"):
         if not math.isfinite(num[k]):  # type: ignore[arg-type]
             raise ValueError(f"non-finite value in record: {text[:120]!r}")
+    rates = {k: (None if g[k] == NOISE else int(g[k]) / 10) for k in RATE_FIELDS} if layout == 5 else \
+        dict.fromkeys(RATE_FIELDS)
     return ParsedRecord(num["speed"], num["offset"], num["lat_rate"], num["lon"],  # type: ignore[arg-type]
                         num["lat"], num["closing"], num["heading"], lane, g["occ"] == "1",  # type: ignore[arg-type]
-                        phase, pi, layout)
+                        phase, pi, layout, rates["accel"], rates["speed_rate"], rates["closing_rate"])
 
 
 def _digits(g: dict[str, str], k: str, layout: int) -> str:
@@ -240,16 +292,23 @@ def _digits(g: dict[str, str], k: str, layout: int) -> str:
     return f"{sign}{body}{UNITS_V1[k]}"
 
 
-def _compact(ints: dict[str, str], cats: dict[str, str], layout: int) -> str:
-    """A v3 (``layout`` 3) or v4 (4, with ``tx`` derived from lon and closing) record from its field texts."""
+def _compact(ints: dict[str, str], cats: dict[str, Any], layout: int, rates: dict[str, str] | None = None) -> str:
+    """A v3 (``layout`` 3), v4 (4, with ``tx`` derived from lon and closing) or v5 (5, v4 + ``rates``) record
+    from its field texts."""
+    if layout == 5:
+        if rates is None:
+            raise ValueError("a v5 record needs its rates (accel, speed_rate, closing_rate)")
+        return SCHEMA_V5.format(**ints, tx=crossing_tx(ints["lon"], ints["closing"]), **rates, **cats)
     if layout == 4:
         return SCHEMA_V4.format(**ints, tx=crossing_tx(ints["lon"], ints["closing"]), **cats)
     return SCHEMA_V3.format(**ints, **cats)
 
 
 def reencode(text: str, layout: int) -> str:
-    """The same record in ``layout`` (1: keyed v1/v2, 3: compact v3, 4: v3 + the derived ``tx``), digit for
-    digit; ``noise`` stays; v4's ``tx`` is computed from the digits (and dropped going back).
+    """The same record in ``layout`` (1: keyed v1/v2, 3: compact v3, 4: v3 + the derived ``tx``, 5: v4 + the
+    rates), digit for digit; ``noise`` stays; v4's ``tx`` is computed from the digits (and dropped going back).
+    A v5 record goes to any older layout by dropping its rates; no older record becomes v5 (the rates are
+    not in it: `ValueError`).
 
     Only the layout changes, never the content (up to the sign of a printed zero: v1's ``-0.00m`` comes back
     as ``+0.00m``): a v1 record's implausible value stays a number.
@@ -263,11 +322,14 @@ def reencode(text: str, layout: int) -> str:
     >>> reencode(r, 4)
     '200 -10 0 | 120 noise 398 3 -5 left 1 post closes'
     """
-    if layout not in (1, 3, 4):
-        raise ValueError(f"layout must be 1 (v1/v2), 3 (v3) or 4 (v4), got {layout}")
+    if layout not in (1, 3, 4, 5):
+        raise ValueError(f"layout must be 1 (v1/v2), 3 (v3), 4 (v4) or 5 (v5), got {layout}")
     src, m = _match(text)
     if src == layout:
         return text.strip()
+    if layout == 5:
+        raise ValueError(f"a v{'1/2' if src == 1 else src} record has no past-acceleration rates to re-encode as "
+                         f"v5; serialize the descriptors with SerializerConfig(version=5): {text[:120]!r}")
     g = m.groupdict()
     if layout >= 3:
         ints = {k: _digits(g, k, 1) for k in _FIELDS} if src == 1 else {k: g[k] for k in _FIELDS}
@@ -306,18 +368,18 @@ def mirror_record(text: str) -> str:
     """
     layout, m = _match(text)
     if layout < 3:
-        raise ValueError(f"mirror_record needs a compact (v3/v4) record, got layout {layout}: {text[:80]!r}")
+        raise ValueError(f"mirror_record needs a compact (v3/v4/v5) record, got layout {layout}: {text[:80]!r}")
     g = m.groupdict()
     ints = {k: str(-int(g[k])) if k in MIRRORED and g[k] != NOISE else g[k] for k in _FIELDS}
     cats = {"lane": MIRROR_LANE.get(g["lane"], g["lane"]), "occluded": g["occ"], "phase": g["phase"],
             "pi_pred": g["pi"]}
-    return _compact(ints, cats, layout)
+    return _compact(ints, cats, layout, {k: g[k] for k in RATE_FIELDS} if layout == 5 else None)
 
 
 #: Standard deviation of `jitter_record`'s noise per numeric field at scale 1, in v3's printed units
 #: (0.1 m/s, 1 cm, 1 cm/s, 0.1 m, 0.1 m, 0.1 m/s, 1°): a few printed steps, below the perception noise.
 JITTER_SD: dict[str, float] = {"speed": 1.0, "offset": 2.0, "lat_rate": 1.0, "lon": 3.0, "lat": 1.0,
-                               "closing": 2.0, "heading": 1.0}
+                               "closing": 2.0, "heading": 1.0, "accel": 1.0, "speed_rate": 2.0, "closing_rate": 2.0}
 
 
 def jitter_record(text: str, scale: float, rng: Any) -> str:
@@ -334,10 +396,13 @@ def jitter_record(text: str, scale: float, rng: Any) -> str:
     """
     layout, m = _match(text)
     if layout < 3:
-        raise ValueError(f"jitter_record needs a compact (v3/v4) record, got layout {layout}: {text[:80]!r}")
+        raise ValueError(f"jitter_record needs a compact (v3/v4/v5) record, got layout {layout}: {text[:80]!r}")
     if not (math.isfinite(scale) and scale >= 0):
         raise ValueError(f"jitter scale must be finite and >= 0, got {scale}")
     g = m.groupdict()
+    fields = _FIELDS + (RATE_FIELDS if layout == 5 else ())
     ints = {k: g[k] if g[k] == NOISE else str(int(g[k]) + int(np.rint(rng.normal(0.0, scale * JITTER_SD[k]))))
-            for k in _FIELDS}
-    return _compact(ints, {"lane": g["lane"], "occluded": g["occ"], "phase": g["phase"], "pi_pred": g["pi"]}, layout)
+            for k in fields}
+    rates = {k: ints.pop(k) for k in RATE_FIELDS} if layout == 5 else None
+    return _compact(ints, {"lane": g["lane"], "occluded": g["occ"], "phase": g["phase"], "pi_pred": g["pi"]}, layout,
+                    rates)

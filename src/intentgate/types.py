@@ -30,6 +30,10 @@ LANES: tuple[str, ...] = ("ego", "left", "right", "oncoming", "offroad", "unknow
 PHASES: tuple[str, ...] = ("pre", "during", "post")
 #: s, phase ``post`` lasts this long after t0 (docs/spec.md §2); the one definition every describer uses.
 POST_WINDOW_S = 3.0
+#: s, the past window over which every descriptor source measures the v5 rates (`AgentDescriptor.speed_rate`,
+#: `closing_rate`, `EgoState.accel`): long enough to average a few cycles of finite-difference noise, short
+#: enough to be the current manoeuvre (the scene-CV check of the cue, README "Measured", used 0.5 s).
+RATE_WINDOW_S = 0.5
 
 
 class DescriptorError(ValueError):
@@ -79,11 +83,17 @@ class AgentDescriptor:
     width: float = 1.8  # m
     history_s: float = 10.0  # s, how long the agent has been tracked (validity history)
     lateral_rate: float = 0.0  # m/s, relative lateral velocity, + = moving left (not serialized)
+    # Past-acceleration cues (serialized by v5 only; None = not known, e.g. a track younger than RATE_WINDOW_S):
+    speed_rate: float | None = None  # m/s², change of the agent's own speed over the past RATE_WINDOW_S
+    closing_rate: float | None = None  # m/s², change of closing_speed over the past RATE_WINDOW_S
 
     def __post_init__(self) -> None:
         for name in ("x", "y", "closing_speed", "heading_offset", "length", "width", "history_s",
                      "lateral_rate"):
             _finite(name, getattr(self, name))
+        for name in ("speed_rate", "closing_rate"):
+            if getattr(self, name) is not None:
+                _finite(name, getattr(self, name))
         if self.lane not in LANES:
             raise DescriptorError(f"lane must be one of {LANES}, got {self.lane!r}")
         if self.phase not in PHASES:
@@ -103,10 +113,13 @@ class EgoState:
     speed: float  # m/s, ego longitudinal speed
     lane_offset: float  # m, perceived lateral offset from the perceived lane centre, + left
     committed_lateral_rate: float  # m/s, lateral rate of the currently committed horizon, + left
+    accel: float | None = None  # m/s², change of speed over the past RATE_WINDOW_S (v5 only; None = not known)
 
     def __post_init__(self) -> None:
         for name in ("speed", "lane_offset", "committed_lateral_rate"):
             _finite(name, getattr(self, name))
+        if self.accel is not None:
+            _finite("accel", self.accel)
 
 
 @dataclass(frozen=True, slots=True)

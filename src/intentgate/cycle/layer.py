@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ExperimentConfig
+from ..config import ExperimentConfig, SerializerConfig
 from ..forecast import ego_forecast, forecast
 from ..gate import GateInput, gate_step, score
 from ..intent import IntentModel
@@ -160,6 +160,15 @@ class Perception:
     dists: tuple[IntentDistribution, ...]
 
 
+def model_serializer(model: object, cfg: SerializerConfig) -> SerializerConfig:
+    """The serializer the layer writes ``model``'s records with: the config's, except for a model that reads v5
+    records (an LM adapter of serializer v5, a cheap model fitted on ``record_v5``), which gets v5 with the
+    config's plausibility bounds: the past-acceleration rates are in no older record, so they cannot be
+    re-encoded into one the way an LM re-encodes v1/v2 records into its compact layout."""
+    wants_v5 = getattr(model, "record_layout", None) == 5 or getattr(model, "record_column", None) == "record_v5"
+    return dataclasses.replace(cfg, version=5) if wants_v5 and cfg.version != 5 else cfg
+
+
 def perceive(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: ExperimentConfig) -> Perception:
     """Carry → forecast → serialize → intent → calibrated distributions (no gate: the same for every gate)."""
     notes: list[str] = []
@@ -168,7 +177,8 @@ def perceive(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: Ex
     agents, memory, carry_notes = _carry(state, inp, cfg.runtime.agent_hold_s)
     notes += carry_notes
     modes = tuple(forecast(a, inp.ego, cfg.forecast) for a in agents)
-    records = tuple(serialize(a, inp.ego, m, cfg.serializer) for a, m in zip(agents, modes, strict=True))
+    ser = model_serializer(intent.model, cfg.serializer)
+    records = tuple(serialize(a, inp.ego, m, ser) for a, m in zip(agents, modes, strict=True))
     call: IntentCall | None = None
     fallback: FallbackReason | None = None
     dists: tuple[IntentDistribution, ...] = ()

@@ -39,6 +39,9 @@ class CycleState:
     lane_center: float = 0.0  # m, last valid perceived lane-centre position in the trusted frame
     committed_rate: float = 0.0  # m/s, lateral rate of the last committed horizon, + left
     cycles: int = 0  # cycles stepped
+    # (t s, speed m/s) of the executed ego at the starts of the cycles of the past `types.RATE_WINDOW_S`, oldest
+    # first: what `step.frame_input` measures the ego's v5 accel over
+    ego_speeds: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)

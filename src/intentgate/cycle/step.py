@@ -26,7 +26,7 @@ from collections.abc import Callable
 
 from ..config import ExperimentConfig
 from ..planner import plan
-from ..types import CommittedTrajectory, CycleInput, EgoSim, EgoState, PerceptionFrame, RiskState
+from ..types import RATE_WINDOW_S, CommittedTrajectory, CycleInput, EgoSim, EgoState, PerceptionFrame, RiskState
 from .arms import ArmSpec, get_arm
 from .envelope import envelope_check
 from .layer import DeadlineIntent, LayerOutput, layer_step
@@ -39,12 +39,37 @@ def frame_input(cycle: int, t: float, frame: PerceptionFrame, pose: EgoSim, stat
 
     A frame without a valid lane estimate keeps the last valid lane centre; agents are made
     ego-relative (their ``y`` is measured from the executed ego, not the nominal path); the ego's
-    committed lateral rate is the last committed horizon's.
+    committed lateral rate is the last committed horizon's; its accel (v5) is `ego_accel` of the executed
+    ego speeds in ``state``.
     """
     lane = frame.lane_center_offset if frame.lane_valid else state.lane_center
     agents = tuple(dataclasses.replace(a, y=a.y - pose.y) for a in frame.agents)
-    ego = EgoState(pose.speed, pose.y - lane, state.committed_rate)
+    ego = EgoState(pose.speed, pose.y - lane, state.committed_rate, ego_accel(state.ego_speeds, t, pose.speed))
     return CycleInput(cycle, t, ego, agents, lane, frame.lane_valid, pose)
+
+
+def ego_accel(past: tuple[tuple[float, float], ...], t: float, speed: float) -> float | None:
+    """m/s², change of the ego speed over the past `RATE_WINDOW_S`: ``(speed - v) / (t - t_v)`` with ``(t_v, v)``
+    the newest of the ``past`` (t s, speed m/s) samples at least the window old; None when none is (the
+    first cycles of a replay).
+
+    >>> ego_accel(((0.0, 20.0), (0.1, 20.1)), 0.5, 20.5)
+    1.0
+    >>> ego_accel(((0.1, 20.0),), 0.5, 20.0) is None
+    True
+    """
+    old = [s for s in past if t - s[0] >= RATE_WINDOW_S - 1e-9]
+    if not old:
+        return None
+    t_v, v = old[-1]
+    return (speed - v) / (t - t_v)
+
+
+def _keep_speeds(past: tuple[tuple[float, float], ...], t: float, speed: float) -> tuple[tuple[float, float], ...]:
+    """``past`` plus this cycle's sample, less the samples a later cycle can no longer use."""
+    kept = past + ((t, speed),)
+    old = [i for i, s in enumerate(kept) if t - s[0] >= RATE_WINDOW_S - 1e-9]
+    return kept[old[-1]:] if old else kept
 
 
 def cycle_step(state: CycleState, inp: CycleInput, arm: str | ArmSpec, cfg: ExperimentConfig,
@@ -88,7 +113,8 @@ def cycle_step(state: CycleState, inp: CycleInput, arm: str | ArmSpec, cfg: Expe
     reject = spec.envelope and envelope_check(traj, _envelope_risk(spec, out), cfg.envelope)
     envelope_ms = (clock() - t_env) * 1e3
     record = DecisionRecord(LogRisk.of(out.decision if out is not None else None), gated, reject, rounded)
-    new = CycleState(layer_state, inp.lane_center_offset, traj.lateral_rate, state.cycles + 1)
+    new = CycleState(layer_state, inp.lane_center_offset, traj.lateral_rate, state.cycles + 1,
+                     _keep_speeds(state.ego_speeds, inp.t, pose.speed))
     return new, CycleOutcome(inp.cycle, inp.t, spec.name, out, traj, record, compute_ms, envelope_ms)
 
 

@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 from intentgate.config import ForecastConfig, Hashable
 from intentgate.types import POST_WINDOW_S
 
-#: Version of the windows.parquet schema; bump when a column changes meaning.
-SCHEMA_VERSION = "1.0"
+#: Version of the windows.parquet schema; bump the major part when a column changes meaning, the minor part when
+#: columns are added (1.1: record_v5, speed_rate, closing_rate, ego_accel appended).
+SCHEMA_VERSION = "1.1"
 
 
 @dataclass(frozen=True, slots=True)

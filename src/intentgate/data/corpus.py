@@ -18,6 +18,7 @@ Nothing engine- or time-dependent is written, so both engines give byte-identica
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -51,6 +52,9 @@ WINDOW_COLUMNS: tuple[tuple[str, str], ...] = (
     ("lateral_rate", "float64"), ("history_s", "float64"), ("lane", "string"), ("phase", "string"),
     ("pi_pred", "string"), ("occluded", "bool"), ("ego_speed", "float64"), ("ego_lane_offset", "float64"),
     ("ego_lat_rate", "float64"),
+    # v5 (appended, so the older columns keep their positions): the v5 record and its past-acceleration cues,
+    # m/s² over the past RATE_WINDOW_S, NaN where not known
+    ("record_v5", "string"), ("speed_rate", "float64"), ("closing_rate", "float64"), ("ego_accel", "float64"),
 )
 INTERACTION_COLUMNS: tuple[tuple[str, str], ...] = (
     ("source", "string"), ("scene_id", "string"), ("agent_id", "string"), ("kind", "string"),
@@ -58,6 +62,7 @@ INTERACTION_COLUMNS: tuple[tuple[str, str], ...] = (
 )
 ENGINES: tuple[str, ...] = ("local", "ray")
 _SER_V1, _SER_V2 = SerializerConfig(version=1), SerializerConfig(version=2)
+_SER_V5 = SerializerConfig(version=5)
 
 
 class CorpusError(RuntimeError):
@@ -116,6 +121,10 @@ def window_kinematics(scene: Scene, f: SceneFeatures, paths: EgoLanePaths, i: in
     return _window_kinematics(f, i, k, obs, paths, xy, position_speed(tr, cfg.scene), cfg)
 
 
+def _nan(v: float | None) -> float:
+    return math.nan if v is None else v
+
+
 def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
                                                                                  dict[str, int]]:
     """Labelled windows of one scene (docs/spec.md §3): every ``window_step_s`` for every described agent.
@@ -159,7 +168,8 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
                          serialize(agent, ego, pi, _SER_V1), serialize(agent, ego, pi, _SER_V2),
                          agent.x, agent.y, agent.closing_speed, agent.heading_offset, agent.lateral_rate,
                          agent.history_s, agent.lane, agent.phase, pi, agent.occluded, ego.speed,
-                         ego.lane_offset, ego.committed_lateral_rate))
+                         ego.lane_offset, ego.committed_lateral_rate, serialize(agent, ego, pi, _SER_V5),
+                         _nan(agent.speed_rate), _nan(agent.closing_rate), _nan(ego.accel)))
     repaired = scene.ego.velocity_repaired + sum(a.velocity_repaired for a in scene.agents)
     return rows, {"truncated": truncated, "velocities_repaired": int(repaired),
                   "library_warnings": int(getattr(scene, "library_warnings", 0))}

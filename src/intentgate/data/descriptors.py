@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from intentgate.forecast import forecast
-from intentgate.types import LANES, AgentDescriptor, EgoState
+from intentgate.types import LANES, RATE_WINDOW_S, AgentDescriptor, EgoState
 
 from .config import CorpusConfig, DescriptorConfig
 from .scene import Scene, Track, wrap_angle
@@ -104,6 +104,31 @@ class SceneFeatures:
     ego_lane_offset: np.ndarray  # (T,) m, + left of the ego lane centre
     ego_lat_rate: np.ndarray  # (T,) m/s, lateral rate relative to the ego lane, + left
     ego_length: float  # m
+    # v5 past-acceleration cues: finite differences over the past RATE_WINDOW_S (`rate_lag` steps), NaN = not known
+    speed_rate: np.ndarray  # (A, T) m/s², change of `speed` over the window; NaN unless the agent was present
+    #                         at the window start and its history at this cycle covers the window
+    closing_rate: np.ndarray  # (A, T) m/s², change of `closing` over the window; NaN as speed_rate
+    ego_accel: np.ndarray  # (T,) m/s², change of `ego_speed` over the window; NaN unless the ego is valid at both ends
+
+
+def rate_lag(dt: float) -> int:
+    """Steps of the v5 rate window: ``round(RATE_WINDOW_S / dt)``, at least one.
+
+    >>> rate_lag(0.1)
+    5
+    """
+    return max(1, int(round(RATE_WINDOW_S / dt)))
+
+
+def past_rate(v: np.ndarray, ok_then: np.ndarray, ok_now: np.ndarray, dt: float) -> np.ndarray:
+    """``(v[..., k] - v[..., k - lag]) / (lag * dt)`` along the last axis where ``k >= lag``, ``ok_then[..., k - lag]``
+    and ``ok_now[..., k]``; NaN elsewhere (`rate_lag` steps)."""
+    lag = rate_lag(dt)
+    out = np.full(v.shape, np.nan)
+    if v.shape[-1] > lag:
+        ok = ok_then[..., :-lag] & ok_now[..., lag:]
+        out[..., lag:] = np.where(ok, (v[..., lag:] - v[..., :-lag]) / (lag * dt), np.nan)
+    return out
 
 
 def held_state(tr: Track, dt: float, hold_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -212,10 +237,19 @@ def scene_features(scene: Scene, cfg: CorpusConfig) -> SceneFeatures:
                 last_end = k  # t0: the extents stop overlapping (the rear edge clears the ego plane)
             if k - last_end < post_steps:
                 phase[i, k] = PHASE_POST
+    ego_speed = np.hypot(ev[:, 0], ev[:, 1])
+    covered = out["history"] >= RATE_WINDOW_S - 1e-9  # the track's own history spans the rate window
     return SceneFeatures(tuple(t.track_id for t in tracks), lengths, widths, present, observed,
                          out["x"], out["y"], out["rng"], out["closing"], out["heading_offset"],
                          out["lateral_rate"], lane, out["road_lat"], out["speed"], out["history"], phase,
-                         overlap, ego_ok, np.hypot(ev[:, 0], ev[:, 1]), ego_off, ego_lat, ego.length)
+                         overlap, ego_ok, ego_speed, ego_off, ego_lat, ego.length,
+                         past_rate(out["speed"], present, covered, dt),
+                         past_rate(out["closing"], present, covered, dt),
+                         past_rate(ego_speed, ego_ok, ego_ok, dt))
+
+
+def _known(v: float) -> float | None:
+    return None if math.isnan(v) else float(v)
 
 
 def describe(f: SceneFeatures, i: int, k: int, cfg: CorpusConfig) -> tuple[AgentDescriptor, EgoState, str]:
@@ -226,6 +260,8 @@ def describe(f: SceneFeatures, i: int, k: int, cfg: CorpusConfig) -> tuple[Agent
         agent_id=f.agent_ids[i], x=float(f.x[i, k]), y=float(f.y[i, k]), closing_speed=float(f.closing[i, k]),
         heading_offset=float(f.heading_offset[i, k]), lane=LANES[int(f.lane[i, k])],
         occluded=not bool(f.observed[i, k]), phase=PHASES[int(f.phase[i, k])], length=float(f.lengths[i]),
-        width=float(f.widths[i]), history_s=float(f.history[i, k]), lateral_rate=float(f.lateral_rate[i, k]))
-    ego = EgoState(float(f.ego_speed[k]), float(f.ego_lane_offset[k]), float(f.ego_lat_rate[k]))
+        width=float(f.widths[i]), history_s=float(f.history[i, k]), lateral_rate=float(f.lateral_rate[i, k]),
+        speed_rate=_known(f.speed_rate[i, k]), closing_rate=_known(f.closing_rate[i, k]))
+    ego = EgoState(float(f.ego_speed[k]), float(f.ego_lane_offset[k]), float(f.ego_lat_rate[k]),
+                   accel=_known(f.ego_accel[k]))
     return agent, ego, forecast(agent, ego, cfg.descriptors.forecast)

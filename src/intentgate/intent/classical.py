@@ -11,10 +11,15 @@ model, or one fitted on a corpus's train split when created with ``corpus=``).
 ...        "closing=+0.2m/s heading=+0deg lane=ego occluded=0 phase=pre | pi_pred=closes_gap")
 >>> features([rec]).shape == (1, len(FEATURE_NAMES))
 True
+
+v5 records (`intentgate.serialize`, the past-acceleration rates) give `FEATURE_NAMES_V5`: the same vector plus
+each rate (0 where ``noise``) and its ``noise`` indicator. A model reads one layout family: v5 records, or
+records without rates; a fitted model refuses the other (`ClassicalIntentModel.logits`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
@@ -34,6 +39,15 @@ _NUM = ("ego_speed", "ego_offset", "ego_lat_rate", "lon", "lat", "closing", "hea
         "abs_lat", "ttc_inv", "lon_noise", "lat_noise", "closing_noise", "occluded")
 FEATURE_NAMES: tuple[str, ...] = _NUM + tuple(f"lane={v}" for v in LANES) + \
     tuple(f"phase={v}" for v in PHASES) + tuple(f"pi_pred={v}" for v in MODES)
+#: The v5 rates' columns: each rate in m/s² (0 where ``noise``) and its ``noise`` indicator.
+RATE_FEATURES: tuple[str, ...] = ("ego_accel", "speed_rate", "closing_rate", "ego_accel_noise", "speed_rate_noise",
+                                  "closing_rate_noise")
+FEATURE_NAMES_V5: tuple[str, ...] = FEATURE_NAMES + RATE_FEATURES
+
+
+def feature_names(record_column: str) -> tuple[str, ...]:
+    """The feature vector of a model that reads ``record_column``: `FEATURE_NAMES_V5` for ``record_v5``."""
+    return FEATURE_NAMES_V5 if record_column == "record_v5" else FEATURE_NAMES
 #: File names inside a classical model directory.
 MODEL_JSON = "classical.json"
 MODEL_PICKLE = "classical_hgb.pkl"
@@ -52,12 +66,24 @@ def _one_openmp_thread() -> Any:
 
 
 def features(records: Sequence[str]) -> np.ndarray:
-    """(n, len(FEATURE_NAMES)) float64 descriptor vectors; ``noise`` fields → 0 plus an indicator."""
-    out = np.zeros((len(records), len(FEATURE_NAMES)), dtype=np.float64)
-    col = {n: i for i, n in enumerate(FEATURE_NAMES)}
-    for i, rec in enumerate(records):
-        r = parse_record(rec)
+    """(n, len(FEATURE_NAMES)) float64 descriptor vectors, (n, len(FEATURE_NAMES_V5)) for v5 records;
+    ``noise`` fields → 0 plus an indicator. v5 records mixed with others raise `ValueError`."""
+    parsed = [parse_record(rec) for rec in records]
+    v5 = {r.layout == 5 for r in parsed}
+    if len(v5) > 1:
+        raise ValueError("records mix v5 (with past-acceleration rates) and older layouts: one feature set each")
+    names = FEATURE_NAMES_V5 if v5 == {True} else FEATURE_NAMES
+    out = np.zeros((len(records), len(names)), dtype=np.float64)
+    col = {n: i for i, n in enumerate(names)}
+    for i, r in enumerate(parsed):
         row = out[i]
+        if r.layout == 5:
+            for name, v in (("ego_accel", r.ego_accel), ("speed_rate", r.speed_rate),
+                            ("closing_rate", r.closing_rate)):
+                if v is None:
+                    row[col[f"{name}_noise"]] = 1.0
+                else:
+                    row[col[name]] = v
         row[col["ego_speed"]] = r.ego_speed
         row[col["ego_offset"]] = r.ego_offset
         row[col["ego_lat_rate"]] = r.ego_lat_rate
@@ -152,7 +178,11 @@ class ClassicalIntentModel:
         """(n, 5) float64 logits (log-probabilities up to a per-row constant)."""
         if len(records) == 0:
             return np.zeros((0, len(LABELS)))
-        xs = (features(records) - self.mean) / self.scale
+        x = features(records)
+        if x.shape[1] != len(self.mean):
+            raise ValueError(f"{self.model_id} was fitted on {self.config.record_column} ({len(self.mean)} features); "
+                             f"these records give {x.shape[1]} (a v5 record carries rates, older ones do not)")
+        xs = (x - self.mean) / self.scale
         if self.coef is not None:
             return xs @ self.coef.T + self.intercept
         p = np.full((len(records), len(LABELS)), 1e-12)
@@ -165,7 +195,7 @@ class ClassicalIntentModel:
         d = Path(path)
         d.mkdir(parents=True, exist_ok=True)
         blob = {"config": asdict(self.config), "config_hash": content_hash(self.config),
-                "features": list(FEATURE_NAMES), "labels": list(LABELS), "tau": self.tau,
+                "features": list(feature_names(self.config.record_column)), "labels": list(LABELS), "tau": self.tau,
                 "mean": self.mean.tolist(), "scale": self.scale.tolist(),
                 "coef": None if self.coef is None else self.coef.tolist(),
                 "intercept": None if self.intercept is None else self.intercept.tolist(),
@@ -187,9 +217,9 @@ class ClassicalIntentModel:
             blob = json.loads(f.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"classical model {f} is corrupt: {exc}") from exc
-        if tuple(blob["features"]) != FEATURE_NAMES or tuple(blob["labels"]) != LABELS:
-            raise ValueError(f"classical model {f} was fitted on another feature set or label order")
         cfg = ClassicalConfig(**blob["config"])
+        if tuple(blob["features"]) != feature_names(cfg.record_column) or tuple(blob["labels"]) != LABELS:
+            raise ValueError(f"classical model {f} was fitted on another feature set or label order")
         if content_hash(cfg) != blob["config_hash"]:
             raise ValueError(f"classical model {f}: config hash mismatch (edited or corrupt)")
         est = None
@@ -329,9 +359,29 @@ def default_gbm_path() -> Path | None:
     return p if (p / MODEL_JSON).is_file() else None
 
 
-def _gbm_factory(path: str | os.PathLike[str] | None = None,
-                 corpus: str | os.PathLike[str] | None = None) -> ClassicalIntentModel:
-    """``gbm``: a saved hgb model (``path``), else one fitted now on ``corpus`` (train; τ on val)."""
+#: The cheap models a ``NAME@COLUMN`` spec may name (`cheap_spec`).
+CHEAP_MODELS: tuple[str, ...] = ("gbm", "classical", "gbm+logreg")
+
+
+def cheap_spec(spec: str) -> tuple[str, str | None]:
+    """A cheap model's CLI name and the record column it reads: ``gbm`` → ``("gbm", None)`` (its default
+    column), ``gbm@record_v5`` → ``("gbm", "record_v5")`` (e.g. the v5 records, with the rates).
+
+    >>> cheap_spec("gbm+logreg@record_v5"), cheap_spec("classical")
+    (('gbm+logreg', 'record_v5'), ('classical', None))
+    """
+    from .lmconfig import RECORD_COLUMNS
+
+    name, at, col = spec.partition("@")
+    if name not in CHEAP_MODELS or (at and col not in RECORD_COLUMNS):
+        raise ValueError(f"{spec!r}: expected one of {CHEAP_MODELS}, optionally @ one of {tuple(RECORD_COLUMNS)}")
+    return name, (col if at else None)
+
+
+def _gbm_factory(path: str | os.PathLike[str] | None = None, corpus: str | os.PathLike[str] | None = None,
+                 record_column: str | None = None) -> ClassicalIntentModel:
+    """``gbm``: a saved hgb model (``path``), else one fitted now on ``corpus`` (train; τ on val), reading
+    ``record_column`` (default: `GBM_CONFIG`'s)."""
     if path is None and corpus is None:
         path = default_gbm_path()
     if path is not None:
@@ -342,7 +392,8 @@ def _gbm_factory(path: str | os.PathLike[str] | None = None,
     if corpus is None:
         raise FileNotFoundError("no gradient-boosting model shipped: pass corpus= to fit one, or save one with "
                                 "`intentgate intent classical --kind hgb --corpus C --out DIR`")
-    return fit_on_corpus(corpus, GBM_CONFIG, name="gbm")[0]
+    cfg = GBM_CONFIG if record_column is None else dataclasses.replace(GBM_CONFIG, record_column=record_column)
+    return fit_on_corpus(corpus, cfg, name="gbm")[0]
 
 
 def log_softmax(z: np.ndarray) -> np.ndarray:
@@ -405,18 +456,28 @@ def blend_heldout(parts: Sequence[Sequence[Any]]) -> list[Any]:
     return out
 
 
-def _blend_factory(corpus: str | os.PathLike[str] | None = None) -> BlendIntentModel:
-    """``gbm+logreg``: `BLEND_CONFIGS` fitted now on ``corpus``'s train split, τ on its val split."""
+def blend_configs(record_column: str | None = None) -> tuple[ClassicalConfig, ...]:
+    """`BLEND_CONFIGS`, each reading ``record_column`` (None: as they are)."""
+    if record_column is None:
+        return BLEND_CONFIGS
+    return tuple(dataclasses.replace(c, record_column=record_column) for c in BLEND_CONFIGS)
+
+
+def _blend_factory(corpus: str | os.PathLike[str] | None = None,
+                   record_column: str | None = None) -> BlendIntentModel:
+    """``gbm+logreg``: `BLEND_CONFIGS` fitted now on ``corpus``'s train split, τ on its val split, reading
+    ``record_column`` (default: theirs)."""
     from .calibration import fit_temperature
     from .train import load_split
 
     if corpus is None:
         raise ValueError("gbm+logreg is fitted on a corpus: pass corpus=")
-    col = BLEND_CONFIGS[0].record_column
+    configs = blend_configs(record_column)
+    col = configs[0].record_column
     tr, val = load_split(corpus, "train", col), load_split(corpus, "val", col)
     if len(tr.records) == 0 or len(val.records) == 0:
         raise ValueError(f"corpus {corpus}: the train or val split is empty")
-    m = BlendIntentModel.fit(tr.records, tr.labels)
+    m = BlendIntentModel.fit(tr.records, tr.labels, configs)
     m.tau = fit_temperature(m.logits(val.records), val.labels).tau
     return m
 

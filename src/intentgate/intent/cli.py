@@ -47,11 +47,12 @@ def register(subparsers: Any) -> None:
     t.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default: {tc.learning_rate})")
     t.add_argument("--max-train-windows", type=int, default=None,
                    help="subsample the train split to N windows (default: all)")
-    t.add_argument("--preset", default="v1", choices=("v1", "v3", "v4"),
+    t.add_argument("--preset", default="v1", choices=("v1", "v3", "v4", "v5"),
                    help="v1: record_v1 + the v1 prompt; v3: compact record_v3 + its prompt; v4: record_v4 (v3 + "
-                        "the derived crossing time) + the v3 prompt (default: %(default)s)")
+                        "the derived crossing time) + the v3 prompt; v5: record_v5 (v4 + the past-acceleration "
+                        "rates; a corpus built with them) + the v3 prompt (default: %(default)s)")
     t.add_argument("--record-column", default=None,
-                   help="record_v1, record_v2, record_v3 or record_v4 (default: the preset's, "
+                   help="record_v1 … record_v5 (default: the preset's, "
                         f"{tc.record_column} for v1)")
     t.add_argument("--seed", type=int, default=None, help=f"data order, LoRA init, dropout (default: {tc.seed})")
     t.add_argument("--warmup-steps", type=int, default=None, help=f"LR warm-up steps (default: {tc.warmup_steps})")
@@ -130,7 +131,9 @@ def register(subparsers: Any) -> None:
                         "the k-th adapter for the k-th lm")
     e.add_argument("--model", action="append", default=None,
                    help="registered intent model, repeatable for a side-by-side table: lm (default), gbm, "
-                        "classical, gbm+logreg (their blend, fitted now on the corpus train split), heuristic")
+                        "classical, gbm+logreg (their blend, fitted now on the corpus train split), heuristic; a "
+                        "cheap model as NAME@COLUMN reads that record column, fitted now (e.g. gbm@record_v5: the "
+                        "v5 records, with the past-acceleration rates)")
     e.add_argument("--classical", default=None, help="classical model dir (default: the shipped logreg)")
     e.add_argument("--gbm", default=None, help="saved gbm dir (default: fitted now on the corpus train split)")
     e.add_argument("--runtime", default="auto", choices=("auto", "torch", "ort", "ort-int8"),
@@ -146,9 +149,10 @@ def register(subparsers: Any) -> None:
     v = sub.add_parser("cv", help="grouped cross-validation (by scene, or leave one dataset out) of the cheap "
                                   "models and, with --model lm, of an adapter's training recipe (hours)")
     v.add_argument("--corpus", required=True, help="corpus directory")
-    v.add_argument("--model", action="append", default=None, choices=("gbm", "classical", "gbm+logreg", "lm"),
+    v.add_argument("--model", action="append", default=None, type=_cv_model,
                    help="repeatable (default: gbm and classical); gbm+logreg blends the two on the same folds; "
-                        "lm retrains --adapter's recipe on every fold")
+                        "lm retrains --adapter's recipe on every fold; a cheap model as NAME@COLUMN reads that "
+                        "record column (e.g. gbm@record_v5) and is paired with NAME")
     v.add_argument("--adapter", action="append", default=None,
                    help="lm: adapter whose training config each fold trains (default: the shipped adapter); "
                         "repeatable, one --out each: the recipes are compared on the same folds")
@@ -388,6 +392,16 @@ def _make_model(name: str, args: argparse.Namespace, adapter: str | None = None)
         col = read_adapter_meta(path)["config"]["record_column"] if path else "record_v1"
         model = create_model("lm", adapter=path, base=args.base, runtime=getattr(args, "runtime", "auto"))
         return model, str(path) if path else "none", col
+    if "@" in name:  # a cheap model on another record column, fitted now on the corpus train split
+        from .classical import ClassicalConfig, cheap_spec, fit_on_corpus
+
+        kind, at = cheap_spec(name)
+        col = at or "record_v1"  # "@" in the name: cheap_spec returned its column
+        if kind in ("gbm", "gbm+logreg"):
+            m = create_model(kind, corpus=args.corpus, record_column=col)
+        else:
+            m = fit_on_corpus(args.corpus, ClassicalConfig(record_column=col), name="classical")[0]
+        return m, f"fitted on the train split of {args.corpus}", col
     if name in ("classical", "gbm"):
         from .classical import ClassicalIntentModel, default_classical_path
 
@@ -486,8 +500,20 @@ def _fmt3(v: float | None) -> str:
     return f"{v:>6.3f}" if v is not None else f"{'-':>6}"
 
 
+def _cv_model(spec: str) -> str:
+    """argparse type of `intent cv --model`: lm, or a cheap model (`classical.cheap_spec`)."""
+    from .classical import cheap_spec
+
+    if spec != "lm":
+        try:
+            cheap_spec(spec)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return spec
+
+
 def cmd_cv(args: argparse.Namespace) -> int:
-    from .classical import BLEND_CONFIGS, GBM_CONFIG, ClassicalConfig, blend_heldout, grouped_cv_heldout
+    from .classical import GBM_CONFIG, ClassicalConfig, blend_configs, blend_heldout, cheap_spec, grouped_cv_heldout
     from .cv import cv_rows, paired_accuracy
 
     cfgs = {"gbm": GBM_CONFIG, "classical": ClassicalConfig()}
@@ -513,8 +539,12 @@ def cmd_cv(args: argparse.Namespace) -> int:
 
     for name in names:
         if name != "lm":
-            scores[name] = blend_heldout([heldout(c) for c in BLEND_CONFIGS]) if name == "gbm+logreg" \
-                else heldout(cfgs[name])
+            kind, col = cheap_spec(name)
+            if kind == "gbm+logreg":
+                scores[name] = blend_heldout([heldout(c) for c in blend_configs(col)])
+            else:
+                c = cfgs[kind]
+                scores[name] = heldout(c if col is None else dataclasses.replace(c, record_column=col))
             res[name] = cv_rows(scores[name], args.by)
     for name, rows in res.items():
         print(cv_line(name, args.by, rows))
@@ -522,6 +552,11 @@ def cmd_cv(args: argparse.Namespace) -> int:
     lm_names = [n for n, _, _ in lms]
     for i, a in enumerate(lm_names):  # what each recipe adds over the cheap models and the later recipes
         for b in [n for n in scores if n not in lm_names] + lm_names[i + 1:]:
+            paired[f"{a}-{b}"] = p = paired_accuracy(scores[a], scores[b])
+            print(paired_line(a, b, p))
+    for a in [n for n in scores if "@" in n]:  # a cheap model on another record column against its default
+        b = a.partition("@")[0]
+        if b in scores:
             paired[f"{a}-{b}"] = p = paired_accuracy(scores[a], scores[b])
             print(paired_line(a, b, p))
     if args.png:
@@ -643,16 +678,19 @@ def cmd_classical(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bench_records(corpus: str | None, agents: int, calls: int) -> list[list[str]]:
-    """``calls`` cycles of ``agents`` records: real same-cycle agents from the corpus, else synthetic."""
+def _bench_records(corpus: str | None, agents: int, calls: int, column: str = "record_v1") -> list[list[str]]:
+    """``calls`` cycles of ``agents`` records: real same-cycle agents from the corpus, else synthetic; the
+    records of ``column`` (record_v1 or record_v5: the same descriptors, the same cycles either way)."""
+    if column not in ("record_v1", "record_v5"):
+        raise ValueError(f"bench records are record_v1 or record_v5, got {column!r}")
     if corpus:
         import pyarrow.parquet as pq
 
         from .train import corpus_file
 
-        t = pq.read_table(corpus_file(corpus), columns=["scene_id", "t", "record_v1"]).to_pydict()
+        t = pq.read_table(corpus_file(corpus), columns=["scene_id", "t", column]).to_pydict()
         groups: dict[tuple[str, float], list[str]] = {}
-        for s, tt, r in zip(t["scene_id"], t["t"], t["record_v1"], strict=True):
+        for s, tt, r in zip(t["scene_id"], t["t"], t[column], strict=True):
             groups.setdefault((str(s), float(tt)), []).append(r)
         full = [g[:agents] for g in groups.values() if len(g) >= agents]
         if full:
@@ -661,17 +699,19 @@ def _bench_records(corpus: str | None, agents: int, calls: int) -> list[list[str
     from ..serialize import serialize
     from ..types import AgentDescriptor, EgoState
 
-    rng = np.random.default_rng(0)
+    rng, rates = np.random.default_rng(0), np.random.default_rng(1)  # v1 records as before the rates existed
+    ser = SerializerConfig(version=5 if column == "record_v5" else 1)
     out = []
     for _ in range(calls):
-        ego = EgoState(float(rng.uniform(5, 25)), float(rng.normal(0, 0.3)), 0.0)
+        ego = EgoState(float(rng.uniform(5, 25)), float(rng.normal(0, 0.3)), 0.0, float(rates.normal(0, 1)))
         cyc = []
         for j in range(agents):
             a = AgentDescriptor(str(j), float(rng.uniform(-30, 60)), float(rng.normal(0, 4)),
                                 float(rng.normal(0, 5)), float(rng.normal(0, 10)),
                                 str(rng.choice(["ego", "left", "right", "oncoming"])), False,
-                                str(rng.choice(["pre", "during", "post"])))
-            cyc.append(serialize(a, ego, "ambiguous", SerializerConfig(version=1)))
+                                str(rng.choice(["pre", "during", "post"])), speed_rate=float(rates.normal(0, 1)),
+                                closing_rate=float(rates.normal(0, 1)))
+            cyc.append(serialize(a, ego, "ambiguous", ser))
         out.append(cyc)
     return out
 
@@ -684,12 +724,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     model = LMIntentModel(adapter=adapter, base=args.base,
                           options=LMOptions(dtype=args.dtype, int8=args.int8, runtime=args.runtime))
     load_s = time.perf_counter() - t0
-    cycles = _bench_records(args.corpus, args.agents, args.calls)
+    # a v5 adapter reads the rates, which no v1 record carries: its cycles are the v5 records of the same
+    # descriptors; the naive baseline reads v1 records either way
+    naive_cycles = _bench_records(args.corpus, args.agents, args.calls)
+    cycles = _bench_records(args.corpus, args.agents, args.calls, "record_v5") if model.record_layout == 5 \
+        else naive_cycles
     per_rec, per_cycle = zip(*(model.tokens_per_record(c) for c in cycles), strict=True)
     from .lm import encode_records
 
-    naive_tokens = float(np.mean([len(e) + len(model._prefix_ids)
-                                  for e in encode_records(model.tokenizer, cycles[0], model.prompt, check=False)]))
+    naive_tokens = float(np.mean([len(e) + len(model._prefix_ids) for e in
+                                  encode_records(model.tokenizer, naive_cycles[0], model.prompt, check=False)]))
     for c in cycles[:3]:  # warm-up
         model.logits(c)
     ms = []
@@ -698,7 +742,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         model.logits(c)
         ms.append((time.perf_counter() - t) * 1e3)
     naive = []
-    for c in cycles[: max(1, args.naive_calls)]:
+    for c in naive_cycles[: max(1, args.naive_calls)]:
         t = time.perf_counter()
         model.logits_naive(c)
         naive.append((time.perf_counter() - t) * 1e3)

@@ -24,8 +24,9 @@ from ..types import LABELS
 
 #: Registered name of the embedded default base model.
 DEFAULT_BASE = "smollm2-135m-instruct"
-#: Corpus record column → serializer version that wrote it (v3 and v4 are derived from v2 at read time).
-RECORD_COLUMNS: dict[str, int] = {"record_v1": 1, "record_v2": 2, "record_v3": 3, "record_v4": 4}
+#: Corpus record column → serializer version that wrote it (v3 and v4 are derived from v2 at read time; v5
+#: carries the past-acceleration rates, which only a corpus built with them has).
+RECORD_COLUMNS: dict[str, int] = {"record_v1": 1, "record_v2": 2, "record_v3": 3, "record_v4": 4, "record_v5": 5}
 
 
 def column_serializer(column: str) -> SerializerConfig:
@@ -133,7 +134,7 @@ class TrainConfig:
             raise ValueError(f"ema must be in [0, 1), got {self.ema}")
         for name in ("jitter", "mirror"):
             if getattr(self, name) and column_serializer(self.record_column).version < 3:
-                raise ValueError(f"{name} needs compact records (record_v3/record_v4), got {self.record_column!r}")
+                raise ValueError(f"{name} needs compact records (record_v3/v4/v5), got {self.record_column!r}")
         if self.loss not in ("label", "vocab"):
             raise ValueError(f"loss must be 'label' or 'vocab', got {self.loss!r}")
         if self.class_weighting not in ("none", "sqrt_inv"):
@@ -187,5 +188,7 @@ ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0, "jitter": 0.
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")
 #: The v4 preset: v3's recipe on v4 records (v3 + the derived crossing time ``tx``).
 TRAIN_V4 = dataclasses.replace(TRAIN_V3, record_column="record_v4")
+#: The v5 preset: v4's recipe on v5 records (v4 + the past-acceleration rates).
+TRAIN_V5 = dataclasses.replace(TRAIN_V3, record_column="record_v5")
 #: ``intent train --preset`` name → its TrainConfig.
-TRAIN_PRESETS: dict[str, TrainConfig] = {"v1": TrainConfig(), "v3": TRAIN_V3, "v4": TRAIN_V4}
+TRAIN_PRESETS: dict[str, TrainConfig] = {"v1": TrainConfig(), "v3": TRAIN_V3, "v4": TRAIN_V4, "v5": TRAIN_V5}

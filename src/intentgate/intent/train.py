@@ -149,9 +149,17 @@ def read_records(corpus: str | os.PathLike[str], column: str, extra: Sequence[st
 
 
 def load_split(corpus: str | os.PathLike[str], split: str = "train", column: str = "record_v1") -> Split:
-    """Read one split (``train``, ``val`` or ``all``) of the corpus; unknown labels raise."""
+    """Read one split (``train``, ``val`` or ``all``) of the corpus; unknown labels raise, and so does ``record_v5``
+    on a corpus built before v5."""
     if split not in ("train", "val", "all"):
         raise ValueError(f"split must be train, val or all, got {split!r}")
+    if column == "record_v5":  # v5's rate cues are not in the older columns: it cannot be derived like v3 / v4
+        import pyarrow.parquet as pq
+
+        f = corpus_file(corpus)
+        if column not in pq.read_schema(f).names:
+            raise ValueError(f"corpus {f} predates record_v5 (it has no record_v5 column, and v5 cannot be "
+                             "derived from the older records); rebuild it with `intentgate corpus build`")
     cols = read_records(corpus, column, extra=("source", "scene_id", "split", "label"))
     f = corpus_file(corpus)
     keep = [i for i, s in enumerate(cols["split"]) if split == "all" or s == split]

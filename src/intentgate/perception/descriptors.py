@@ -9,7 +9,17 @@ centre; the inner corner (centre half a width further out) when the outer side i
 border. A box whose bottom edge spans the lane centre is ahead of the ego: its bottom centre is used.
 Closing speed is a least-squares slope over ``rate_window_s`` of the track's history; the lateral rate
 a Theil-Sen slope (median of pairwise slopes) over the longer ``lateral_rate_window_s``, since monocular
-lateral positions jitter with the box edges. The lane comes from the fitted boundaries at the agent
+lateral positions jitter with the box edges. The v5 past-acceleration cues are Theil-Sen slopes over the past
+`RATE_WINDOW_S` (the one window of every descriptor source, so not a config field): ``closing_rate`` of the
+track's closing-speed history, ``speed_rate`` of its own-speed history, the agent's longitudinal ground speed
+``|ego_speed_mps - closing|`` (the estimate the oncoming test uses; monocular video has no odometry, so the
+nominal ego speed is taken as constant and ``speed_rate`` is ``-closing_rate`` for an agent moving with the
+ego, ``+closing_rate`` for an oncoming one). Only closing speeds fitted over the full ``rate_window_s`` enter
+that history, and both rates are None (not known) until it spans `RATE_WINDOW_S` with at least
+`MIN_PAST_RATE_SAMPLES` samples in it: a track's rates are known from an age of ``rate_window_s`` +
+`RATE_WINDOW_S` (1.1 s by default). A track that left the view keeps its last rates. The frame's ego
+speed is the nominal constant, not a time series, so no ego accel is estimated here (`EgoState.accel`
+stays None where a frame's ego is built). The lane comes from the fitted boundaries at the agent
 centre's column on the box's row (the clip lane width when the frame has no fit). A track
 whose last box touched the left, right or bottom border and then disappears has *left the field of
 view*: from the next frame (its t0) it is reported ``occluded`` in phase ``post`` for
@@ -21,6 +31,10 @@ State is explicit: ``step(state, inputs, cfg) -> (state, FrameRecord)``.
 
 >>> slope([0.0, 0.1, 0.2, 0.3], [10.0, 9.0, 8.0, 7.0])
 -10.0
+>>> past_rate(((0.0, 5.0), (0.25, 5.25), (0.5, 5.5)), 0.5)  # closing speed growing by 1 m/s per s
+1.0
+>>> past_rate(((0.25, 5.25), (0.5, 5.5)), 0.5) is None  # history shorter than RATE_WINDOW_S
+True
 >>> theil_sen([0.0, 0.1, 0.2, 0.3, 0.4], [0.0, 0.1, 5.0, 0.3, 0.4])  # one outlier: slope kept
 1.0
 """
@@ -35,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from intentgate.types import AgentDescriptor, DescriptorError
+from intentgate.types import RATE_WINDOW_S, AgentDescriptor, DescriptorError
 
 from .config import DescriptorConfig
 from .ground import GroundPlane
@@ -44,6 +58,10 @@ from .track import Tracks
 
 #: Decimal places written to the descriptor file.
 DECIMALS = 4
+#: Samples a v5 past rate (`past_rate`) needs inside `RATE_WINDOW_S`.
+MIN_PAST_RATE_SAMPLES = 3
+#: s, tolerance of the window tests (frame times are sums of float frame periods).
+_EPS_S = 1e-6
 
 
 def slope(t: Sequence[float], v: Sequence[float]) -> float:
@@ -72,6 +90,18 @@ def theil_sen(t: Sequence[float], v: Sequence[float]) -> float:
 def rate(t: Sequence[float], v: Sequence[float], estimator: str) -> float:
     """Slope of ``v`` over ``t`` with the named estimator (``"theil-sen"`` or ``"least-squares"``)."""
     return theil_sen(t, v) if estimator == "theil-sen" else slope(t, v)
+
+
+def past_rate(samples: Sequence[tuple[float, float]], t: float, window: float = RATE_WINDOW_S,
+              min_samples: int = MIN_PAST_RATE_SAMPLES) -> float | None:
+    """Theil-Sen slope (units of v per s) of ``(t, v)`` samples, oldest first, over the past ``window`` s up to
+    ``t``; None when the samples reach back less than ``window`` or fewer than ``min_samples`` lie within it."""
+    if not samples or t - samples[0][0] < window - _EPS_S:
+        return None
+    near = [s for s in samples if t - s[0] <= window + _EPS_S]
+    if len(near) < min_samples:
+        return None
+    return theil_sen([s[0] for s in near], [s[1] for s in near])
 
 
 def lane_center_column(v: float, rng: float, lane: LaneFrame, gp: GroundPlane, ego_center_m: float) -> float:
@@ -129,6 +159,10 @@ class TrackMemory:
     lane: str  # last lane
     at_edge: bool  # last box touched the left/right/bottom border
     t0: float | None = None  # s, first frame after the track left the field of view
+    # (t s, closing speed m/s) of the frames whose closing speed was fitted over the full rate_window_s
+    closing_history: tuple[tuple[float, float], ...] = ()
+    speed_rate: float | None = None  # m/s², last v5 speed rate (None: not known)
+    closing_rate: float | None = None  # m/s², last v5 closing rate (None: not known)
 
 
 @dataclass(frozen=True, slots=True)
@@ -194,7 +228,8 @@ def _opt(v: float | None) -> float | None:
 
 
 def agent_json(a: AgentDescriptor) -> dict[str, Any]:
-    """An `AgentDescriptor` as the descriptor file writes it (field order of the record)."""
+    """An `AgentDescriptor` as the descriptor file writes it (field order of the record; an unknown v5 rate
+    is ``null``)."""
     out: dict[str, Any] = {}
     for f in dataclasses.fields(a):
         v = getattr(a, f.name)
@@ -277,7 +312,15 @@ def step(state: DescriptorState, inp: FrameInputs, cfg: DescriptorConfig) -> tup
         hist = ((prev.history if prev else ()) + ((t, rng, lat),))
         hist = tuple(s for s in hist if t - s[0] <= cfg.history_window_s + 1e-9)
         near = [s for s in hist if t - s[0] <= cfg.rate_window_s + 1e-9]
-        closing = -slope([s[0] for s in near], [s[1] for s in near]) if len(near) >= cfg.min_rate_samples else 0.0
+        has_closing = len(near) >= cfg.min_rate_samples
+        closing = -slope([s[0] for s in near], [s[1] for s in near]) if has_closing else 0.0
+        # only closing speeds fitted over the full rate_window_s enter the v5 history: while that window is
+        # still filling, the fit's lag grows with it, which would read as a spurious (halved) closing rate
+        full = has_closing and t - hist[0][0] >= cfg.rate_window_s - _EPS_S
+        c_hist = (prev.closing_history if prev else ()) + (((t, closing),) if full else ())
+        c_hist = tuple(s for s in c_hist if t - s[0] <= max(cfg.history_window_s, 2 * RATE_WINDOW_S) + _EPS_S)
+        closing_rate = past_rate(c_hist, t)
+        speed_rate = past_rate([(s[0], abs(inp_ego_speed(cfg) - s[1])) for s in c_hist], t)
         lat_hist = [s for s in hist if t - s[0] <= cfg.lateral_rate_window_s + 1e-9]
         lat_rate = rate([s[0] for s in lat_hist], [s[2] for s in lat_hist], cfg.lateral_rate_estimator) \
             if len(lat_hist) >= cfg.min_rate_samples else 0.0
@@ -293,12 +336,13 @@ def step(state: DescriptorState, inp: FrameInputs, cfg: DescriptorConfig) -> tup
         xc = rng + 0.5 * length
         d = _descriptor(str(tid), x=xc, y=lat, closing_speed=closing, heading_offset=heading, lane=lane,
                         occluded=False, phase=phase, length=length, width=width, history_s=history_s,
-                        lateral_rate=lat_rate)
+                        lateral_rate=lat_rate, speed_rate=speed_rate, closing_rate=closing_rate)
         if d is None:
             dropped += 1
             continue
         agents.append(AgentObservation(d, (x1, y1, x2, y2), cls, noise))
-        memo[tid] = TrackMemory(tid, cls, first_t, t, hist, xc, lat, closing, lat_rate, heading, lane, at_edge)
+        memo[tid] = TrackMemory(tid, cls, first_t, t, hist, xc, lat, closing, lat_rate, heading, lane, at_edge,
+                                closing_history=c_hist, speed_rate=speed_rate, closing_rate=closing_rate)
 
     for tid, mem in state.tracks.items():
         if tid in seen:
@@ -312,7 +356,8 @@ def step(state: DescriptorState, inp: FrameInputs, cfg: DescriptorConfig) -> tup
             d = _descriptor(str(tid), x=mem.x - mem.closing * dt, y=mem.y + mem.lateral_rate * dt,
                             closing_speed=mem.closing, heading_offset=mem.heading, lane=mem.lane,
                             occluded=True, phase="post", length=length, width=width,
-                            history_s=mem.last_t - mem.first_t, lateral_rate=mem.lateral_rate)
+                            history_s=mem.last_t - mem.first_t, lateral_rate=mem.lateral_rate,
+                            speed_rate=mem.speed_rate, closing_rate=mem.closing_rate)
             if d is None:
                 dropped += 1
                 continue

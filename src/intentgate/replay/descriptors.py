@@ -10,6 +10,8 @@ silence), with the plausibility limits of `DescriptorLimits`:
   ``frame`` is not a non-negative integer or whose ``t`` is not a finite number: the frame is dropped;
 - an agent with a missing, non-finite, boolean or string numeric field, an unknown lane / phase, a bad
   id or size: the agent is dropped; ``agents`` that is not a list: the frame keeps no agents;
+- the v5 rates ``speed_rate`` / ``closing_rate`` (m/s²) are optional: absent or ``null`` is None (not known;
+  files written before v5 have neither), any other value that is not a finite number drops the agent as above;
 - a ``lane_center_offset`` that is not a finite number or lies beyond ``max_lane_offset``: the frame's
   lane estimate is invalid; a bad per-frame ``ego_speed`` or header ``lane_width_m`` is ignored;
 - refused with `DescriptorFileError`: a header that is not an object, a header ``fps`` /
@@ -37,6 +39,8 @@ from ..types import AgentDescriptor, DescriptorError
 _AGENT_FIELDS = tuple(f.name for f in dataclasses.fields(AgentDescriptor))
 _NUMERIC = ("x", "y", "closing_speed", "heading_offset", "length", "width", "history_s", "lateral_rate")
 _REQUIRED = ("agent_id", "x", "y", "closing_speed", "heading_offset", "lane", "phase")
+#: Optional numeric agent fields: absent or null → None (not known).
+_OPTIONAL_NUMERIC = ("speed_rate", "closing_rate")
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,6 +108,9 @@ def _agent(d: Any) -> AgentDescriptor:
     for k in _NUMERIC:
         if k in d and not _is_number(d[k]):
             raise DescriptorError(f"{k} must be a finite number, got {type(d[k]).__name__}")
+    for k in _OPTIONAL_NUMERIC:
+        if d.get(k) is not None and not _is_number(d[k]):
+            raise DescriptorError(f"{k} must be a finite number or null, got {type(d[k]).__name__}")
     aid = d["agent_id"]
     if isinstance(aid, bool) or not isinstance(aid, (str, int)) or str(aid) == "":
         raise DescriptorError("agent_id must be a non-empty string or integer")

@@ -125,7 +125,7 @@ def closed_loop(case: Case, cfg: ExperimentConfig, arm: str | ArmSpec, intent: D
         if memo is None:
             inp = frame_input(k, t, fr, pose, state)
         else:  # the frame is kept in the value so that its id cannot be reused while the memo lives
-            key = (id(fr), k, pose, state.lane_center, state.committed_rate)
+            key = (id(fr), k, pose, state.lane_center, state.committed_rate, state.ego_speeds)
             inp = memo.get("frame", key, lambda: (fr, frame_input(k, t, fr, pose, state)))[1]  # noqa: B023
         state, out = cycle_step(state, inp, spec, cfg, intent, clock=clock, memo=memo)
         pose_after, ys = execute(out.trajectory, pose, pc)
