@@ -186,6 +186,8 @@ def test_cv_and_eval_of_a_cheap_model_on_v5_records_pair_it_with_its_default(tmp
                  "--json", str(ev)]) == 0
     e = json.loads(ev.read_text())
     assert e["paired"]["gbm+logreg@record_v5-gbm+logreg"]["diff"] > 0
+    table = capsys.readouterr().out.splitlines()[:4]  # header, rule, two rows: the long name widens its column
+    assert table[2].startswith("gbm+logreg@record_v5 ") and len({len(line) for line in table}) == 1
 
 
 def _train(corpus):

@@ -481,16 +481,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def side_by_side(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
-    """A text table of several models' metrics on the same split (accuracy, NLL, ECE, τ, per label)."""
-    head = f"{'model':<14} {'n':>5} {'acc':>6} {'NLL':>7} {'ECE':>6} {'floor':>6} {'xfit':>6} {'tau':>6} " + \
+    """A text table of several models' metrics on the same split (accuracy, NLL, ECE, τ, per label); the name
+    column is as wide as the longest name (at least 14)."""
+    w = max([14] + [len(name) for name, _ in rows])
+    head = f"{'model':<{w}} {'n':>5} {'acc':>6} {'NLL':>7} {'ECE':>6} {'floor':>6} {'xfit':>6} {'tau':>6} " + \
         " ".join(f"{lab:>9}" for lab in LABELS)
     lines = [head, "-" * len(head)]
     for name, o in rows:
         per = " ".join(f"{o['per_label'][lab]['accuracy']:>9.3f}" for lab in LABELS)
-        lines.append(f"{name:<14} {o['n']:>5} {o['accuracy']:>6.3f} {o['nll']:>7.4f} {o['ece']:>6.3f} "
+        lines.append(f"{name:<{w}} {o['n']:>5} {o['accuracy']:>6.3f} {o['nll']:>7.4f} {o['ece']:>6.3f} "
                      f"{_fmt3(o.get('ece_floor'))} {_fmt3(o.get('ece_crossfit'))} {o['tau']:>6.3f} {per}")
     paper = " ".join(f"{PAPER_PER_LABEL[lab]:>9.2f}" if lab in PAPER_PER_LABEL else f"{'':>9}" for lab in LABELS)
-    lines.append(f"{'paper LM':<14} {'':>5} {'':>6} {'':>7} {'':>6} {'':>6} {'':>6} {'':>6} {paper}")
+    lines.append(f"{'paper LM':<{w}} {'':>5} {'':>6} {'':>7} {'':>6} {'':>6} {'':>6} {'':>6} {paper}")
     lines.append("floor: mean ECE of a perfectly calibrated model with the same confidences on this many windows; "
                  "xfit: ECE with tau fitted leave-one-scene-out")
     return "\n".join(lines)
