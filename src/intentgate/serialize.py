@@ -149,13 +149,9 @@ def serialize(agent: AgentDescriptor, ego: EgoState, pi_pred: str, cfg: Serializ
         f = {k: field(k) for k in _FIELDS}
         cats = {"lane": agent.lane, "occluded": int(agent.occluded), "phase": agent.phase,
                 "pi_pred": MODE_WORD_V3[pi_pred]}
-        if cfg.version == 5:
-            rates = {"accel": rate_digits(ego.accel), "speed_rate": rate_digits(agent.speed_rate),
-                     "closing_rate": rate_digits(agent.closing_rate)}
-            return _compact(f, cats, 5, rates)
-        if cfg.version == 4:
-            return SCHEMA_V4.format(**f, tx=crossing_tx(f["lon"], f["closing"]), **cats)
-        return SCHEMA_V3.format(**f, **cats)
+        rates = {"accel": rate_digits(ego.accel), "speed_rate": rate_digits(agent.speed_rate),
+                 "closing_rate": rate_digits(agent.closing_rate)} if cfg.version == 5 else None
+        return _compact(f, cats, cfg.version, rates)
     return SCHEMA.format(**{k: field(k) for k in _FIELDS}, lane=agent.lane, occluded=int(agent.occluded),
                          phase=agent.phase, pi_pred=pi_pred)
 

@@ -456,6 +456,20 @@ def blend_heldout(parts: Sequence[Sequence[Any]]) -> list[Any]:
     return out
 
 
+def cheap_configs(spec: str) -> tuple[ClassicalConfig, ...]:
+    """The configs a cheap model's CLI name (`cheap_spec`) fits: one, or the blend's members, each reading the
+    name's record column (default: their own).
+
+    >>> [(c.kind, c.record_column) for c in cheap_configs("gbm+logreg@record_v5")]
+    [('hgb', 'record_v5'), ('logreg', 'record_v5')]
+    """
+    kind, col = cheap_spec(spec)
+    if kind == "gbm+logreg":
+        return blend_configs(col)
+    c = GBM_CONFIG if kind == "gbm" else ClassicalConfig()
+    return (c if col is None else dataclasses.replace(c, record_column=col),)
+
+
 def blend_configs(record_column: str | None = None) -> tuple[ClassicalConfig, ...]:
     """`BLEND_CONFIGS`, each reading ``record_column`` (None: as they are)."""
     if record_column is None:

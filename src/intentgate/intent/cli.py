@@ -393,14 +393,13 @@ def _make_model(name: str, args: argparse.Namespace, adapter: str | None = None)
         model = create_model("lm", adapter=path, base=args.base, runtime=getattr(args, "runtime", "auto"))
         return model, str(path) if path else "none", col
     if "@" in name:  # a cheap model on another record column, fitted now on the corpus train split
-        from .classical import ClassicalConfig, cheap_spec, fit_on_corpus
+        from .classical import cheap_configs, cheap_spec, fit_on_corpus
 
-        kind, at = cheap_spec(name)
-        col = at or "record_v1"  # "@" in the name: cheap_spec returned its column
-        if kind in ("gbm", "gbm+logreg"):
-            m = create_model(kind, corpus=args.corpus, record_column=col)
-        else:
-            m = fit_on_corpus(args.corpus, ClassicalConfig(record_column=col), name="classical")[0]
+        kind, _ = cheap_spec(name)
+        members = cheap_configs(name)
+        col = members[0].record_column
+        m = create_model(kind, corpus=args.corpus, record_column=col) if kind != "classical" else \
+            fit_on_corpus(args.corpus, members[0], name="classical")[0]
         return m, f"fitted on the train split of {args.corpus}", col
     if name in ("classical", "gbm"):
         from .classical import ClassicalIntentModel, default_classical_path
@@ -515,10 +514,9 @@ def _cv_model(spec: str) -> str:
 
 
 def cmd_cv(args: argparse.Namespace) -> int:
-    from .classical import GBM_CONFIG, ClassicalConfig, blend_configs, blend_heldout, cheap_spec, grouped_cv_heldout
+    from .classical import ClassicalConfig, blend_heldout, cheap_configs, grouped_cv_heldout
     from .cv import cv_rows, paired_accuracy
 
-    cfgs = {"gbm": GBM_CONFIG, "classical": ClassicalConfig()}
     names = args.model or ["gbm", "classical"]
     scores: dict[str, Any] = {}
     res: dict[str, list[dict[str, Any]]] = {}
@@ -541,12 +539,8 @@ def cmd_cv(args: argparse.Namespace) -> int:
 
     for name in names:
         if name != "lm":
-            kind, col = cheap_spec(name)
-            if kind == "gbm+logreg":
-                scores[name] = blend_heldout([heldout(c) for c in blend_configs(col)])
-            else:
-                c = cfgs[kind]
-                scores[name] = heldout(c if col is None else dataclasses.replace(c, record_column=col))
+            members = cheap_configs(name)
+            scores[name] = blend_heldout([heldout(c) for c in members]) if len(members) > 1 else heldout(members[0])
             res[name] = cv_rows(scores[name], args.by)
     for name, rows in res.items():
         print(cv_line(name, args.by, rows))
