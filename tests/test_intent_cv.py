@@ -212,3 +212,42 @@ def test_lm_cv_trains_one_adapter_per_fold_and_resumes(tmp_path, tiny_setup, mon
     assert "same name" in capsys.readouterr().err
     assert main(["intent", "cv", "--corpus", str(corpus), "--model", "gbm", "--adapter", str(adapter)]) != 0
     assert "belong to --model lm" in capsys.readouterr().err
+
+
+def test_lm_cv_reuses_folds_on_a_rebuild_with_the_same_data(tmp_path, tiny_setup, monkeypatch, capsys) -> None:
+    from intentgate.cli import main
+    from intentgate.intent.cv import FOLD_JSON, lm_grouped_cv
+    from intentgate.intent.train import corpus_hash, data_hash
+    from test_intent_synth import rebuilt_corpus
+
+    base, corpus, adapter = tiny_setup
+    monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    kw = {"folds": 2, "workers": 1, "threads": 1, "base": str(base), "runtime": "torch", "max_steps": 2,
+          "quiet": True}
+    rows = lm_grouped_cv(corpus, adapter, out, **kw)
+    stamp = (out / "fold0" / HELDOUT).stat().st_mtime_ns
+    same = rebuilt_corpus(corpus, tmp_path / "same")
+    again = lm_grouped_cv(same, adapter, out, **kw)
+    assert (out / "fold0" / HELDOUT).stat().st_mtime_ns == stamp  # reused, not retrained or rescored
+    assert [r["accuracy"] for r in again] == [r["accuracy"] for r in rows]
+    assert {r["corpus_hash"] for r in again} == {corpus_hash(corpus)}  # named by the corpus it trained on
+    fold = json.loads((out / "fold0" / FOLD_JSON).read_text())
+    assert fold["data_hash"] == data_hash(same, "record_v1") and fold["corpus_hash"] == corpus_hash(corpus)
+    assert main(["intent", "cv", "--corpus", str(same), "--model", "lm", "--adapter", str(adapter), "--out", str(out),
+                 "--folds", "2", "--workers", "1", "--base", str(base), "--runtime", "torch", "--max-steps", "2"]) == 0
+    assert f"trained on corpus {corpus_hash(corpus)}, reused on {corpus_hash(same)}" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="holds another fold.*data_hash"):  # one label differs
+        lm_grouped_cv(rebuilt_corpus(corpus, tmp_path / "other", relabel=0), adapter, out, **kw)
+    # a fold recorded before data hashes: reused on its own corpus (and given one), refused on a rebuild
+    for k in (0, 1):
+        fj = out / f"fold{k}" / FOLD_JSON
+        fj.write_text(json.dumps({key: v for key, v in json.loads(fj.read_text()).items() if key != "data_hash"}))
+    lm_grouped_cv(corpus, adapter, out, **kw)
+    assert (out / "fold0" / HELDOUT).stat().st_mtime_ns == stamp
+    assert "data_hash" in json.loads((out / "fold0" / FOLD_JSON).read_text())
+    for k in (0, 1):
+        fj = out / f"fold{k}" / FOLD_JSON
+        fj.write_text(json.dumps({key: v for key, v in json.loads(fj.read_text()).items() if key != "data_hash"}))
+    with pytest.raises(ValueError, match="holds another fold.*corpus_hash"):
+        lm_grouped_cv(same, adapter, out, **kw)

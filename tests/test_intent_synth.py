@@ -83,6 +83,36 @@ def make_corpus(root: Path, n_scenes: int = 24, agents: int = 4, steps: int = 4,
     return root
 
 
+def rebuilt_corpus(src: Path, root: Path, relabel: int | None = None) -> Path:
+    """A copy of corpus ``src`` with one more column (other parquet bytes, the same windows), as a rebuild
+    under a newer schema gives; ``relabel``: also flip that window's label (other data)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(src / "windows.parquet")
+    t = t.append_column("appended", pa.array(np.zeros(t.num_rows)))
+    if relabel is not None:
+        labels = t.column("label").to_pylist()
+        labels[relabel] = "block" if labels[relabel] != "block" else "pass"
+        t = t.set_column(t.schema.get_field_index("label"), "label", pa.array(labels))
+    root.mkdir(parents=True, exist_ok=True)
+    pq.write_table(t, root / "windows.parquet")
+    write_manifest(root, {"synthetic": True, "windows": t.num_rows})
+    return root
+
+
+def test_data_hash_names_the_windows_a_run_reads_not_the_corpus_bytes(tmp_path: Path) -> None:
+    from intentgate.intent.train import corpus_hash, data_hash
+
+    a = make_corpus(tmp_path / "a")
+    b = rebuilt_corpus(a, tmp_path / "b")
+    c = rebuilt_corpus(a, tmp_path / "c", relabel=5)
+    assert corpus_hash(a) != corpus_hash(b)
+    assert data_hash(a, "record_v3") == data_hash(b, "record_v3") != data_hash(c, "record_v3")
+    assert data_hash(a, "record_v1") != data_hash(a, "record_v3")  # the record column is part of it
+    assert len(data_hash(a, "record_v4")) == 12
+
+
 def test_synthetic_corpus_has_all_labels(tmp_path: Path) -> None:
     import pyarrow.parquet as pq
 

@@ -136,6 +136,24 @@ def test_checkpoint_from_another_corpus_is_refused(tmp_path, tiny_dir, corpus) -
     assert json.loads((out / "intentgate_adapter.json").read_text())["steps_done"] == 3
 
 
+def test_checkpoint_resumes_and_exports_on_a_rebuild_with_the_same_data(tmp_path, tiny_dir, corpus) -> None:  # noqa: F811
+    from intentgate.intent.train import corpus_hash, data_hash
+    from test_intent_synth import rebuilt_corpus
+
+    run = tmp_path / "run"
+    train(TINY_V3, corpus, run, base=tiny_dir, progress=False, stop_after=3)
+    same = rebuilt_corpus(corpus, tmp_path / "same")  # other bytes, the windows TINY_V3 reads unchanged
+    out = export_checkpoint(latest_checkpoint(run), tmp_path / "x", same, base=tiny_dir)
+    meta = json.loads((out / "intentgate_adapter.json").read_text())
+    assert meta["corpus_hash"] == corpus_hash(same) and meta["data_hash"] == data_hash(corpus, "record_v3")
+    res = train(TINY_V3, same, run, base=tiny_dir, progress=False)  # its later checkpoints name ``same``
+    assert res.resumed_from == 3 and res.steps == TINY_V3.max_steps
+    other = rebuilt_corpus(corpus, tmp_path / "other", relabel=0)  # one label differs: refused, hashes named
+    with pytest.raises(CheckpointError, match=f"{corpus_hash(same)}.*{corpus_hash(other)}.*data "
+                                              f"{data_hash(corpus, 'record_v3')}.*{data_hash(other, 'record_v3')}"):
+        train(TINY_V3, other, run, base=tiny_dir, progress=False)
+
+
 def test_training_prefix_sharing_gives_the_same_loss_and_gradients(tokenizer) -> None:  # noqa: F811
     from intentgate.intent.lm import encode_prefix, encode_records, label_token_ids
     from intentgate.intent.train import answer_logits, build_lora_model

@@ -523,12 +523,20 @@ def cmd_cv(args: argparse.Namespace) -> int:
     lms = _cv_recipes(names, args.adapter, args.out)
     if lms:
         from .cv import lm_cv_rows, lm_heldout
+        from .train import corpus_hash
 
+        now = corpus_hash(args.corpus)
         for name, adapter, out in lms:
             scores[name], idents = lm_heldout(args.corpus, adapter, out, by=args.by, folds=args.folds,
                                               workers=args.workers, threads=args.threads, base=args.base,
                                               runtime=args.runtime, max_steps=args.max_steps)
             res[name] = lm_cv_rows(scores[name], idents, args.by)
+            moved = [i for i in idents if i["corpus_hash"] != now]
+            if moved:
+                folds = ", ".join(str(i["fold"]) for i in moved)
+                print(f"intentgate: {name}: fold(s) {folds} of {out} were trained on corpus "
+                      f"{', '.join(sorted({i['corpus_hash'] for i in moved}))}, reused on {now}: the same "
+                      f"windows, labels, splits and records (data hash {moved[0]['data_hash']})")
         names = [n for n in names if n != "lm"]
     done: dict[ClassicalConfig, list[Any]] = {}  # each config's folds fitted once (the blend reuses its members)
 

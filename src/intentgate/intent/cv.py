@@ -35,7 +35,7 @@ __all__ = ["HELDOUT", "HeldOut", "LmFoldJob", "cv_rows", "lm_cv_rows", "lm_group
 
 #: Held-out logits of one finished fold (``z`` (n, 5), ``y`` (n,), ``scenes`` (n,)).
 HELDOUT = "heldout.npz"
-#: What the fold was (config hash, corpus hash, held-out groups); a mismatch on rerun is refused.
+#: What the fold was (config hash, corpus and data hash, held-out groups); a mismatch on rerun is refused.
 FOLD_JSON = "fold.json"
 
 
@@ -69,13 +69,21 @@ class LmFoldJob:
 SCORING_FIELDS = ("runtime", "export_version")
 
 
-def _fold_identity(job: LmFoldJob, c_hash: str) -> dict[str, Any]:
+def _fold_identity(job: LmFoldJob, c_hash: str, d_hash: str) -> dict[str, Any]:
     from .fastpath import EXPORT_VERSION
     from .lmconfig import TrainConfig
 
     return {"fold": job.fold, "by": job.by, "held_out": sorted(job.held), "corpus_hash": c_hash,
-            "config_hash": TrainConfig.from_dict(job.config).content_hash(), "runtime": job.runtime,
-            "export_version": EXPORT_VERSION}
+            "data_hash": d_hash, "config_hash": TrainConfig.from_dict(job.config).content_hash(),
+            "runtime": job.runtime, "export_version": EXPORT_VERSION}
+
+
+def same_data(old: dict[str, Any], ident: dict[str, Any]) -> bool:
+    """Whether a fold recorded as ``old`` read the data of ``ident`` from another corpus file: the corpus
+    hashes differ and both record the same `train.data_hash` (e.g. a schema-1.1 rebuild of a v4 run's
+    corpus). Such a fold is reused as it is, named by the corpus it was trained on."""
+    return (old.get("corpus_hash") != ident["corpus_hash"] and old.get("data_hash") is not None
+            and old.get("data_hash") == ident["data_hash"])
 
 
 def run_fold(job: LmFoldJob) -> dict[str, Any]:
@@ -98,17 +106,21 @@ def _run_fold(job: LmFoldJob) -> dict[str, Any]:
     from . import create_model
     from .cli import score
     from .lmconfig import TrainConfig
-    from .train import corpus_hash, load_split, train, update_adapter_meta
+    from .train import corpus_hash, data_hash, load_split, train, update_adapter_meta
 
     cfg = TrainConfig.from_dict(job.config)
     out = Path(job.out)
     c_hash = corpus_hash(job.corpus)
-    ident = _fold_identity(job, c_hash)
+    ident = _fold_identity(job, c_hash, data_hash(job.corpus, cfg.record_column))
     out.mkdir(parents=True, exist_ok=True)
     fj = out / FOLD_JSON
     old = json.loads(fj.read_text()) if fj.is_file() else None
+    if old is not None and same_data(old, ident):
+        ident["corpus_hash"] = old["corpus_hash"]  # the corpus its adapter was trained on
     if old is not None:
         diff = {k: (old.get(k), v) for k, v in ident.items() if old.get(k) != v}
+        if "data_hash" not in old and "corpus_hash" not in diff:  # a fold from before data hashes: same bytes
+            diff.pop("data_hash", None)
         if set(diff) - set(SCORING_FIELDS):
             raise ValueError(f"{out} holds another fold (was → now: {diff}); use a fresh --out")
         if diff:  # same training, scored another way: score again, keep the adapter

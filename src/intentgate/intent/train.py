@@ -123,6 +123,28 @@ def corpus_hash(corpus: str | os.PathLike[str]) -> str:
     return h.hexdigest()[:12]
 
 
+#: The corpus columns besides the record column whose content a run reads (`data_hash`).
+DATA_COLUMNS: tuple[str, ...] = ("source", "scene_id", "split", "label")
+
+
+def data_hash(corpus: str | os.PathLike[str], column: str) -> str:
+    """12-hex SHA-256 of what a run on ``column`` reads from the corpus: every window's source, scene, split,
+    label and ``column`` record, in corpus order.
+
+    `corpus_hash` is over the parquet bytes, so a rebuild that only appends columns (schema 1.1 added
+    ``record_v5``) changes it although a v4 run reads the same windows; this hash does not change then, and a
+    checkpoint or a cross-validation fold of such a run is reused on the rebuilt corpus
+    (`check_checkpoint_corpus`, `cv.run_fold`). A derived column (``record_v4`` from ``record_v2``) hashes as
+    its derived text, so a corpus that stores it and one that derives it agree.
+    """
+    cols = read_records(corpus, column, extra=DATA_COLUMNS)
+    h = hashlib.sha256()
+    for name in (*DATA_COLUMNS, column):
+        h.update(json.dumps([str(v) for v in cols[name]], ensure_ascii=False, separators=(",", ":")).encode())
+        h.update(b"\0")
+    return h.hexdigest()[:12]
+
+
 def read_records(corpus: str | os.PathLike[str], column: str, extra: Sequence[str] = ()) -> dict[str, list[Any]]:
     """Columns ``extra`` + ``column`` of the corpus as lists; ``record_v3``/``record_v4`` are derived from
     ``record_v2``.
@@ -482,16 +504,21 @@ def save_checkpoint(out: Path, step: int, peft_model: Any, opt: Any, sched: Any,
     return final
 
 
-def check_checkpoint_corpus(ckpt: Path, state: dict[str, Any], c_hash: str | None) -> None:
-    """Refuse a checkpoint written on another corpus than ``c_hash`` (both hashes named)."""
+def check_checkpoint_corpus(ckpt: Path, state: dict[str, Any], c_hash: str | None, d_hash: str | None = None) -> None:
+    """Refuse a checkpoint written on another corpus than ``c_hash`` (both hashes named), unless both it and
+    this run record the same `data_hash` ``d_hash``: the corpus bytes differ, the windows the run reads do not."""
     stored = state.get("corpus_hash")
     if stored is not None and c_hash is not None and stored != c_hash:
-        raise CheckpointError(f"checkpoint {ckpt} was trained on corpus {stored}, this corpus is {c_hash}; "
+        if d_hash is not None and state.get("data_hash") == d_hash:
+            return
+        was = f" (data {state['data_hash']}, this run's {d_hash})" if state.get("data_hash") and d_hash else ""
+        raise CheckpointError(f"checkpoint {ckpt} was trained on corpus {stored}, this corpus is {c_hash}{was}; "
                               "use the corpus it was trained on, a new --out, or delete the checkpoints")
 
 
 def load_checkpoint(ckpt: Path, peft_model: Any, opt: Any, sched: Any, cfg_hash: str,
-                    c_hash: str | None = None, ema: WeightEMA | None = None) -> tuple[int, list[float]]:
+                    c_hash: str | None = None, ema: WeightEMA | None = None,
+                    d_hash: str | None = None) -> tuple[int, list[float]]:
     """Restore a checkpoint (and ``ema``'s average) in place; returns ``(step, losses)``.
 
     Raises `CheckpointError`."""
@@ -504,7 +531,7 @@ def load_checkpoint(ckpt: Path, peft_model: Any, opt: Any, sched: Any, cfg_hash:
         if state["config_hash"] != cfg_hash:
             raise CheckpointError(f"checkpoint {ckpt} was written under config {state['config_hash']}, "
                                   f"this run is {cfg_hash}; use a new --out or delete the checkpoints")
-        check_checkpoint_corpus(ckpt, state, c_hash)
+        check_checkpoint_corpus(ckpt, state, c_hash, d_hash)
         set_peft_model_state_dict(peft_model, load_file(str(ckpt / "adapter.safetensors")))
         if ema is not None:
             ema.load(load_file(str(ckpt / EMA_FILE)))
@@ -562,6 +589,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     out = Path(out)
     cfg_hash = cfg.content_hash()
     c_hash = corpus_hash(corpus) if corpus is not None else None
+    d_hash = data_hash(corpus, cfg.record_column) if corpus is not None else None
     split = train_split if train_split is not None else load_split(corpus, "train", cfg.record_column)  # type: ignore[arg-type]
     if corpus is not None and corpus_hash(corpus) != c_hash:
         raise RuntimeError(f"corpus {corpus} changed while it was read; rerun when it is complete")
@@ -581,7 +609,9 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     weights = torch.tensor(class_weights(split.labels, cfg.class_weighting), dtype=torch.float32, device=device)
     teacher = teacher_targets(split, cfg.seed, kind=cfg.teacher) if cfg.distill else None
     soft = torch.from_numpy(teacher.probs).float().to(device) if teacher is not None else None
-    ck_extra = {"teacher": teacher.summary()} if teacher is not None else {}  # so an export names it too
+    ck_extra: dict[str, Any] = {"teacher": teacher.summary()} if teacher is not None else {}  # an export names it
+    if d_hash is not None:
+        ck_extra["data_hash"] = d_hash
     if teacher is not None and progress:
         print(f"intentgate: distillation teacher ({teacher.kind}, {teacher.folds} scene folds out of fold): accuracy "
               f"{teacher.accuracy:.3f}, NLL {teacher.nll:.3f} at tau {teacher.tau:.2f} ({teacher.seconds:.0f} s)")
@@ -593,7 +623,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     out.mkdir(parents=True, exist_ok=True)
     ck = latest_checkpoint(out) if resume else None
     if ck is not None:
-        start, losses = load_checkpoint(ck, peft_model, opt, sched, cfg_hash, c_hash, ema)
+        start, losses = load_checkpoint(ck, peft_model, opt, sched, cfg_hash, c_hash, ema, d_hash)
         if progress:
             print(f"intentgate: resuming {out} from step {start}")
     use_bf16 = cfg.autocast_bf16 and _bf16_ok(device)
@@ -682,7 +712,7 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     if done >= cfg.max_steps:
         with _averaged(ema):
             write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses,
-                          teacher=teacher.summary() if teacher is not None else None)
+                          teacher=teacher.summary() if teacher is not None else None, d_hash=d_hash)
     if done < cfg.max_steps and progress:
         print(f"intentgate: stopped at step {done}/{cfg.max_steps}; rerun to resume, or export the checkpoint")
     tail = losses[-max(1, len(losses) // 10):] if losses else [float("nan")]
@@ -743,9 +773,10 @@ def export_checkpoint(ckpt: str | os.PathLike[str], out: str | os.PathLike[str],
         raise CheckpointError(f"checkpoint {ck} was written under config {state['config_hash']}, "
                               f"not {cfg.content_hash()}")
     c_hash = corpus_hash(corpus) if corpus is not None else None
-    check_checkpoint_corpus(ck, state, c_hash)
+    d_hash = data_hash(corpus, cfg.record_column) if corpus is not None else None
+    check_checkpoint_corpus(ck, state, c_hash, d_hash)
     if c_hash is None:
-        c_hash = state.get("corpus_hash")
+        c_hash, d_hash = state.get("corpus_hash"), state.get("data_hash")
     split = load_split(corpus, "train", cfg.record_column) if corpus is not None else Split((), np.zeros(0, int), ())
     peft_model, tok, base_id, base_dir = build_lora_model(cfg, base)
     try:
@@ -764,7 +795,7 @@ def export_checkpoint(ckpt: str | os.PathLike[str], out: str | os.PathLike[str],
         rows = [ln for ln in log.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= state["step"]]
         (out / TRAIN_LOG).write_text("\n".join(rows) + ("\n" if rows else ""))
     write_adapter(out, peft_model, tok, cfg, base_id, base_dir, label_token_ids(tok, cfg.prompt), c_hash, split,
-                  list(state.get("losses", [])), teacher=state.get("teacher"))
+                  list(state.get("losses", [])), teacher=state.get("teacher"), d_hash=d_hash)
     update_adapter_meta(out, steps_done=int(state["step"]), checkpoint=ck.name,
                         checkpoint_val_loss=state.get("val_loss"))
     return out
@@ -778,7 +809,7 @@ def _bf16_ok(device: str) -> bool:
 
 def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_id: str, base_dir: Path | None,
                   tokens: Any, c_hash: str | None, split: Split, losses: list[float],
-                  teacher: dict[str, Any] | None = None) -> None:
+                  teacher: dict[str, Any] | None = None, d_hash: str | None = None) -> None:
     """Save the adapter (peft safetensors), its metadata (with the distillation ``teacher``'s summary,
     if any) and the model card into ``out``."""
     peft_model.save_pretrained(str(out), safe_serialization=True)
@@ -803,6 +834,7 @@ def write_adapter(out: Path, peft_model: Any, tok: Any, cfg: TrainConfig, base_i
         "tau": 1.0,
         "int8_activations": DEFAULT_INT8_ACTIVATIONS,  # the ort-int8 graph it is calibrated and run with
         "corpus_hash": c_hash,  # of the corpus file the train split was read from
+        "data_hash": d_hash,  # of the columns it read (`data_hash`)
         "train_windows": len(split.records),
         "train_label_counts": {lab: int((split.labels == i).sum()) for i, lab in enumerate(LABELS)},
         "train_sources": {s: int(c) for s, c in zip(*np.unique(np.array(split.sources, dtype=object),
