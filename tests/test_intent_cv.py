@@ -181,11 +181,25 @@ def test_lm_cv_trains_one_adapter_per_fold_and_resumes(tmp_path, tiny_setup, mon
     js = tmp_path / "cv.json"
     assert main(["intent", "cv", "--corpus", str(corpus), "--model", "lm", "--model", "classical", "--adapter",
                  str(adapter), "--out", str(out), "--folds", "2", "--workers", "1", "--base", str(base),
-                 "--runtime", "torch", "--max-steps", "2", "--json", str(js)]) == 0
+                 "--runtime", "torch", "--max-steps", "2", "--json", str(js), "--combined"]) == 0
     blob = json.loads(js.read_text())
-    assert set(blob["folds"]) == {"lm", "classical"} and len(blob["folds"]["lm"]) == 2
-    assert set(blob["paired"]) == {"lm-classical"} and blob["paired"]["lm-classical"]["n"] == 24 * 4 * 4
-    assert "lm − classical: accuracy" in capsys.readouterr().out
+    assert set(blob["folds"]) == {"lm", "classical", "lm&classical"} and len(blob["folds"]["lm"]) == 2
+    assert set(blob["paired"]) == {"lm-classical", "lm&classical-classical"}
+    assert blob["paired"]["lm-classical"]["n"] == 24 * 4 * 4
+    printed = capsys.readouterr().out
+    assert "lm − classical: accuracy" in printed and "lm&classical − classical: accuracy" in printed
+    # the combined rows are the mean of the two models' held-out log-probabilities, fold by fold
+    from intentgate.intent.classical import ClassicalConfig, blend_logits, grouped_cv_heldout
+    from intentgate.intent.cv import lm_heldout
+
+    lm_scores, _ = lm_heldout(corpus, adapter, out, folds=2, workers=1, base=str(base), runtime="torch",
+                              max_steps=2, quiet=True)
+    cl = grouped_cv_heldout(corpus, ClassicalConfig(), folds=2)
+    both = np.concatenate([np.argmax(blend_logits([a.z, c.z]), 1) == a.y for a, c in zip(lm_scores, cl, strict=True)])
+    pooled = sum(r["accuracy"] * r["n"] for r in blob["folds"]["lm&classical"]) / (24 * 4 * 4)
+    assert pooled == pytest.approx(both.mean(), abs=1e-9)
+    assert main(["intent", "cv", "--corpus", str(corpus), "--model", "classical", "--combined"]) != 0
+    assert "give --model lm and a cheap --model" in capsys.readouterr().err
     # two recipes on the same folds: each named by its directory, each against the cheap models and each other
     twin = tmp_path / "twin"
     shutil.copytree(adapter, twin, ignore=shutil.ignore_patterns("checkpoints"))

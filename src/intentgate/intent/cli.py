@@ -166,6 +166,10 @@ def register(subparsers: Any) -> None:
                    help="lm: runtime that scores the held-out windows (auto: ONNX Runtime int8 on CPU)")
     v.add_argument("--by", default="scene", choices=("scene", "source"), help="group folds by scene or by dataset")
     v.add_argument("--folds", type=int, default=5, help="scene folds (by scene)")
+    v.add_argument("--combined", action="store_true",
+                   help="lm: also score each recipe combined with each cheap model (the mean of their "
+                        "log-probabilities, as gbm+logreg blends its members; rows LM&CHEAP) and pair it with the "
+                        "cheap model alone: what the LM adds to it")
     v.add_argument("--json", default=None, help="write the CV metrics JSON here")
     v.add_argument("--png", default=None, help="bar chart of per-fold accuracy")
     v.set_defaults(func=cmd_cv)
@@ -518,6 +522,8 @@ def cmd_cv(args: argparse.Namespace) -> int:
     from .cv import cv_rows, paired_accuracy
 
     names = args.model or ["gbm", "classical"]
+    if args.combined and ("lm" not in names or names.count("lm") == len(names)):
+        raise ValueError("--combined blends each LM recipe with each cheap model: give --model lm and a cheap --model")
     scores: dict[str, Any] = {}
     res: dict[str, list[dict[str, Any]]] = {}
     lms = _cv_recipes(names, args.adapter, args.out)
@@ -563,6 +569,16 @@ def cmd_cv(args: argparse.Namespace) -> int:
         if b in scores:
             paired[f"{a}-{b}"] = p = paired_accuracy(scores[a], scores[b])
             print(paired_line(a, b, p))
+    if args.combined:  # what each recipe adds to each cheap model: their blend against the cheap model alone
+        cheap = [n for n in scores if n not in lm_names]
+        for a in lm_names:
+            for b in cheap:
+                ab = f"{a}&{b}"
+                scores[ab] = blend_heldout([scores[a], scores[b]])
+                res[ab] = cv_rows(scores[ab], args.by)
+                print(cv_line(ab, args.by, res[ab]))
+                paired[f"{ab}-{b}"] = p = paired_accuracy(scores[ab], scores[b])
+                print(paired_line(ab, b, p))
     if args.png:
         _cv_figure(res, args.by, args.png)
     if args.json:
