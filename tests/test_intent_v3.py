@@ -146,6 +146,8 @@ def test_checkpoint_resumes_and_exports_on_a_rebuild_with_the_same_data(tmp_path
     out = export_checkpoint(latest_checkpoint(run), tmp_path / "x", same, base=tiny_dir)
     meta = json.loads((out / "intentgate_adapter.json").read_text())
     assert meta["corpus_hash"] == corpus_hash(same) and meta["data_hash"] == data_hash(corpus, "record_v3")
+    assert json.loads((out / "model_card.json").read_text())["data_hash"] == meta["data_hash"]
+    assert f"data hash: `{meta['data_hash']}`" in (out / "README.md").read_text()
     res = train(TINY_V3, same, run, base=tiny_dir, progress=False)  # its later checkpoints name ``same``
     assert res.resumed_from == 3 and res.steps == TINY_V3.max_steps
     other = rebuilt_corpus(corpus, tmp_path / "other", relabel=0)  # one label differs: refused, hashes named

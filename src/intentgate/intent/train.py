@@ -903,6 +903,7 @@ def write_model_card(out: Path) -> None:
             mods="/".join(meta["config"]["target_modules"]), **meta["config"]) + _depth(meta["config"]),
         "config_hash": meta["config_hash"],
         "corpus_hash": meta.get("corpus_hash"),
+        "data_hash": meta.get("data_hash"),
         "record_column": meta["config"]["record_column"],
         "data_sources": {s: {"train_windows": n, "licence": source_licence(s)}
                          for s, n in sources.items()},
@@ -929,7 +930,8 @@ def write_model_card(out: Path) -> None:
     lines = [f"# intentgate intent adapter `{out.name}`", "",
              f"- Base model: {card['base_model']} ({card['base_licence']})",
              f"- Adapter: {card['adapter']}; loss on the label tokens only ({meta['config']['loss']})",
-             f"- Configuration hash: `{card['config_hash']}`; corpus hash: `{card['corpus_hash']}`",
+             f"- Configuration hash: `{card['config_hash']}`; corpus hash: `{card['corpus_hash']}`"
+             + (f"; data hash: `{card['data_hash']}`" if card.get("data_hash") else ""),
              f"- Input: `{card['record_column']}`; train windows: {card['train_windows']}; steps {card['steps']}",
              f"- Temperature τ = {card['tau']}"]
     if card.get("teacher"):
