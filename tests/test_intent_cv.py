@@ -265,3 +265,7 @@ def test_lm_cv_reuses_folds_on_a_rebuild_with_the_same_data(tmp_path, tiny_setup
         fj.write_text(json.dumps({key: v for key, v in json.loads(fj.read_text()).items() if key != "data_hash"}))
     with pytest.raises(ValueError, match="holds another fold.*corpus_hash"):
         lm_grouped_cv(same, adapter, out, **kw)
+    for bad, msg in (("{not json", "is unreadable"), ("[1, 2]", "is not a fold record")):  # a damaged record
+        (out / "fold0" / FOLD_JSON).write_text(bad)
+        with pytest.raises(ValueError, match=msg):
+            lm_grouped_cv(corpus, adapter, out, **kw)

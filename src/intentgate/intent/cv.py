@@ -114,7 +114,12 @@ def _run_fold(job: LmFoldJob) -> dict[str, Any]:
     ident = _fold_identity(job, c_hash, data_hash(job.corpus, cfg.record_column))
     out.mkdir(parents=True, exist_ok=True)
     fj = out / FOLD_JSON
-    old = json.loads(fj.read_text()) if fj.is_file() else None
+    try:
+        old = json.loads(fj.read_text()) if fj.is_file() else None
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{fj} is unreadable ({exc}): use a fresh --out, or delete that fold to retrain it") from None
+    if old is not None and not isinstance(old, dict):
+        raise ValueError(f"{fj} is not a fold record (a JSON object): use a fresh --out, or delete that fold")
     if old is not None and same_data(old, ident):
         ident["corpus_hash"] = old["corpus_hash"]  # the corpus its adapter was trained on
     if old is not None:
