@@ -35,6 +35,7 @@ from intentgate.serialize import serialize
 from intentgate.types import LABELS, LANES, PHASES
 
 from ..parallel import pool_map
+from .budget import OVER_BUDGET, item_problem
 from .config import SCHEMA_VERSION, CorpusConfig
 from .descriptors import SceneFeatures, describe, held_state, scene_features
 from .labels import FutureKinematics, cap_majority, find_duplicates, label_future, scene_fingerprint, split_scenes
@@ -222,10 +223,16 @@ def _progress(total: int, quiet: bool) -> Any:
     return tqdm(total=total, unit="file", desc="corpus", disable=quiet, file=sys.stderr)
 
 
+def _crashed(args: tuple[str, str, CorpusConfig], why: str) -> ItemResult:
+    """The result of an item whose worker died (`pool_map`'s ``on_crash``): skipped, a damaged input."""
+    return ItemResult(args[0], args[1], error=why)
+
+
 def run_local(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
               quiet: bool) -> list[ItemResult]:
-    """Process items with a multiprocessing pool (in-process when ``workers`` ≤ 1), in item order."""
-    return pool_map(_process_star, [(r, it, cfg) for r, it in items], workers, quiet, "corpus")
+    """Process items with a multiprocessing pool (in-process when ``workers`` ≤ 1), in item order; an item
+    whose worker dies (a signal) is skipped with the reason, the others go on."""
+    return pool_map(_process_star, [(r, it, cfg) for r, it in items], workers, quiet, "corpus", _crashed)
 
 
 def run_ray(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
@@ -257,6 +264,9 @@ def run_ray(items: Sequence[tuple[str, str]], cfg: CorpusConfig, workers: int,
                 results.append(ray.get(fut))
             except Exception as exc:  # noqa: BLE001 - a crashed worker: the item is skipped, as locally
                 cause = getattr(exc, "cause", None)
+                if type(exc).__name__ in ("WorkerCrashedError", "NodeDiedError"):
+                    results.append(ItemResult(r, it, error=f"the worker reading it died (Ray {type(exc).__name__})"))
+                    continue
                 results.append(ItemResult(r, it, error=f"unreadable ({one_line(cause or exc)})"))
         return results
     finally:
@@ -352,7 +362,13 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
         raise CorpusError(f"no readable dataset files under {root}")
     workers = workers or os.cpu_count() or 1
     t_start = time.perf_counter()
-    results = RUNNERS[engine](items, cfg, workers, quiet)
+    refused = {}  # special files, symlinks out of the data folder, files over the byte budget: never read
+    for r, it in items:
+        why = item_problem(it, root)
+        if why is not None:
+            refused[(r, it)] = ItemResult(r, it, error=OVER_BUDGET + why)
+    ran = iter(RUNNERS[engine]([x for x in items if x not in refused], cfg, workers, quiet))
+    results = [refused[x] if x in refused else next(ran) for x in items]
     read_seconds = time.perf_counter() - t_start
     skipped: list[tuple[str, str]] = []
     problems: list[str] = []
@@ -431,6 +447,9 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
             "interactions": len(inter),
             "interactions_by_kind": dict(sorted(Counter(i.kind for i in inter).items())),
             "nominal_scenes": len(nominal),
+            "skipped_files": len(skipped),
+            "skipped_over_budget": sum(r.startswith(OVER_BUDGET) for _, r in skipped),
+            "issues": len(issues),
         },
         "split": {"train_scenes": sorted(s for s, v in split.items() if v == "train"),
                   "val_scenes": sorted(s for s, v in split.items() if v == "val")},

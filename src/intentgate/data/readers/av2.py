@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from ..budget import MapBudget, check_timeline, checked_file, read_text
 from ..config import CorpusConfig
 from ..scene import Lane, RoadLine, Scene, SceneError, grid, line_kind, resample_polyline
 from . import Reader, register_reader
@@ -72,18 +73,26 @@ def discover(root: Path) -> list[str]:
     return sorted(items)
 
 
+def _base(p: Path) -> Path | None:
+    """The ``av2`` folder above ``p`` (symlinks inside a log may not lead out of it), if any."""
+    return next((q for q in p.parents if q.name == "av2"), None)
+
+
 def _yaw(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> np.ndarray:
     return np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
 
 
 def _read_map(path: Path, cfg: CorpusConfig) -> tuple[tuple[Lane, ...], tuple[RoadLine, ...]]:
     try:
-        m = json.loads(path.read_text())
+        m = json.loads(read_text(path, within=_base(path)))
         segs: dict[str, Any] = m["lane_segments"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except SceneError:
+        raise
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         raise SceneError(str(path), f"unreadable vector map ({type(exc).__name__}: {exc})") from None
     lanes: list[Lane] = []
     lines: list[RoadLine] = []
+    room = MapBudget(str(path), cfg.scene.lane_point_spacing)  # extent, lane length, points: before resampling
     for sid in sorted(segs, key=lambda s: int(s) if str(s).isdigit() else 0):
         s = segs[sid]
         try:
@@ -97,6 +106,8 @@ def _read_map(path: Path, cfg: CorpusConfig) -> tuple[tuple[Lane, ...], tuple[Ro
         left, right = left[(np.abs(left) <= lim).all(1)], right[(np.abs(right) <= lim).all(1)]
         if len(left) < 2 or len(right) < 2:
             continue
+        room.add(f"lane segment {sid} left boundary", left)
+        room.add(f"lane segment {sid} right boundary", right)
         span = max(np.hypot(*np.diff(left, axis=0).T).sum(), np.hypot(*np.diff(right, axis=0).T).sum())
         n = max(2, int(np.ceil(span / cfg.scene.lane_point_spacing)))
 
@@ -127,6 +138,8 @@ def _map_file(folder: Path, path: str) -> Path:
 def _read_sensor(path: str, cfg: CorpusConfig) -> Scene:
     feather = require("pyarrow.feather", "pyarrow", path)
     folder = Path(path)
+    for name in ("annotations.feather", "city_SE3_egovehicle.feather"):
+        checked_file(folder / name, within=_base(folder))  # regular files within the byte budget
     try:
         ann = feather.read_table(folder / "annotations.feather").to_pydict()
         pose = feather.read_table(folder / "city_SE3_egovehicle.feather").to_pydict()
@@ -152,6 +165,7 @@ def _read_sensor(path: str, cfg: CorpusConfig) -> Scene:
     ego_yaw = _yaw(pq["qw"][j], pq["qx"][j], pq["qy"][j], pq["qz"][j])
     ego_xy = np.c_[pq["tx_m"][j], pq["ty_m"][j]]
     t_src = (frames - frames[0]) * NS
+    check_timeline(path, float(t_src[-1]), len(ts_all))  # before the cycle grid is made
     t_grid = grid(float(t_src[-1]), cfg.scene)
     issues: list[str] = []
     ego = build_track(issues, "ego", "vehicle", t_src, ego_xy, ego_yaw, None, np.ones(len(frames), bool),
@@ -187,6 +201,7 @@ def _read_sensor(path: str, cfg: CorpusConfig) -> Scene:
 
 def _read_forecasting(path: str, cfg: CorpusConfig) -> Scene:
     pq = require("pyarrow.parquet", "pyarrow", path)
+    checked_file(path, within=_base(Path(path)))  # a regular file within the byte budget
     try:
         d = pq.read_table(path).to_pydict()
     except Exception as exc:  # noqa: BLE001 - any Arrow error means a damaged file
@@ -200,18 +215,30 @@ def _read_forecasting(path: str, cfg: CorpusConfig) -> Scene:
     step = np.asarray(d["timestep"], np.int64)
     if step.size == 0:
         raise SceneError(path, "scenario has no rows")
+    issues: list[str] = []
+    if (step < 0).any():  # before the grid: these rows would fall off it unnamed
+        issues.append(f"{int((step < 0).sum())} row(s) at a negative timestep, dropped")
+        keep = step >= 0
+        d = {k: np.asarray(v, object)[keep] if k in need else v for k, v in d.items()}
+        tid, step = tid[keep], step[keep]
+        if step.size == 0:
+            raise SceneError(path, "scenario has no rows at a non-negative timestep")
+    check_timeline(path, float(step.max()) * cfg.scene.dt, int(step.size))  # before the cycle grid is made
     t_src_all = step * cfg.scene.dt  # AV2 forecasting is sampled at 10 Hz
     t_grid = grid(float(step.max()) * cfg.scene.dt, cfg.scene)
     xy_all = np.c_[np.asarray(d["position_x"], float), np.asarray(d["position_y"], float)]
     v_all = np.c_[np.asarray(d["velocity_x"], float), np.asarray(d["velocity_y"], float)]
     h_all = np.asarray(d["heading"], float)
     typ = np.asarray(d["object_type"], object)
-    issues: list[str] = []
     ego = None
     agents = []
     for k in sorted(set(tid.tolist())):
         rows = np.flatnonzero(tid == k)
-        rows = rows[np.argsort(step[rows])]
+        rows = rows[np.argsort(step[rows], kind="stable")]
+        rep = np.r_[False, np.diff(step[rows]) == 0]
+        if rep.any():  # one track given twice at one timestep: the first row is kept
+            issues.append(f"track {k}: {int(rep.sum())} timestep(s) given more than once, first row kept")
+            rows = rows[~rep]
         raw = str(typ[rows[0]])
         if k == "AV":
             kind = "vehicle"

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from ..budget import MapBudget, check_timeline, checked_file
 from ..config import CorpusConfig
 from ..scene import Lane, RoadLine, Scene, SceneError, grid, line_kind, resample_polyline
 from . import Reader, register_reader
@@ -85,12 +86,14 @@ def _marking(m: Any) -> str:
 def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     """One XML file → ``cfg.commonroad_egos`` scenes (one per pseudo-ego)."""
     reader_mod = require("commonroad.common.file_reader", "commonroad-io", path)
+    checked_file(path)  # a regular file within the byte budget, before the XML parser opens it
     try:
         with count_known_notices() as notices:
             scenario, _ = reader_mod.CommonRoadFileReader(path).open()
     except Exception as exc:  # noqa: BLE001 - XML/parse errors of every kind mean a damaged file
         raise SceneError(path, f"cannot parse CommonRoad XML ({type(exc).__name__}: {exc})") from None
     dt = float(scenario.dt)
+    check_timeline(path, 0.0, 0, dt)  # the declared step, before any time step is scaled by it
     raw: list[tuple[str, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float]] = []
     issues: list[str] = []
     for ob in sorted(scenario.dynamic_obstacles, key=lambda o: o.obstacle_id):
@@ -100,6 +103,8 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
             continue
         st = _states(ob)
         steps = np.array([s.time_step for s in st], float)
+        if len(steps) and np.isfinite(steps).all():
+            check_timeline(path, float(steps.max() - min(steps.min(), 0.0)) * dt, len(steps))
         xy = np.array([np.asarray(s.position, float)[:2] for s in st])
         yaw = np.array([float(getattr(s, "orientation", np.nan)) for s in st])
         spd = np.array([float(getattr(s, "velocity", np.nan)) for s in st])
@@ -115,7 +120,10 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     if not cars:
         raise SceneError(path, "no ego track (no vehicle to act as pseudo-ego)")
     lanes, lines = [], []
+    room = MapBudget(path, cfg.scene.lane_point_spacing)  # extent, lane length, points: before resampling
     for ll in sorted(scenario.lanelet_network.lanelets, key=lambda x: x.lanelet_id):
+        for side in ("center", "left", "right"):
+            room.add(f"lanelet {ll.lanelet_id} {side} line", np.asarray(getattr(ll, f"{side}_vertices"), float))
         centre = resample_polyline(ll.center_vertices, cfg.scene.lane_point_spacing)
         if len(centre) < 2:
             continue

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..budget import check_timeline, checked_file, read_text
 from ..config import CorpusConfig
 from ..scene import Scene, SceneError, grid
 from . import Reader, register_reader
@@ -42,7 +43,7 @@ def read_calib(path: Path) -> np.ndarray:
     """4×4 transform rectified camera → IMU (ego) frame from a tracking calib file."""
     vals: dict[str, np.ndarray] = {}
     try:
-        for line in path.read_text().splitlines():
+        for line in read_text(path).splitlines():
             parts = line.replace(":", " ").split()
             if len(parts) > 1:
                 vals[parts[0]] = np.array([float(v) for v in parts[1:]])
@@ -55,6 +56,31 @@ def read_calib(path: Path) -> np.ndarray:
     return np.linalg.inv(r_rect @ velo_cam @ imu_velo)
 
 
+#: m, two boxes of one track at one frame whose camera positions differ by more than this contradict
+DUPLICATE_TOL_M = 0.01
+
+
+def _unique_frames(a: np.ndarray) -> tuple[np.ndarray, str]:
+    """Rows (frame, h, w, l, x, y, z, ry) of one track with one box per frame, and what was dropped: a
+    frame given twice with the same box keeps one copy; one with contradicting positions keeps none."""
+    frames, inv, counts = np.unique(a[:, 0], return_inverse=True, return_counts=True)
+    if (counts == 1).all():
+        return a, ""
+    keep = np.ones(len(a), bool)
+    clash = 0
+    for j in np.flatnonzero(counts > 1):
+        rows = np.flatnonzero(inv == j)
+        pos = a[rows][:, 4:7]
+        if np.nanmax(np.abs(pos - pos[0])) > DUPLICATE_TOL_M:
+            keep[rows] = False
+            clash += 1
+        else:
+            keep[rows[1:]] = False
+    dup = int((counts > 1).sum())
+    return a[keep], (f"{dup} frame(s) with more than one box ({clash} at contradicting positions, dropped; "
+                     f"{dup - clash} repeated, one kept)")
+
+
 def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     """One sequence label file (with its oxts/ and calib/ siblings) → one scene."""
     lab = Path(path)
@@ -63,6 +89,9 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     oxts_p, calib_p = base / "oxts" / f"{seq}.txt", base / "calib" / f"{seq}.txt"
     if not oxts_p.is_file():
         raise SceneError(path, f"no ego track (missing {oxts_p.name} in oxts/)")
+    label_bytes = checked_file(path, within=base)  # regular files within the byte budget, inside the data
+    checked_file(oxts_p, within=base)
+    checked_file(calib_p, within=base)
     cam_to_imu = read_calib(calib_p)
     try:
         oxts = np.loadtxt(oxts_p, ndmin=2)
@@ -78,6 +107,7 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     vf, vl = oxts[:, 8], oxts[:, 9]
     ego_v = np.c_[vf * np.cos(yaw) - vl * np.sin(yaw), vf * np.sin(yaw) + vl * np.cos(yaw)]
     n_frames = len(oxts)
+    check_timeline(path, (n_frames - 1) * FRAME_DT, n_frames)
     t_src = np.arange(n_frames) * FRAME_DT
     t_grid = grid(float(t_src[-1]), cfg.scene)
     issues: list[str] = []
@@ -87,9 +117,11 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     rows: dict[str, list[list[float]]] = {}
     kinds: dict[str, str] = {}
     try:
-        text = lab.read_text()
+        text = read_text(lab)
     except OSError as exc:
         raise SceneError(path, f"unreadable label file ({exc})") from None
+    if label_bytes == 0:
+        issues.append("label file is empty (0 bytes): read as a sequence without objects")
     for ln, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts:
@@ -119,6 +151,11 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
         a = np.array(rows[tid])
         if not (np.isfinite(a[:, 0]).all() and (a[:, 0] >= 0).all() and (a[:, 0] < n_frames).all()):
             issues.append(f"track {tid}: frames outside the OXTS range, skipped")
+            continue
+        a, why = _unique_frames(a)
+        if why:
+            issues.append(f"track {tid}: {why}")
+        if not len(a):
             continue
         f = a[:, 0].astype(int)
         h, w, length, ry = a[:, 1], a[:, 2], a[:, 3], a[:, 7]

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ..budget import DEFAULT_BUDGET, MapBudget, ReaderBudget, check_timeline, read_bytes, scan_pickle
 from ..config import CorpusConfig
 from ..scene import Lane, RoadLine, Scene, SceneError, grid, line_kind, resample_polyline
 from . import Reader, register_reader
@@ -59,6 +60,18 @@ class UnsafePickleError(pickle.UnpicklingError):
     """The pickle references a global outside `SAFE_GLOBALS` (never imported, never called)."""
 
 
+def admitted(module: str, name: str) -> tuple[str, str]:
+    """The `SAFE_GLOBALS` key of a pickled global (Python 2 names mapped); raises `UnsafePickleError`."""
+    import _compat_pickle  # Python 2 names of protocol 0–2 pickles (``__builtin__.set``)
+
+    if (module, name) in _compat_pickle.NAME_MAPPING:
+        module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+    module = _compat_pickle.IMPORT_MAPPING.get(module, module)
+    if (module, name) not in SAFE_GLOBALS:
+        raise UnsafePickleError(f"refused global {module}.{name}")
+    return module, name
+
+
 class SafeUnpickler(pickle.Unpickler):
     """`pickle.Unpickler` that resolves only `SAFE_GLOBALS` and has no persistent ids.
 
@@ -71,22 +84,16 @@ class SafeUnpickler(pickle.Unpickler):
     """
 
     def find_class(self, module: str, name: str) -> Any:
-        import _compat_pickle  # Python 2 names of protocol 0–2 pickles (``__builtin__.set``)
-
-        if (module, name) in _compat_pickle.NAME_MAPPING:
-            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
-        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
-        try:
-            return SAFE_GLOBALS[(module, name)]
-        except KeyError:
-            raise UnsafePickleError(f"refused global {module}.{name}") from None
+        return SAFE_GLOBALS[admitted(module, name)]
 
     def persistent_load(self, pid: Any) -> Any:
         raise UnsafePickleError("refused persistent id")
 
 
-def safe_load(data: bytes) -> Any:
-    """Unpickle ``data`` through `SafeUnpickler`."""
+def safe_load(data: bytes, path: str = "<bytes>", budget: ReaderBudget = DEFAULT_BUDGET) -> Any:
+    """Unpickle ``data`` through `SafeUnpickler` after `budget.scan_pickle` admitted its nesting, element
+    count and array sizes (raises `BudgetError` before anything is built)."""
+    scan_pickle(data, path, admitted, budget)
     return SafeUnpickler(io.BytesIO(data)).load()
 
 
@@ -124,10 +131,44 @@ def _size(state: dict[str, Any], key: str, valid: np.ndarray, default: float) ->
     return float(np.median(v)) if v.size else default
 
 
-def _map(features: dict[str, Any], cfg: CorpusConfig) -> tuple[tuple[Lane, ...], tuple[RoadLine, ...]]:
+def _field(state: dict[str, Any], key: str, dtype: type, cols: tuple[int, ...]) -> np.ndarray:
+    """``state[key]`` as (T,) (``cols`` empty; (T, 1) accepted) or (T, c) with c in ``cols``; raises
+    ValueError naming the field and its shape otherwise (e.g. a heading stored as (T, 2))."""
+    a = np.asarray(state[key], dtype)
+    if not cols and (a.ndim == 1 or (a.ndim == 2 and a.shape[1] == 1)):
+        return a.reshape(-1)
+    if cols and a.ndim == 2 and a.shape[1] in cols:
+        return a
+    want = "(T,)" if not cols else " or ".join(f"(T, {c})" for c in cols)
+    raise ValueError(f"{key} has shape {a.shape}, expected {want}")
+
+
+def _check_shapes(path: str, tracks: dict[Any, Any]) -> None:
+    """Refuse a file with a track state array of the wrong shape (`_field`), naming the track and field:
+    flattened, a heading stored as (T, 2) would give twice the samples (`SceneError`)."""
+    for tid in sorted(tracks, key=str):
+        st = tracks[tid].get("state") if isinstance(tracks[tid], dict) else None
+        if not isinstance(st, dict):
+            continue
+        for key, dtype, cols in _FIELDS:
+            if key in st:
+                try:
+                    _field(st, key, dtype, cols)
+                except (TypeError, ValueError) as exc:
+                    raise SceneError(path, f"track {tid}: {exc}") from None
+
+
+#: state field → (dtype, allowed column counts; empty: (T,) or (T, 1))
+_FIELDS: tuple[tuple[str, type, tuple[int, ...]], ...] = (
+    ("position", float, (2, 3)), ("valid", bool, ()), ("heading", float, ()), ("velocity", float, (2,)))
+
+
+def _map(features: dict[str, Any], cfg: CorpusConfig,
+         path: str = "<map>") -> tuple[tuple[Lane, ...], tuple[RoadLine, ...]]:
     lanes: list[Lane] = []
     lines: list[RoadLine] = []
     sc = cfg.scene
+    room = MapBudget(path, sc.lane_point_spacing)  # extent, line length, points: before resampling
     for fid in sorted(features, key=str):
         f = features[fid]
         ftype = str(f.get("type", ""))
@@ -136,6 +177,7 @@ def _map(features: dict[str, Any], cfg: CorpusConfig) -> tuple[tuple[Lane, ...],
         poly = np.asarray(f["polyline"], float)
         if poly.ndim != 2 or len(poly) < 2:
             continue
+        room.add(f"map feature {fid}", poly)
         if ftype.startswith("LANE"):
             centre = resample_polyline(poly, sc.lane_point_spacing)
             if len(centre) < 2:
@@ -161,9 +203,11 @@ def _map(features: dict[str, Any], cfg: CorpusConfig) -> tuple[tuple[Lane, ...],
 
 def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     """One pickle → one scene; raises `SceneError` on a corrupt file or a missing ego."""
+    data = read_bytes(path)  # a regular file within the byte budget (BudgetError otherwise)
     try:
-        with open(path, "rb") as fh:
-            d = safe_load(fh.read())
+        d = safe_load(data, path)
+    except SceneError:
+        raise
     except UnsafePickleError as exc:
         raise SceneError(path, f"damaged file: {exc} (a ScenarioNet pickle holds only builtin containers "
                                "and numpy arrays; nothing was run)") from None
@@ -179,12 +223,16 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     ts = np.asarray(md.get("ts", []), float).reshape(-1)
     if ts.size < 2 or not np.isfinite(ts).all():
         raise SceneError(path, "metadata 'ts' missing or non-finite")
+    if (np.diff(ts) < 0).any():
+        raise SceneError(path, f"metadata 'ts' goes back in time at {int((np.diff(ts) < 0).sum())} step(s)")
     ts = ts - ts[0]
+    check_timeline(path, float(ts[-1]), ts.size)  # before the cycle grid is made
     t_grid = grid(float(ts[-1]), cfg.scene)
     issues: list[str] = []
     ego = None
     agents = []
     sdc = str(md.get("sdc_id", ""))
+    _check_shapes(path, d["tracks"] if isinstance(d["tracks"], dict) else {})
     for tid in sorted(d["tracks"], key=str):
         tr = d["tracks"][tid]
         raw_type = str(tr.get("type", ""))
@@ -193,10 +241,10 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
             continue
         st = tr["state"]
         try:
-            pos = np.asarray(st["position"], float)
-            valid = np.asarray(st["valid"], bool).reshape(-1)
-            heading = np.asarray(st["heading"], float).reshape(-1)
-            vel = np.asarray(st["velocity"], float)
+            pos = _field(st, "position", float, (2, 3))
+            valid = _field(st, "valid", bool, ())
+            heading = _field(st, "heading", float, ())
+            vel = _field(st, "velocity", float, (2,))
         except (KeyError, ValueError, TypeError) as exc:
             issues.append(f"track {tid}: malformed state ({exc}), skipped")
             continue
@@ -214,7 +262,7 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
         else:
             agents.append(track)
     ego = check_ego(path, ego, cfg.scene, issues, sdc)
-    lanes, lines = _map(d.get("map_features", {}) or {}, cfg)
+    lanes, lines = _map(d.get("map_features", {}) or {}, cfg, path)
     scene_name = str(md.get("scenario_id", md.get("id", Path(path).stem)))
     return [Scene(source, f"{source}/{scene_name}", path, t_grid, ego, tuple(agents), lanes, lines,
                   tuple(issues))]
