@@ -40,6 +40,16 @@ def _nan_weights(d: Path) -> None:
     save_file({k: torch.full_like(v, float("nan")) for k, v in load_file(p).items()}, p)
 
 
+def _edit_weights(edit: Callable[[dict], dict]) -> Callable[[Path], None]:
+    def make(d: Path) -> None:
+        from safetensors.torch import load_file, save_file
+
+        p = d / "adapter_model.safetensors"
+        save_file({k: v.contiguous() for k, v in edit(load_file(p)).items()}, p)
+
+    return make
+
+
 def _truncate(name: str) -> Callable[[Path], None]:
     def make(d: Path) -> None:
         raw = (d / name).read_bytes()
@@ -52,7 +62,15 @@ CASES: dict[str, tuple[Callable[[Path], None] | None, str, str]] = {
     "intact": (None, "ok", ""),
     "missing-folder": (lambda d: shutil.rmtree(d), "error", r"does not exist or is not a directory"),
     "meta-truncated": (_truncate(ADAPTER_META), "error", r"adapter metadata .* is corrupt"),
-    "weights-truncated": (_truncate("adapter_model.safetensors"), "error", r"could not be loaded onto the base"),
+    "weights-truncated": (_truncate("adapter_model.safetensors"), "error", r"unreadable adapter_model\.safetensors"),
+    "lora-renamed": (_edit_weights(lambda t: {k.replace("lora_A", "lora_X"): v for k, v in t.items()}), "error",
+                     r"does not carry the weights its config names: \S+lora_A\.weight missing"),
+    "lora-absent": (_edit_weights(lambda t: {k: v for k, v in t.items() if "lora_B" not in k}), "error",
+                    r"\S+lora_B\.weight missing"),
+    "lora-int8": (_edit_weights(lambda t: {k: v.to(torch.int8) for k, v in t.items()}), "error",
+                  r"\S+lora_[AB]\.weight is I8, not one of F32/F16/BF16"),
+    "lora-wrong-shape": (_edit_weights(lambda t: {k: v[:1] for k, v in t.items()}), "error",
+                         r"lora_[AB]\.weight has shape \[1, \d+\], expected \[\d+, \d+\]"),
     "weights-nan": (_nan_weights, "error", r"failed its load check: logits of shape \(\d+, 5\) with non-finite"),
     "base-id-names-another-model": (_edit_json(ADAPTER_META, lambda m: m.__setitem__("base_id", "gpt2")), "error",
                                     r"was trained on base 'gpt2' \(its base_id\), but the base loaded is 'tiny-llama'"),
@@ -62,7 +80,9 @@ CASES: dict[str, tuple[Callable[[Path], None] | None, str, str]] = {
     "peft-config-not-json": (lambda d: (d / "adapter_config.json").write_text("{"), "error",
                              r"unreadable adapter_config\.json"),
     "tau-negative": (_edit_json(ADAPTER_META, lambda m: m.__setitem__("tau", -1.0)), "error",
-                     r"stored tau -1\.0 is not positive"),
+                     r"temperature tau -1\.0 outside the plausible range \[0\.05, 20\]"),
+    "tau-1e-300": (_edit_json(ADAPTER_META, lambda m: m.update(tau=1e-300, tau_by_runtime={})), "error",
+                   r"temperature tau 1e-300 outside the plausible range"),
 }
 
 

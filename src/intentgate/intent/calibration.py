@@ -39,6 +39,29 @@ class CalibrationConfig:
             raise ValueError("ece_bins must be >= 1")
 
 
+#: the plausible temperatures of a stored model: `CalibrationConfig.tau_bounds`, the range `fit_temperature`
+#: searches; a τ a model file carries outside it (e.g. 1e-300, which turns every logit into ±inf) is refused
+TAU_RANGE: tuple[float, float] = CalibrationConfig().tau_bounds
+
+
+def check_tau(tau: object, where: str) -> float:
+    """``tau`` as a float when it is a finite number within `TAU_RANGE`; ValueError naming ``where``.
+
+    >>> check_tau(1.5, "m")
+    1.5
+    >>> check_tau(1e-300, "m")
+    Traceback (most recent call last):
+    ...
+    ValueError: m: temperature tau 1e-300 outside the plausible range [0.05, 20]; refit or recalibrate it
+    """
+    lo, hi = TAU_RANGE
+    ok = isinstance(tau, (int, float)) and not isinstance(tau, bool) and np.isfinite(tau) and lo <= tau <= hi
+    if not ok:
+        raise ValueError(f"{where}: temperature tau {tau!r} outside the plausible range [{lo:g}, {hi:g}]; "
+                         "refit or recalibrate it")
+    return float(tau)  # type: ignore[arg-type]
+
+
 def log_softmax(z: np.ndarray) -> np.ndarray:
     """Row-wise log-softmax of (n, k) logits, numerically stable."""
     z = np.asarray(z, dtype=np.float64)

@@ -34,6 +34,7 @@ from ..config import content_hash
 from ..serialize import parse_record
 from ..types import LABELS, LANES, MODES, PHASES
 from . import register_model
+from .calibration import check_tau
 
 _NUM = ("ego_speed", "ego_offset", "ego_lat_rate", "lon", "lat", "closing", "heading_sin", "heading_cos",
         "abs_lat", "ttc_inv", "lon_noise", "lat_noise", "closing_noise", "occluded")
@@ -213,23 +214,39 @@ class ClassicalIntentModel:
         f = d / MODEL_JSON
         if not f.is_file():
             raise FileNotFoundError(f"classical model {str(path)!r}: no {MODEL_JSON}")
+        refit = "refit it (intentgate intent classical)"
         try:
             blob = json.loads(f.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"classical model {f} is corrupt: {exc}") from exc
-        cfg = ClassicalConfig(**blob["config"])
-        if tuple(blob["features"]) != feature_names(cfg.record_column) or tuple(blob["labels"]) != LABELS:
+        except (json.JSONDecodeError, RecursionError) as exc:
+            raise ValueError(f"classical model {f} is corrupt ({type(exc).__name__}); {refit}") from None
+        if not isinstance(blob, dict):
+            raise ValueError(f"classical model {f} is not a JSON object ({type(blob).__name__}); {refit}")
+        try:
+            cfg = ClassicalConfig(**blob["config"])
+            feats, labels = tuple(blob["features"]), tuple(blob["labels"])
+            coef = None if blob["coef"] is None else np.asarray(blob["coef"], float)
+            icpt = None if blob["intercept"] is None else np.asarray(blob["intercept"], float)
+            mean, scale = np.asarray(blob["mean"], float), np.asarray(blob["scale"], float)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"classical model {f}: malformed ({type(exc).__name__}: {exc}); {refit}") from None
+        if feats != feature_names(cfg.record_column) or labels != LABELS:
             raise ValueError(f"classical model {f} was fitted on another feature set or label order")
-        if content_hash(cfg) != blob["config_hash"]:
-            raise ValueError(f"classical model {f}: config hash mismatch (edited or corrupt)")
+        if content_hash(cfg) != blob.get("config_hash"):
+            raise ValueError(f"classical model {f}: config hash mismatch (edited or corrupt); {refit}")
+        n_f, n_l = len(feats), len(LABELS)
+        if mean.shape != (n_f,) or scale.shape != (n_f,):
+            raise ValueError(f"classical model {f}: mean / scale must be ({n_f},); {refit}")
+        if (cfg.kind == "hgb") != (coef is None and icpt is None):  # exactly the model the JSON names
+            raise ValueError(f"classical model {f} names kind {cfg.kind!r} but carries "
+                             f"{'coefficients' if coef is not None else 'no coefficients'}; {refit}")
+        if coef is not None and (coef.shape != (n_l, n_f) or icpt is None or icpt.shape != (n_l,)):
+            raise ValueError(f"classical model {f}: coef must be ({n_l}, {n_f}) and intercept ({n_l},); {refit}")
+        tau = check_tau(blob.get("tau", 1.0), f"classical model {f}")
         est = None
         if cfg.kind == "hgb":
             with (d / MODEL_PICKLE).open("rb") as fh:  # our own artefact; never load untrusted pickles
                 est = pickle.load(fh)
-        coef = None if blob["coef"] is None else np.asarray(blob["coef"])
-        icpt = None if blob["intercept"] is None else np.asarray(blob["intercept"])
-        m = ClassicalIntentModel(cfg, np.asarray(blob["mean"]), np.asarray(blob["scale"]), coef, icpt, est,
-                                 tau=blob.get("tau", 1.0), name=d.resolve().name)
+        m = ClassicalIntentModel(cfg, mean, scale, coef, icpt, est, tau=tau, name=d.resolve().name)
         m.source = d
         return m
 

@@ -33,6 +33,7 @@ import numpy as np
 from ..config import content_hash
 from ..types import LABELS
 from . import register_model
+from .calibration import check_tau
 from .lmconfig import DEFAULT_BASE, PromptConfig, TrainConfig, prompt_from_dict
 
 __all__ = ["DEFAULT_BASE", "AdapterError", "ContextLengthError", "LMIntentModel", "LMOptions", "PromptConfig",
@@ -469,9 +470,10 @@ class LMIntentModel:
                 print(f"intentgate: ONNX fast path unavailable, using torch ({self.fallback_reason})", file=sys.stderr)
         if self.meta is not None:
             taus = self.meta.get("tau_by_runtime") or {}
-            self.tau = float(taus.get(self.runtime, self.meta.get("tau", 1.0)))
-            if not (self.tau > 0 and np.isfinite(self.tau)):
-                raise AdapterError(f"adapter {self.adapter_name}: stored tau {self.tau} is not positive")
+            try:
+                self.tau = check_tau(taus.get(self.runtime, self.meta.get("tau", 1.0)), f"adapter {self.adapter_name}")
+            except ValueError as exc:
+                raise AdapterError(str(exc)) from None
         head_w = model.get_output_embeddings().weight
         self._label_w = head_w[list(self.tokens.ids)].detach().to(self.device, self.dtype).clone()  # (5, hidden)
         if self.options.int8:
@@ -696,12 +698,93 @@ def backbone(model: Any) -> Any:
     return m.get_decoder() if hasattr(m, "get_decoder") else m.model
 
 
+#: safetensors dtypes a LoRA tensor may be stored in (an int8 copy is not these weights)
+LORA_DTYPES: tuple[str, ...] = ("F32", "F16", "BF16")
+#: adapter_config.json features intentgate's check does not model: an adapter using one is refused
+_UNCHECKED = ("use_dora", "modules_to_save", "lora_bias", "target_parameters", "trainable_token_indices",
+              "layer_replication", "alpha_pattern")
+
+
+def expected_lora_tensors(model: Any, acfg: dict[str, Any]) -> dict[str, tuple[int, int]]:
+    """safetensors key → (rows, cols) of every LoRA tensor ``acfg`` (adapter_config.json) names on ``model``:
+    ``lora_A`` (r, in_features) and ``lora_B`` (out_features, r) of each targeted Linear module (PEFT's
+    ``target_modules`` / ``layers_to_transform`` / ``rank_pattern`` matching)."""
+    import re
+
+    import torch
+
+    targets = acfg.get("target_modules") or []
+    layers = set(acfg.get("layers_to_transform") or [])
+    ranks: dict[str, int] = acfg.get("rank_pattern") or {}
+    exclude = acfg.get("exclude_modules") or []
+    out: dict[str, tuple[int, int]] = {}
+    for name, mod in model.named_modules():
+        if not isinstance(mod, torch.nn.Linear):
+            continue
+        if isinstance(targets, str):
+            hit = re.fullmatch(targets, name) is not None
+        else:
+            hit = any(name == t or name.endswith("." + t) for t in targets)
+        if not hit or any(name == e or name.endswith("." + e) for e in exclude):
+            continue
+        if layers:
+            m = re.search(r"\.(?:layers|h|blocks|layer)\.(\d+)\.", f".{name}")
+            if m is None or int(m[1]) not in layers:
+                continue
+        r = next((int(v) for k, v in ranks.items() if re.match(rf"(.*\.)?({k})$", name)), int(acfg.get("r", 8)))
+        key = f"base_model.model.{name}"
+        out[f"{key}.lora_A.weight"] = (r, mod.in_features)
+        out[f"{key}.lora_B.weight"] = (mod.out_features, r)
+    return out
+
+
+def check_lora_tensors(model: Any, adapter: Path) -> None:
+    """Refuse (`AdapterError`) an adapter unless every LoRA tensor its ``adapter_config.json`` names on
+    ``model`` is in ``adapter_model.safetensors`` with the right shape and a float dtype (`LORA_DTYPES`),
+    and nothing else is (read from the safetensors header; no weight is loaded)."""
+    from safetensors import safe_open
+
+    where = f"adapter {adapter.name!r}"
+    try:
+        acfg = json.loads((adapter / "adapter_config.json").read_text())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise AdapterError(f"{where}: unreadable adapter_config.json ({type(exc).__name__}); retrain or "
+                           "restore the adapter") from None
+    if not isinstance(acfg, dict) or acfg.get("peft_type", "LORA") != "LORA":
+        raise AdapterError(f"{where}: adapter_config.json is not a LoRA configuration")
+    used = [k for k in _UNCHECKED if acfg.get(k) not in (None, False, {}, [])]
+    if used:
+        raise AdapterError(f"{where}: adapter_config.json uses {', '.join(used)}, which intentgate cannot check; "
+                           "retrain without them")
+    want = expected_lora_tensors(model, acfg)
+    if not want:
+        raise AdapterError(f"{where}: adapter_config.json targets no Linear module of the base model")
+    try:
+        with safe_open(str(adapter / "adapter_model.safetensors"), "np") as fh:
+            have = {k: (tuple(fh.get_slice(k).get_shape()), str(fh.get_slice(k).get_dtype())) for k in fh.keys()}
+    except Exception as exc:  # noqa: BLE001 - a damaged header of any kind
+        raise AdapterError(f"{where}: unreadable adapter_model.safetensors ({type(exc).__name__}: {exc})") from None
+    problems = [f"{k} missing" for k in sorted(set(want) - set(have))]
+    problems += [f"{k} not named by adapter_config.json" for k in sorted(set(have) - set(want))]
+    for k in sorted(set(want) & set(have)):
+        shape, dtype = have[k]
+        if shape != want[k]:
+            problems.append(f"{k} has shape {list(shape)}, expected {list(want[k])}")
+        elif dtype not in LORA_DTYPES:
+            problems.append(f"{k} is {dtype}, not one of {'/'.join(LORA_DTYPES)}")
+    if problems:
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        raise AdapterError(f"{where}: adapter_model.safetensors does not carry the weights its config names: "
+                           f"{'; '.join(problems[:3])}{more}; retrain or restore the adapter")
+
+
 def attach_adapter(model: Any, adapter: Path, merge: bool = True) -> Any:
     """Wrap ``model`` with the LoRA adapter in ``adapter``; merged into the weights when ``merge``."""
     try:
         from peft import PeftModel
     except ImportError as exc:  # pragma: no cover
         raise ImportError("loading an adapter needs peft: pip install 'intentgate[lm]'") from exc
+    check_lora_tensors(model, adapter)  # PEFT would run the bare base on missing keys, with a warning at most
     try:
         pm = PeftModel.from_pretrained(model, str(adapter), is_trainable=False)
     except Exception as exc:  # safetensors / shape errors → one clear message

@@ -37,6 +37,57 @@ class VideoError(ValueError):
     """The input cannot be read as a video or an image sequence."""
 
 
+@dataclass(frozen=True, slots=True)
+class FrameBudget:
+    """Limits of a perception input (docs/trust.md), checked by `FrameSource` before a frame is decoded."""
+
+    max_frame_pixels: int = 40_000_000  # px per image or video frame (8K UHD is 33 MP)
+    min_side_px: int = 64  # px, a smaller frame has no road to see (and breaks the lane / detector stages)
+    max_clip_pixels: int = 60_000_000_000  # frames × px of one clip (about 30 000 frames of 1920 × 1080)
+
+
+FRAME_BUDGET = FrameBudget()
+
+
+def check_frame_size(path: Path, width: int, height: int, budget: FrameBudget = FRAME_BUDGET) -> None:
+    """Refuse (`VideoError`) a frame of ``width`` × ``height`` px outside the budget."""
+    if width * height > budget.max_frame_pixels:
+        raise VideoError(f"{path}: {width} x {height} px is more than {budget.max_frame_pixels} px per frame "
+                         "(decompression bomb?); scale it down")
+    if min(width, height) < budget.min_side_px:
+        raise VideoError(f"{path}: {width} x {height} px is too small (each side at least {budget.min_side_px} "
+                         "px); give the camera's own frames")
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) px from an image file's header (Pillow, nothing decoded); None when unreadable."""
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - Pillow comes with matplotlib
+        return None
+    try:
+        with Image.open(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except Image.DecompressionBombError as exc:  # far above our budget too: Pillow's own guard said so
+        raise VideoError(f"{path}: more than {FRAME_BUDGET.max_frame_pixels} px per frame ({exc}); "
+                         "scale it down") from None
+    except Exception:  # noqa: BLE001 - not an image Pillow reads: cv2 decides (and counts it unreadable)
+        return None
+
+
+def _imread(path: Path, budget: FrameBudget = FRAME_BUDGET) -> np.ndarray | None:
+    """`cv2.imread` after the header's size passed `check_frame_size` (raises `VideoError`)."""
+    import cv2
+
+    size = image_size(path)
+    if size is not None:
+        check_frame_size(path, *size, budget=budget)
+    im = cv2.imread(str(path))
+    if im is not None:
+        check_frame_size(path, im.shape[1], im.shape[0], budget)
+    return im
+
+
 #: frames/s, the highest frame rate accepted as an override (``--fps``).
 MAX_FPS = 1000.0
 
@@ -70,7 +121,11 @@ class FrameSource:
             raise FileNotFoundError(f"video not found: {p}")
         if p.is_dir():
             imgs = tuple(sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES))
-            first = next((im for im in (cv2.imread(str(q)) for q in imgs) if im is not None), None)
+            for q in imgs:  # every header first: a bomb anywhere in the folder is refused before a decode
+                size = image_size(q)
+                if size is not None:
+                    check_frame_size(q, *size)
+            first = next((im for im in (_imread(q) for q in imgs) if im is not None), None)
             if first is None:
                 raise VideoError(f"{p}: folder holds no readable images ({', '.join(IMAGE_SUFFIXES)})")
             return FrameSource(p, float(fps or 25.0), first.shape[:2], len(imgs), imgs)
@@ -87,6 +142,10 @@ class FrameSource:
             n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         finally:
             cap.release()
+        check_frame_size(p, first.shape[1], first.shape[0])
+        if n * first.shape[0] * first.shape[1] > FRAME_BUDGET.max_clip_pixels:
+            raise VideoError(f"{p}: {n} frames of {first.shape[1]} x {first.shape[0]} px are more than "
+                             f"{FRAME_BUDGET.max_clip_pixels} px in all; cut the clip (or pass --max-frames)")
         use_fps = fps or (vfps if vfps and math.isfinite(vfps) and 1.0 <= vfps <= 240.0 else 25.0)
         return FrameSource(p, float(use_fps), first.shape[:2], max(n, 0))
 
@@ -108,7 +167,7 @@ class FrameSource:
 
         if self.images:
             for q in self.images:
-                im = cv2.imread(str(q))
+                im = _imread(q)
                 if im is None:
                     self.unreadable += 1
                     yield None
@@ -126,6 +185,8 @@ class FrameSource:
                 if not ok or im is None:
                     break
                 n += 1
+                if n * h * w > FRAME_BUDGET.max_clip_pixels:  # the container's count lied: stop at the budget
+                    break
                 yield fit(im)
         finally:
             cap.release()

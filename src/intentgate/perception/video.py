@@ -16,6 +16,7 @@ size) and falls back to OpenCV's ``mp4v`` only when PyAV is missing; `codec` say
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 from fractions import Fraction
 from pathlib import Path
@@ -206,8 +207,23 @@ def overlay_gate_state(video: str | Path, dest: str | Path, risk: Sequence[str],
         raise ValueError("risk and s_bar must be non-empty and of equal length")
     fps = _fps(video)
     writer: VideoWriter | None = None
+    frames = read_frames(video)
+    i = -1
     try:
-        for i, im in enumerate(read_frames(video)):
+        while True:
+            try:
+                im = next(frames)
+            except StopIteration:
+                break
+            except Exception as exc:  # noqa: BLE001 - a decoder error mid-stream: keep what decoded, as perceive
+                if writer is None:
+                    raise ValueError(f"{video}: cannot decode a frame ({type(exc).__name__}: {exc}); damaged "
+                                     "clip? give the clip perceive read") from None
+                print(f"intentgate: warning: {video}: decoding stopped after {i + 1} frames "
+                      f"({type(exc).__name__}); {dest} holds those frames (damaged or truncated clip)",
+                      file=sys.stderr)
+                break
+            i += 1
             if n_frames is not None and i >= n_frames:
                 break
             t = i / fps - t_offset

@@ -94,6 +94,23 @@ class LoadReport:
                 "by_reason": dict(self.counts), "examples": list(self.reasons)}
 
 
+class _NotAFloat(ValueError):
+    """A JSON integer literal that no finite float holds (beyond ±1.8e308, or too many digits to parse)."""
+
+
+def _finite_int(text: str) -> int:
+    """``parse_int`` of `json.loads`: the integer, or `_NotAFloat` where ``float()`` of it would overflow."""
+    if len(text.lstrip("-")) > 309:
+        raise _NotAFloat(f"an integer of {len(text.lstrip('-'))} digits")
+    v = int(text)
+    if abs(v) > _FLOAT_MAX:
+        raise _NotAFloat(f"an integer of {len(text.lstrip('-'))} digits")
+    return v
+
+
+_FLOAT_MAX = int(__import__("sys").float_info.max)
+
+
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -159,6 +176,7 @@ def load_descriptor_case_report(path: Path, lane_half_width: float | None = None
     bad = dropped = invalid_lanes = ignored = 0
     reasons: list[str] = []
     kinds: Counter[str] = Counter()
+    frames_seen: dict[int, int] = {}  # frame index → line it was first read from
     speed = None
 
     def note(ln: int, kind: str, detail: str = "") -> None:
@@ -171,8 +189,12 @@ def load_descriptor_case_report(path: Path, lane_half_width: float | None = None
             if not line.strip():
                 continue
             try:
-                obj = json.loads(line)
-            except (json.JSONDecodeError, RecursionError):
+                obj = json.loads(line, parse_int=_finite_int)
+            except _NotAFloat as exc:
+                bad += 1
+                note(ln, "line dropped: a number that is not a finite float", f" ({path.name}: {exc})")
+                continue
+            except (ValueError, RecursionError):  # JSONDecodeError is a ValueError
                 bad += 1
                 note(ln, "frame dropped: not JSON (truncated?)")
                 continue
@@ -199,6 +221,11 @@ def load_descriptor_case_report(path: Path, lane_half_width: float | None = None
                 bad += 1
                 note(ln, "frame dropped: t must be a finite number", f" (got {t!r})"[:60])
                 continue
+            if fr_i in frames_seen:
+                bad += 1
+                note(ln, "frame dropped: frame given again", f" (frame {fr_i}, first on line {frames_seen[fr_i]})")
+                continue
+            frames_seen[fr_i] = ln
             agents = []
             raw_agents = obj.get("agents") or []
             if not isinstance(raw_agents, list):
@@ -222,6 +249,9 @@ def load_descriptor_case_report(path: Path, lane_half_width: float | None = None
                 invalid_lanes += 1
                 valid = False
                 note(ln, "lane estimate refused: lane_valid must be true or false")
+            elif lane_flag and lco is None and "lane_valid" in obj:
+                invalid_lanes += 1
+                note(ln, "lane estimate refused: lane_valid true without a lane_center_offset")
             es = obj.get("ego_speed")
             if es is not None:
                 if _is_number(es) and 0.0 <= es <= limits.max_ego_speed:
