@@ -70,8 +70,16 @@ class GateBench:
                 f"  ratio vectorized/per-cycle: {self.ratio:.1f}x   identical results: {self.identical}")
 
 
+#: longest synthetic log `bench_gate` builds, cycles (about a minute per repeat on 2 cores at this size)
+MAX_BENCH_CYCLES = 1_000_000
+
+
 def bench_gate(cycles: int = 200_000, repeats: int = 5, cfg: GateConfig | None = None) -> GateBench:
     cfg = cfg or get_config("v2b").gate
+    if not 1 <= cycles <= MAX_BENCH_CYCLES:
+        raise ValueError(f"--cycles must be in [1, {MAX_BENCH_CYCLES}], got {cycles}")
+    if repeats < 1:
+        raise ValueError(f"--repeats must be >= 1, got {repeats}")
     conf, labels, modes = synthetic_log(cycles)
     lt, bt = [], []
     ref = None

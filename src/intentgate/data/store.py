@@ -260,8 +260,9 @@ def verify_corpus(folder: Path) -> dict[str, Any]:
                                    "with `intentgate corpus build`)")
     try:
         manifest = json.loads(mpath.read_text())
-    except (OSError, ValueError) as exc:
-        raise CorpusIntegrityError(f"corpus {folder}: unreadable {MANIFEST} ({exc})") from None
+    except (OSError, ValueError, RecursionError) as exc:
+        raise CorpusIntegrityError(f"corpus {folder}: unreadable {MANIFEST} ({type(exc).__name__}); rebuild it "
+                                   "with `intentgate corpus build`") from None
     content = manifest.get(CONTENT_KEY) if isinstance(manifest, dict) else None
     if not isinstance(content, dict) or not content:
         raise CorpusIntegrityError(f"corpus {folder}: {MANIFEST} has no {CONTENT_KEY} file hashes (written by an "

@@ -40,15 +40,18 @@ class CorpusTables:
 
 
 def read_corpus(folder: Path) -> CorpusTables:
-    """Load manifest, interactions and windows; a missing or unreadable corpus raises a one-line error."""
+    """Load manifest, interactions and windows after every file matched its manifest hash
+    (`store.verify_corpus`); a missing, unreadable or changed corpus raises a one-line error."""
     import pyarrow.parquet as pq
+
+    from ..data.store import verify_corpus
 
     folder = Path(folder)
     man = folder / "manifest.json"
     if not man.is_file():
         raise FileNotFoundError(f"{man} does not exist (build the corpus first: intentgate corpus build)")
+    manifest = verify_corpus(folder)  # CorpusIntegrityError (a ValueError) names the file that changed
     try:
-        manifest = json.loads(man.read_text())
         it = pq.read_table(folder / "interactions.parquet").to_pydict()
         windows = pq.read_table(folder / "windows.parquet").to_pandas()
         nominal = tuple(json.loads((folder / "nominal_scenes.json").read_text()))

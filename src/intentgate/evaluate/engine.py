@@ -88,23 +88,70 @@ def _key(job_hash: str, kind: str, name: str) -> str:
     return hashlib.sha256(f"{job_hash}\x1f{kind}\x1f{name}".encode()).hexdigest()[:24]
 
 
+def _payload_digest(payload: Any) -> str:
+    """SHA-256 of a cache entry's payload (canonical JSON): an entry edited by hand no longer matches it."""
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def data_digest(item: str) -> str:
+    """SHA-256 over the bytes of the data files one work item reads: the file (a folder: every file under
+    it), a KITTI label's OXTS and calibration siblings, the JSON maps beside an AV2 scenario."""
+    from ..data.store import _cached_sha256
+
+    p = Path(item)
+    files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+    if p.parent.name == "label":
+        files += [q for q in (p.parent.parent / "oxts" / p.name, p.parent.parent / "calib" / p.name) if q.is_file()]
+    elif p.suffix == ".parquet":
+        files += sorted(p.parent.glob("*.json"))
+    h = hashlib.sha256()
+    for q in files:
+        h.update(f"{q.relative_to(p if p.is_dir() else p.parent.parent)}\x1f{_cached_sha256(q)}\x1e".encode())
+    return h.hexdigest()
+
+
+def corpus_digest(job: EvalJob) -> str:
+    """SHA-256 of what the job carries from the corpus (mined interactions and window labels per scene)."""
+    parts = [f"{s}\x1f{sorted(map(repr, job.interactions[s]))}" for s in sorted(job.interactions)]
+    parts += [f"{s}\x1f{sorted(job.windows[s])}" for s in sorted(job.windows)]
+    return hashlib.sha256("\x1e".join(parts).encode()).hexdigest()
+
+
+_CORPUS_DIGESTS: dict[int, tuple[EvalJob, str]] = {}
+
+
+def item_hash(job: EvalJob, item: str) -> str:
+    """The cache key of one item's results: `EvalJob.job_hash` (configs, model), the corpus content
+    (`corpus_digest`) and the item's data files (`data_digest`); any change recomputes the item."""
+    cached = _CORPUS_DIGESTS.get(id(job))
+    if cached is None or cached[0] is not job:
+        cached = (job, corpus_digest(job))
+        _CORPUS_DIGESTS.clear()
+        _CORPUS_DIGESTS[id(job)] = cached
+    parts = (job.job_hash(), cached[1], data_digest(item))
+    return hashlib.sha256("\x1f".join(parts).encode()).hexdigest()[:16]
+
+
 def _write(path: Path, obj: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, separators=(",", ":")))
+    tmp.write_text(json.dumps({**obj, "payload_sha256": _payload_digest(obj["payload"])}, separators=(",", ":")))
     os.replace(tmp, path)
 
 
 def _read(path: Path, expect: str) -> dict[str, Any] | None:
-    """The cached payload, or None when absent; raises ValueError when present but unusable."""
+    """The cached payload, or None when absent; raises ValueError when present but unusable: unreadable,
+    another key, or a payload that does not match its own hash (edited)."""
     if not path.exists():
         return None
     try:
         d = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"unreadable ({exc})") from None
+    except (OSError, ValueError, RecursionError) as exc:
+        raise ValueError(f"unreadable ({type(exc).__name__})") from None
     if not isinstance(d, dict) or d.get("hash") != expect or "payload" not in d:
         raise ValueError("wrong hash or layout")
+    if d.get("payload_sha256") != _payload_digest(d["payload"]):
+        raise ValueError("payload does not match its hash (edited)")
     return d["payload"]
 
 
@@ -116,7 +163,7 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
 
     t_item = time.perf_counter()
     out = ItemOutput(item)
-    jh = job.job_hash()
+    jh = item_hash(job, item)  # the job, the corpus content and this item's data files' bytes
     root = Path(job.cache_dir)
     ipath = root / "items" / f"{_key(jh, 'item', item)}.json"
     # 1. a complete cached item: load every piece, recompute if any piece is unusable

@@ -354,6 +354,8 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     root = resolve_data_root(tables, data)
     items = work_items(tables, root)
     if max_files is not None:
+        if max_files < 1:
+            raise ValueError(f"--max-files must be >= 1, got {max_files} (leave it out to read every file)")
         items = items[:max_files]
     kwargs: tuple[tuple[str, str], ...] = ()
     if adapter is not None:
