@@ -390,6 +390,16 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     return B
 
 
+def md_cell(x: object) -> str:
+    """One markdown table cell: ``|`` shown as ``/`` and line breaks as a visible ``\\n`` (a scene id
+    holding a newline would otherwise end the table row).
+
+    >>> md_cell("scene|a\\nb")
+    'scene/a\\\\nb'
+    """
+    return str(x).replace("|", "/").replace("\r", "\\r").replace("\n", "\\n")
+
+
 def render_md(blocks: Sequence[Block], root: Path) -> str:
     out = []
     for b in blocks:
@@ -402,7 +412,7 @@ def render_md(blocks: Sequence[Block], root: Path) -> str:
             head, rows = b[1], b[2]
             out.append("| " + " | ".join(map(str, head)) + " |")
             out.append("|" + "---|" * len(head))
-            out += ["| " + " | ".join(str(x).replace("|", "/") for x in r) + " |" for r in rows]
+            out += ["| " + " | ".join(md_cell(x) for x in r) + " |" for r in rows]
             out.append("")
         elif kind == "img":
             out.append(f"![{b[2]}]({Path(b[1]).relative_to(root).as_posix()})\n")
