@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +26,9 @@ from .variants import eligibility_names, score_names
 #: The built-in score variants and eligibility rules (the registry is `intentgate.variants`).
 SCORE_VARIANTS: tuple[str, ...] = score_names()
 ELIGIBILITIES: tuple[str, ...] = eligibility_names()
+
+#: Which cycles the abstention veto cannot silence (`GateConfig.veto_lift`).
+VETO_LIFTS: tuple[str, ...] = ("none", "crosses_lane", "post_crosses_lane")
 
 #: The frozen v1 consistency table d(pi_pred, label), rows MODES, columns LABELS (docs/spec.md §6).
 D_TABLE_V1: tuple[tuple[float, ...], ...] = (
@@ -38,10 +42,19 @@ D_TABLE_V1: tuple[tuple[float, ...], ...] = (
 D_TABLE_V2: tuple[tuple[float, ...], ...] = tuple(row[:4] + (0.0,) for row in D_TABLE_V1)
 
 
+#: Field metadata of a field added after configs were frozen: it enters the content hash only when it is set to
+#: something other than its default, so every config frozen before it keeps its hash.
+ADDED: dict[str, bool] = {"hash_omit_default": True}
+
+
+def _omitted(obj: Any, f: dataclasses.Field[Any]) -> bool:
+    return bool(f.metadata.get("hash_omit_default")) and getattr(obj, f.name) == f.default
+
+
 def _canonical(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {"__type__": type(obj).__name__,
-                **{f.name: _canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)}}
+                **{f.name: _canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj) if not _omitted(obj, f)}}
     if isinstance(obj, (tuple, list)):
         return [_canonical(v) for v in obj]
     if isinstance(obj, float):
@@ -85,8 +98,24 @@ class GateConfig(Hashable):
     score: str = "full"  # a registered score variant (`intentgate.variants`), e.g. SCORE_VARIANTS
     eligibility: str = "deployed"  # a registered eligibility rule: "deployed" (config's veto) or "pure" (none)
     fused_weight: float = 0.5  # weight of the geometry cue in the `fused` score
+    # ours (docs/spec.md §6, "veto lift"): which cycles the abstention veto cannot silence: "none" (the paper's),
+    # "crosses_lane" (a focal forecast crosses_lane), "post_crosses_lane" (that, and the focal agent is in phase post)
+    veto_lift: str = field(default="none", metadata=ADDED)
+    min_confidence: float = field(default=0.0, metadata=ADDED)  # c_t below this cannot raise Red (a confidence veto)
+    # m/s; > 0 (ours): the geometric term is the ego's own excursion, |committed lateral rate| >= this, instead of
+    # "the focal forecast is crosses_lane" (which a crossing agent or a slow lane change also sets)
+    excursion_rate: float = field(default=0.0, metadata=ADDED)
 
     def __post_init__(self) -> None:
+        if self.veto_lift not in VETO_LIFTS:
+            raise ValueError(f"veto_lift must be one of {VETO_LIFTS}, got {self.veto_lift!r}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+        if not 0.0 <= self.excursion_rate <= 100.0:
+            raise ValueError(f"excursion_rate must be in [0, 100] m/s, got {self.excursion_rate}")
+        for name in ("lam", "alpha", "theta_on", "yellow_offset", "fused_weight"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
         if not 0.0 <= self.alpha < 1.0:
             raise ValueError(f"alpha must be in [0, 1), got {self.alpha}")
         if self.lam < 0:
@@ -245,3 +274,88 @@ register_config(ExperimentConfig(name="v2c", gate=dataclasses.replace(GATE_V2B, 
 # Ours: v2c with serializer v3 (v2's noise marking, compact layout: ~33 instead of 85 tokens for the LM).
 register_config(ExperimentConfig(name="v2d", gate=dataclasses.replace(GATE_V2B, version="v2d"),
                                  serializer=SerializerConfig(version=3)))
+
+
+#: Layout tag of a derived configuration file (`write_config_file`).
+CONFIG_FILE_FORMAT = "intentgate-config/1"
+
+
+class ConfigFileError(ValueError):
+    """A derived configuration file that cannot be used (edited, damaged, or made for another model / corpus)."""
+
+
+def _gate_from(blob: dict[str, Any]) -> GateConfig:
+    g = dict(blob)
+    g["d_table"] = tuple(tuple(float(v) for v in row) for row in g["d_table"])
+    return GateConfig(**g)
+
+
+def write_config_file(path: Any, cfg: ExperimentConfig, card: dict[str, Any]) -> dict[str, Any]:
+    """Write ``cfg`` (a preset with its gate changed) as a derived configuration file with its provenance
+    ``card`` (parent, model and its hash, corpus hash, the rule and its figures); returns the written blob.
+
+    The file's own ``hash`` covers everything else in it, so an edited file is refused (`load_config_file`).
+    """
+    from pathlib import Path
+
+    parent = get_config(card["parent"])
+    if dataclasses.replace(cfg, gate=parent.gate, name=parent.name) != parent:
+        raise ConfigFileError("a derived configuration may change only the gate of its parent")
+    blob: dict[str, Any] = {"format": CONFIG_FILE_FORMAT, "name": cfg.name,
+                            "gate": {f.name: getattr(cfg.gate, f.name) for f in dataclasses.fields(cfg.gate)},
+                            "config_hash": cfg.content_hash(), **card}
+    blob["hash"] = content_hash(json.loads(json.dumps(blob)))
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp")
+    tmp.write_text(json.dumps(blob, indent=1) + "\n")
+    tmp.replace(p)
+    return blob
+
+
+def load_config_file(path: Any, model_id: str | None = None,
+                     corpus_hash: str | None = None) -> tuple[ExperimentConfig, dict[str, Any]]:
+    """Read a derived configuration file: ``(config, card)``.
+
+    Raises:
+        ConfigFileError: not a configuration file, edited after it was written (hash mismatch), thresholds that
+            are not finite, or made for another model (``model_id``) or corpus (``corpus_hash``) than given: the
+            message names both.
+    """
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        blob = json.loads(p.read_text())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise ConfigFileError(f"{p}: not a readable configuration file ({str(exc)[:120]})") from None
+    if not isinstance(blob, dict) or blob.get("format") != CONFIG_FILE_FORMAT:
+        raise ConfigFileError(f"{p}: not an intentgate configuration file (format {CONFIG_FILE_FORMAT!r})")
+    body = {k: v for k, v in blob.items() if k != "hash"}
+    if content_hash(body) != blob.get("hash"):
+        raise ConfigFileError(f"{p}: content hash {content_hash(body)} != recorded {blob.get('hash')}: the file was "
+                              "edited after calibration; recalibrate (intentgate gate calibrate)")
+    try:
+        parent = get_config(str(blob["parent"]))
+        gate = _gate_from(blob["gate"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigFileError(f"{p}: invalid gate ({str(exc)[:160]})") from None
+    cfg = dataclasses.replace(parent, name=str(blob["name"]), gate=gate)
+    if cfg.content_hash() != blob.get("config_hash"):
+        raise ConfigFileError(f"{p}: the configuration hashes to {cfg.content_hash()}, the file records "
+                              f"{blob.get('config_hash')}")
+    if model_id is not None and blob.get("model") != model_id:
+        raise ConfigFileError(f"{p}: calibrated for model {blob.get('model')}, not {model_id}: calibrate for "
+                              "this model")
+    if corpus_hash is not None and blob.get("corpus_hash") != corpus_hash:
+        raise ConfigFileError(f"{p}: calibrated on corpus {blob.get('corpus_hash')}, not {corpus_hash}")
+    return cfg, blob
+
+
+def resolve_config(name_or_path: str, model_id: str | None = None) -> ExperimentConfig:
+    """A preset by name, or a derived configuration file by path (checked against ``model_id`` when given)."""
+    if name_or_path in _PRESETS:
+        return _PRESETS[name_or_path]
+    if name_or_path.endswith(".json"):
+        return load_config_file(name_or_path, model_id)[0]
+    return get_config(name_or_path)

@@ -34,6 +34,8 @@ class GateInput:
     label: str | None  # MAP label; None = no model output this cycle (geometry fallback)
     pi_pred: str  # forecast mode
     focal_agent: str | None = None
+    post: bool = False  # the focal agent is in phase post (after its interaction); read by GateConfig.veto_lift
+    ego_rate: float = 0.0  # m/s, the ego's committed lateral rate; read by GateConfig.excursion_rate
 
 
 def score(inp: GateInput, cfg: GateConfig) -> tuple[float, float]:
@@ -42,7 +44,7 @@ def score(inp: GateInput, cfg: GateConfig) -> tuple[float, float]:
     A cycle without model output (``label is None``: no agents, deadline miss, invalid records) is
     scored by the geometry-only rule whatever the variant.
     """
-    geo = 1.0 if inp.pi_pred == _CROSSES else 0.0
+    geo = _geo(inp, cfg)
     variant = get_score(cfg.score)
     if inp.label is None or not variant.uses_model:
         return geo, 0.0
@@ -50,9 +52,24 @@ def score(inp: GateInput, cfg: GateConfig) -> tuple[float, float]:
     return variant.scalar(1.0 - inp.confidence, d, geo, cfg.lam, cfg.fused_weight), d
 
 
+def _geo(inp: GateInput, cfg: GateConfig) -> float:
+    """The geometric cue: the focal forecast crosses the lane, or (``cfg.excursion_rate`` > 0) the ego's own
+    committed lateral rate is at least that fast."""
+    if cfg.excursion_rate > 0.0:
+        return 1.0 if abs(inp.ego_rate) >= cfg.excursion_rate else 0.0
+    return 1.0 if inp.pi_pred == _CROSSES else 0.0
+
+
 def is_eligible(inp: GateInput, cfg: GateConfig) -> bool:
-    """May this cycle raise Red? Under abstention (v2, deployed) an `uncertain` MAP cycle may not."""
-    return bool(get_eligibility(cfg.eligibility).scalar(inp.label == _UNCERTAIN, cfg.abstention))
+    """May this cycle raise Red? Under abstention (v2, deployed) an `uncertain` MAP cycle may not, unless
+    ``cfg.veto_lift`` lifts the veto for it (ours: a focal forecast that crosses the lane, optionally only in
+    phase post); a model cycle below ``cfg.min_confidence`` may not (a cycle without model output always may)."""
+    ok = bool(get_eligibility(cfg.eligibility).scalar(inp.label == _UNCERTAIN, cfg.abstention))
+    if not ok and cfg.veto_lift != "none" and _geo(inp, cfg) > 0.0:
+        ok = cfg.veto_lift == "crosses_lane" or inp.post
+    if ok and cfg.min_confidence > 0.0 and inp.label is not None:
+        ok = inp.confidence >= cfg.min_confidence
+    return ok
 
 
 def _risk(raised: bool, s_bar: float, cfg: GateConfig) -> RiskState:
@@ -86,6 +103,19 @@ def gate_step(state: GateState, inp: GateInput, cfg: GateConfig) -> tuple[GateSt
                              inp.focal_agent)
 
 
+def eligible_batch(eligible: np.ndarray, crosses: np.ndarray, has_model: np.ndarray, confidence: np.ndarray,
+                   cfg: GateConfig, post: np.ndarray | None = None) -> np.ndarray:
+    """`is_eligible`'s veto lift and confidence veto over arrays: ``eligible`` (n,) bool from the eligibility rule,
+    ``crosses`` (n,) bool focal forecast crosses_lane, ``has_model`` (n,) bool, ``confidence`` (n,) float."""
+    if cfg.veto_lift != "none":
+        lift = crosses if cfg.veto_lift == "crosses_lane" else crosses & (
+            np.zeros(crosses.shape, bool) if post is None else np.asarray(post, dtype=bool))
+        eligible = eligible | lift
+    if cfg.min_confidence > 0.0:
+        eligible = eligible & (~has_model | (confidence >= cfg.min_confidence))
+    return eligible
+
+
 @dataclass(frozen=True, slots=True)
 class GateBatch:
     """Vectorized gate output for a log of n cycles; every array is (n,)."""
@@ -98,7 +128,8 @@ class GateBatch:
 
 
 def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarray, cfg: GateConfig,
-               s_bar0: float = 0.0, raised0: bool = False) -> GateBatch:
+               s_bar0: float = 0.0, raised0: bool = False, post: np.ndarray | None = None,
+               ego_rate: np.ndarray | None = None) -> GateBatch:
     """The gate over a whole log at once; identical to iterating `gate_step`.
 
     Args:
@@ -107,6 +138,8 @@ def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarr
         mode_idx: (n,) int index into MODES.
         cfg: the gate configuration.
         s_bar0, raised0: the state before the first cycle.
+        post: (n,) bool, the focal agent is in phase post (`GateInput.post`); None: never.
+        ego_rate: (n,) float m/s, the ego's committed lateral rate (`GateInput.ego_rate`); None: 0.
     """
     from scipy.signal import lfilter
 
@@ -114,7 +147,11 @@ def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarr
     li = np.asarray(label_idx, dtype=np.int64)
     mi = np.asarray(mode_idx, dtype=np.int64)
     n = c.shape[0]
-    geo = (mi == MODES.index(_CROSSES)).astype(np.float64)
+    if cfg.excursion_rate > 0.0:
+        er = np.zeros(n) if ego_rate is None else np.abs(np.asarray(ego_rate, dtype=np.float64))
+        geo = (er >= cfg.excursion_rate).astype(np.float64)
+    else:
+        geo = (mi == MODES.index(_CROSSES)).astype(np.float64)
     table = np.asarray(cfg.d_table, dtype=np.float64)
     has = li >= 0
     d = np.where(has, table[mi, np.where(has, li, 0)], 0.0)
@@ -128,17 +165,25 @@ def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarr
         s_bar = np.empty(0)
     eligible = np.asarray(get_eligibility(cfg.eligibility).vector(li == LABELS.index(_UNCERTAIN), cfg.abstention),
                           dtype=bool)
-    on = (s_bar >= cfg.theta_on) & eligible
-    if cfg.hysteresis:
-        off = s_bar < cfg.theta_off
-        idx = np.arange(n)
-        last_on = np.maximum.accumulate(np.where(on, idx, -1)) if n else idx
-        last_off = np.maximum.accumulate(np.where(off, idx, -1)) if n else idx
-        # raised if the latest "on" event is newer than the latest "off" event; before any event,
-        # the initial flag persists until the first "off"
-        raised = (last_on > last_off) | ((last_on < 0) & (last_off < 0) & raised0)
-    else:
-        raised = on
+    eligible = eligible_batch(eligible, geo > 0, has, c, cfg, post)
+    raised = raise_batch(np.asarray(s_bar), eligible, cfg.theta_on, cfg.theta_off, cfg.hysteresis, raised0)
     yellow = ~raised & (s_bar >= cfg.theta_off)  # θ_off < θ_on: covers vetoed cycles above θ_on
     risk = np.where(raised, 2, np.where(yellow, 1, 0)).astype(np.int8)
     return GateBatch(s, np.asarray(s_bar), eligible, raised, risk)
+
+
+def raise_batch(s_bar: np.ndarray, eligible: np.ndarray, theta_on: float, theta_off: float, hysteresis: bool,
+                raised0: bool = False) -> np.ndarray:
+    """(n,) bool Red flag from the smoothed score ``s_bar`` (n,) and ``eligible`` (n,): `gate_batch`'s raise rule
+    at thresholds ``theta_on`` / ``theta_off`` (the operating-point sweep calls it once per θ)."""
+    n = s_bar.shape[0]
+    on = (s_bar >= theta_on) & eligible
+    if not hysteresis:
+        return np.asarray(on, dtype=bool)
+    off = s_bar < theta_off
+    idx = np.arange(n)
+    last_on = np.maximum.accumulate(np.where(on, idx, -1)) if n else idx
+    last_off = np.maximum.accumulate(np.where(off, idx, -1)) if n else idx
+    # raised if the latest "on" event is newer than the latest "off" event; before any event,
+    # the initial flag persists until the first "off"
+    return np.asarray((last_on > last_off) | ((last_on < 0) & (last_off < 0) & raised0), dtype=bool)

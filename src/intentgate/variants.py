@@ -11,7 +11,7 @@ Score terms (docs/spec.md §6): ``conf`` = 1 − c_t, ``d`` = d(π_pred, label),
 >>> round(get_score("full").scalar(0.49, 0.8, 1.0, 1.0, 0.5), 6)
 1.29
 >>> sorted(score_names())
-['conf_only', 'd_only', 'full', 'fused', 'geometry_only']
+['conf_only', 'd_only', 'full', 'fused', 'geo_d', 'geometry_only']
 """
 
 from __future__ import annotations
@@ -108,6 +108,8 @@ register_score(_pair("geometry_only", _geometry_only, "1 if π_pred is crosses_l
                      uses_model=False))
 register_score(_pair("fused", lambda c, d, g, lam, w: c + lam * d + w * g,
                      "ours: (1 − c) + λ d + w · geo (the paper's future work)"))
+register_score(_pair("geo_d", lambda c, d, g, lam, w: lam * d + w * g,
+                     "ours: λ d + w · geo (the fused score without its confidence term; confidence only as a veto)"))
 
 
 register_eligibility(EligibilityRule(

@@ -129,11 +129,12 @@ def _carry(state: LayerState, inp: CycleInput, hold_s: float) -> tuple[tuple[Age
 
 
 def focal_index(dists: tuple[IntentDistribution, ...], modes: tuple[ForecastMode, ...],
-                cfg: ExperimentConfig) -> int:
+                cfg: ExperimentConfig, ego_rate: float = 0.0) -> int:
     """Index of the focal agent: the highest raw divergence s_t (ties within 1e-12: the first)."""
-    best_s, best_i = score(GateInput(dists[0].confidence, dists[0].label, modes[0]), cfg.gate)[0], 0
+    best_s = score(GateInput(dists[0].confidence, dists[0].label, modes[0], ego_rate=ego_rate), cfg.gate)[0]
+    best_i = 0
     for i in range(1, len(dists)):
-        s, _ = score(GateInput(dists[i].confidence, dists[i].label, modes[i]), cfg.gate)
+        s, _ = score(GateInput(dists[i].confidence, dists[i].label, modes[i], ego_rate=ego_rate), cfg.gate)
         if s > best_s + 1e-12:
             best_s, best_i = s, i
     return best_i
@@ -222,11 +223,13 @@ def layer_step(state: LayerState, inp: CycleInput, intent: DeadlineIntent, cfg: 
         p = perceive(state, inp, intent, cfg)
     else:
         p = memo.get("perceive", _perceive_key(state, inp, intent, cfg), lambda: perceive(state, inp, intent, cfg))
+    rate = inp.ego.committed_lateral_rate
     if p.dists:
-        k = focal_index(p.dists, p.modes, cfg)
-        ginp = GateInput(p.dists[k].confidence, p.dists[k].label, p.modes[k], p.agents[k].agent_id)
+        k = focal_index(p.dists, p.modes, cfg, rate)
+        ginp = GateInput(p.dists[k].confidence, p.dists[k].label, p.modes[k], p.agents[k].agent_id,
+                         p.agents[k].phase == "post", rate)
     else:
-        ginp = GateInput(0.0, None, _geometry_mode(p.modes, inp, cfg), None)
+        ginp = GateInput(0.0, None, _geometry_mode(p.modes, inp, cfg), None, False, rate)
     gstate, decision = gate_step(state.gate, ginp, cfg.gate)
     new = LayerState(gstate, inp.t, p.memory, decision)
     return new, LayerOutput(decision, p.agents, p.records, p.modes, p.dists, p.call, p.fallback, p.notes)

@@ -48,10 +48,38 @@ def track_set(windows: Any, model: Any, split: str, conflict_labels: Sequence[st
     z = np.asarray(model.logits(recs), dtype=np.float64).reshape(len(recs), len(LABELS)) if recs else \
         np.zeros((0, len(LABELS)))
     tau = getattr(model, "tau", tau_default) or tau_default
+    return _tracks(w, _probs(z, tau), conflict_labels)
+
+
+def _probs(z: np.ndarray, tau: float) -> np.ndarray:
     a = z / tau
     a -= a.max(axis=1, keepdims=True) if len(a) else 0.0
     p = np.exp(a)
     p /= p.sum(axis=1, keepdims=True) if len(p) else 1.0
+    return p
+
+
+def oof_track_set(windows: Any, fold_paths: Sequence[str], conflict_labels: Sequence[str],
+                  record_col: str = "record_v1") -> TrackSet:
+    """Every track of the corpus, each window scored by the fold model that held its scene out
+    (`folds.FoldIntentModel`, its cross-fitted τ); a scene no fold holds out is refused."""
+    from .folds import FoldIntentModel
+
+    w = windows.sort_values(["scene_id", "agent_id", "t"], kind="stable")
+    scenes = w["scene_id"].to_numpy(object)
+    p = np.full((len(w), len(LABELS)), np.nan)
+    for path in fold_paths:
+        m = FoldIntentModel(path)
+        mask = np.isin(scenes, sorted(m.held_out))
+        if mask.any():
+            p[mask] = _probs(m.logits(w[record_col].to_numpy(object)[mask].tolist()), m.tau)
+    if np.isnan(p).any():
+        missing = sorted(set(scenes[np.isnan(p).any(axis=1)].tolist()))[:3]
+        raise ValueError(f"scenes no fold holds out (e.g. {missing}): refit the folds on this corpus")
+    return _tracks(w, p, conflict_labels)
+
+
+def _tracks(w: Any, p: np.ndarray, conflict_labels: Sequence[str]) -> TrackSet:
     keys = list(zip(w["scene_id"].tolist(), w["agent_id"].tolist(), strict=True))
     track = np.zeros(len(keys), np.int64)
     starts = [0]
@@ -184,3 +212,34 @@ def anticipation_table(ts: TrackSet, base: ExperimentConfig, sc: SweepConfig, va
 
 def to_dict(row: AnticipationRow) -> dict[str, Any]:
     return dataclasses.asdict(row)
+
+
+def matched_fp(ts: TrackSet, base: ExperimentConfig, sc: SweepConfig, model: str, draws: int = 1000,
+               seed: int = 0) -> dict[str, Any]:
+    """The paper's Table IV question at a matched false-positive rate: Full (deployed) against Geometry Only (pure)
+    detection, each interpolated along its θ sweep at the same FP — the lower of the two best-J FPs — with a 95 %
+    track-bootstrap interval of their difference (Full − Geometry Only)."""
+    from .metrics import curve_at, interp_detection, track_flags
+
+    grid = sc.grid()
+    full = sweep_gate(base, sc).with_gate(score="full", eligibility="deployed")
+    geo = sweep_gate(base, sc).with_gate(score="geometry_only", eligibility="pure")
+    ff, pos = track_flags(gate_scores(ts, full), grid)
+    fg, _ = track_flags(gate_scores(ts, geo), grid)
+    ones = np.ones(len(pos))
+    fp_f, det_f = curve_at(ff, pos, ones)
+    fp_g, det_g = curve_at(fg, pos, ones)
+    j_f, j_g = det_f - fp_f, det_g - fp_g
+    target = float(min(fp_f[int(np.argmax(j_f))], fp_g[int(np.argmax(j_g))])) if len(pos) else 0.0
+    d_f, d_g = interp_detection(fp_f, det_f, target), interp_detection(fp_g, det_g, target)
+    rng = np.random.default_rng(seed)
+    diffs = []
+    for _ in range(draws if len(pos) else 0):
+        w = rng.multinomial(len(pos), np.full(len(pos), 1.0 / len(pos))).astype(float)
+        a, b = curve_at(ff, pos, w), curve_at(fg, pos, w)
+        diffs.append(interp_detection(*a, target) - interp_detection(*b, target))
+    ci = [round(float(np.quantile(diffs, q)), 4) for q in (0.025, 0.975)] if diffs else [None, None]
+    return {"model": model, "fp": round(target, 6), "detection_full": round(d_f, 4),
+            "detection_geometry": round(d_g, 4),
+            "difference": round(d_f - d_g, 4), "difference_ci": ci, "positive_tracks": int(pos.sum()),
+            "negative_tracks": int((~pos).sum()), "interval": "track bootstrap, 95 %"}

@@ -24,11 +24,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--compare-models", default="classical,gbm,heuristic",
                    help="comma-separated intent models whose anticipation rows are added: lm, classical, "
                         "gbm (fitted on the corpus), heuristic (default: %(default)s)")
+    p.add_argument("--intent-eval", default="auto", choices=("auto", "out_of_fold", "in_sample"),
+                   help="out_of_fold: every scene scored by a model fitted on the other scene folds (intent cv's 5 "
+                        "folds; cheap models); auto: out_of_fold for classical / gbm / gbm+logreg without --adapter, "
+                        "else in_sample (default: %(default)s)")
     p.add_argument("--max-files", type=int, default=None, help="only the first N data files (a quick look)")
     p.add_argument("--out", required=True, help="report folder (index.md, index.html, cache/)")
     p.add_argument("--json", default=None, help="write the contract JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
+    g = sub.add_parser("gate", help="the gate's operating point: calibrate a design on a report's training scenes")
+    gsub = g.add_subparsers(dest="gate_command", metavar="GATE", required=True)
+    c = gsub.add_parser("calibrate", help="fit a design's thresholds (and weights) on the training scenes of a "
+                                          "report's traces by the written rule; write a derived, hashed config file")
+    c.add_argument("--report", required=True, help="report folder (intentgate report --out) holding traces.json.gz")
+    c.add_argument("--design", default="geo_d", help="design to fit: v2b, veto_post, fused_lift, geo_d")
+    c.add_argument("--scenes", default="train", choices=("train", "all"),
+                   help="scenes the rule sees: the corpus's train split, or every traced scene")
+    c.add_argument("--max-fp", type=float, default=None, help="false triggers per minute the rule allows "
+                                                                 "(default: 0.5, the B1 bound)")
+    c.add_argument("--name", default=None, help="name of the derived config (default: DESIGN@MODEL-HASH)")
+    c.add_argument("--out", required=True, help="config file to write (.json)")
+    c.set_defaults(func=_calibrate)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -42,7 +59,8 @@ def _run(args: argparse.Namespace) -> int:
         ev = run_evaluation(Path(args.corpus), Path(args.out), args.model, args.adapter, args.split, args.engine,
                             args.workers, Path(args.data) if args.data else None, args.main_replays, args.quiet,
                             max_files=args.max_files,
-                            compare=tuple(m for m in args.compare_models.split(",") if m))
+                            compare=tuple(m for m in args.compare_models.split(",") if m),
+                            intent_eval=args.intent_eval)
     except PreregError as exc:
         print(f"intentgate: error: {exc}", file=sys.stderr)
         return 3
@@ -58,4 +76,68 @@ def _run(args: argparse.Namespace) -> int:
     for v in contract["prereg"]:
         print(f"{v['id']} {v['verdict']:<11} {v['value']}")
     print(json.dumps(fi))
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import math
+
+    from ..config import ConfigFileError, get_config, write_config_file
+    from .operating import DESIGNS, MAX_FP_PER_MIN, RULE, CaseTrace, SceneTrace, fit_design, sweep
+    from .run import TRACES_FILE, read_traces
+
+    max_fp = MAX_FP_PER_MIN if args.max_fp is None else args.max_fp
+    if not math.isfinite(max_fp) or max_fp < 0:
+        print(f"intentgate: error: --max-fp must be a finite number >= 0, got {args.max_fp}", file=sys.stderr)
+        return 2
+    if args.design not in DESIGNS:
+        print(f"intentgate: error: unknown design {args.design!r}; known: {sorted(DESIGNS)}", file=sys.stderr)
+        return 2
+    if not str(args.out).endswith(".json"):
+        print("intentgate: error: --out must name a .json file", file=sys.stderr)
+        return 2
+    try:
+        blob = read_traces(Path(args.report) / TRACES_FILE)
+    except ValueError as exc:
+        print(f"intentgate: error: {exc}", file=sys.stderr)
+        return 2
+    cases = [CaseTrace.from_json(c) for c in blob["cases"]]
+    scenes = [SceneTrace.from_json(s) for s in blob["scenes"]]
+    split = blob["scene_split"]
+    fit_on = frozenset(s for s in {c.scene_id for c in cases} | {s.scene_id for s in scenes}
+                       if args.scenes == "all" or split.get(s) == "train")
+    if not fit_on:
+        print(f"intentgate: error: {args.report}: no traced {args.scenes} scenes to calibrate on", file=sys.stderr)
+        return 2
+    from .config import SweepConfig
+
+    d = DESIGNS[args.design]
+    curves = [(g, sweep(g, cases, scenes, SweepConfig().grid())) for g in d.candidates()]
+    f = fit_design(curves, fit_on, args.design, max_fp)
+    parent = get_config("v2b")
+    name = args.name or f"{args.design}@{blob['model']}"
+    cfg = parent.with_gate(**{k: getattr(f.gate, k) for k in ("score", "veto_lift", "lam", "fused_weight",
+                                                                "min_confidence", "theta_on", "yellow_offset")})
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, name=name)
+    card = {"parent": "v2b", "parent_hash": parent.content_hash(), "design": args.design,
+            "design_description": d.description, "model": blob["model"], "scored_by": blob["scored_by"],
+            "intent_eval": blob["intent_eval"], "corpus_hash": blob["corpus_hash"], "traces_hash": blob["hash"],
+            "rule": RULE.format(max_fp_per_min=max_fp), "scenes": args.scenes, "fit_scenes": len(fit_on),
+            "within_bound": f.within_bound,
+            "fit": {"false_triggers_per_min": round(f.train.false_triggers_per_min, 4),
+                    "nominal_minutes": f.train.nominal_minutes, "clean_positive": f.train.clean_positive,
+                    "gate_before_exit": round(f.train.gate_before_exit, 4)}}
+    try:
+        out = write_config_file(Path(args.out), cfg, card)
+    except ConfigFileError as exc:
+        print(f"intentgate: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"calibrated {args.design} on {len(fit_on)} {args.scenes} scenes of {blob['model']}: theta_on "
+          f"{f.gate.theta_on:g}, lambda {f.gate.lam:g}, w {f.gate.fused_weight:g}, min c {f.gate.min_confidence:g}; "
+          f"{f.train.false_triggers_per_min:.3f} false triggers/min on {f.train.nominal_minutes:.1f} min, gate before "
+          f"exit {f.train.gate_before_exit:.3f} of {f.train.clean_positive} clean cases"
+          + ("" if f.within_bound else f" (no point within {max_fp}/min)"))
+    print(f"wrote {args.out} (config {out['config_hash']}, file {out['hash']})")
     return 0

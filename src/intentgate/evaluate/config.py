@@ -15,6 +15,10 @@ from dataclasses import dataclass, field
 
 from ..config import SCORE_VARIANTS, content_hash
 
+#: The score variants of the paper's ablation (Table IV plus the fused score); variants registered later (ours:
+#: ``geo_d``) enter the operating-point designs, not the ablation replays.
+ABLATION_VARIANTS: tuple[str, ...] = ("full", "d_only", "conf_only", "geometry_only", "fused")
+
 #: Replay configurations run on every fault-injection case (docs/spec.md §8).
 REPLAY_CONFIGS: tuple[str, ...] = ("v1", "v2a", "v2b")
 #: The primary configuration (docs/spec.md §6: v2b is primary); the JSON's fault_injection block reports it.
@@ -111,6 +115,28 @@ class PreregConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
+class Prereg3Config(_Hashable):
+    """Round-3 preregistration (docs/spec.md §9): the operating point on held-out scenes, frozen before the run.
+
+    The design of ours is chosen by ``design_rule`` on the corpus's *train*-split scenes only (traces scored out
+    of fold), before any held-out figure is computed; B1–B4 are then measured on held-out scenes.
+    """
+
+    b1_max_triggers_per_min: float = 0.5  # B1: held-out false triggers per nominal minute at most
+    b1_min_minutes: float = 30.0  # B1: ... on at least this many nominal minutes
+    b1_min_sources: int = 4  # B1: ... from at least this many sources
+    b2_min_gate_before_exit: float = 0.80  # B2: held-out clean-case gate-before-exit at least
+    b3_design: str = "xg1"  # B3: the registered design whose main case must be repaired (every shipped model)
+    b4_min_positive_tracks: int = 300  # B4: matched-FP comparison answered on at least this many positive tracks
+    design_rule: str = (
+        "per candidate design (v2b, veto_post, fused_lift, geo_d), fit its thresholds by the calibration rule on "
+        "the train-split scenes with the classical and the gbm+logreg models (out-of-fold traces); a design "
+        "qualifies when both fits are within b1_max_triggers_per_min; among qualifying designs the highest mean "
+        "train gate-before-exit wins, ties within 0.01 to the one with fewer fitted parameters "
+        "(v2b < veto_post < geo_d < fused_lift); if none qualifies, the lowest mean train false-trigger rate")
+
+
+@dataclass(frozen=True, slots=True)
 class EvalConfig(_Hashable):
     """Everything that determines the evidence engine's numbers."""
 
@@ -120,7 +146,7 @@ class EvalConfig(_Hashable):
     nominal: NominalConfig = field(default_factory=NominalConfig)
     configs: tuple[str, ...] = REPLAY_CONFIGS  # replay configurations
     ablation_config: str = PRIMARY_CONFIG  # configuration whose gate the ablation variants modify
-    variants: tuple[str, ...] = SCORE_VARIANTS  # score variants of the ablation
+    variants: tuple[str, ...] = ABLATION_VARIANTS  # score variants of the ablation
     eligibilities: tuple[str, ...] = ("deployed", "pure")
 
     def __post_init__(self) -> None:

@@ -47,11 +47,17 @@ class EvalJob:
     interactions: dict[str, list[Interaction]]  # scene id → mined interactions
     windows: dict[str, list[tuple[float, str]]]  # scene id → (t, label) of its windows
     cache_dir: str
+    trace_config: str | None = None  # configuration whose gate-independent inputs are traced (operating points)
+    #: out of fold: scene id → fold, and each fold's model as (name, kwargs); a scene scores with its fold's model
+    scene_fold: dict[str, int] = field(default_factory=dict)
+    fold_models: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = ()
 
     def job_hash(self) -> str:
         # only what determines a per-case / per-scene result (the sweep settings do not)
+        from .operating import TRACE_VERSION
+
         parts = [self.corpus_cfg.content_hash(), self.eval_cfg.injection.content_hash(),
-                 self.eval_cfg.nominal.content_hash(), self.model_id,
+                 self.eval_cfg.nominal.content_hash(), self.model_id, f"trace:{self.trace_config}:{TRACE_VERSION}",
                  *(f"{s.label}:{s.cfg.content_hash()}" for s in self.specs),
                  *(f"{g.config}/{g.variant}/{g.eligibility}:{g.cfg.content_hash()}" for g in self.gate_specs)]
         return hashlib.sha256("\x1f".join(parts).encode()).hexdigest()[:16]
@@ -74,13 +80,21 @@ class ItemOutput:
 _MODELS: dict[tuple[str, tuple[tuple[str, str], ...]], Any] = {}
 
 
-def _model(job: EvalJob) -> Any:
+def _model(job: EvalJob, scene_id: str | None = None) -> Any:
+    """The job's model; out of fold, the model of ``scene_id``'s fold (a scene no fold holds never trained any)."""
     from ..intent import create_model
     from .replay import MemoIntent
 
-    key = (job.model_name, job.model_kwargs)
+    name, kwargs = job.model_name, job.model_kwargs
+    if job.fold_models:
+        from . import folds  # noqa: F401  (registers the ``fold`` intent model in this process)
+
+        if scene_id is None:
+            raise ValueError("an out-of-fold job scores per scene: name the scene")
+        name, kwargs = job.fold_models[job.scene_fold.get(scene_id, 0)]
+    key = (name, kwargs)
     if key not in _MODELS:
-        _MODELS[key] = MemoIntent(create_model(job.model_name, **dict(job.model_kwargs)))
+        _MODELS[key] = MemoIntent(create_model(name, **dict(kwargs)))
     return _MODELS[key]
 
 
@@ -198,10 +212,17 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
         out.error = exc.reason
         _write(ipath, {"hash": jh, "payload": {"cases": [], "scenes": [], "skipped": [], "error": exc.reason}})
         return out
-    model = _model(job)
-    m0 = model.seconds
     eval_hash = ec.injection.content_hash()
+    trace_cfg = None
+    if job.trace_config is not None:
+        trace_cfg = next(s.cfg for s in job.specs if s.config == job.trace_config and s.arm == "intent_only")
+    model_s = 0.0
     for sc in scenes:
+        model = _model(job, sc.scene_id)
+        check = getattr(model.model, "check_held_out", None)
+        if check is not None:
+            check(sc.scene_id)  # a fold model never scores a scene it was fitted on
+        m0 = model.seconds
         f = scene_features(sc, cfg)
         built, skipped = build_cases(sc, f, job.interactions.get(sc.scene_id, []), cfg, ec.injection)
         out.skipped.extend(skipped)
@@ -220,15 +241,16 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
                     out.recomputed_corrupt += 1
             if res is None:
                 tr = time.perf_counter()
-                res = evaluate_case(case, uninjected(case), job.specs, model, eval_hash)
+                res = evaluate_case(case, uninjected(case), job.specs, model, eval_hash, trace_cfg)
                 out.replay_s += time.perf_counter() - tr
                 _write(cpath, {"hash": jh, "payload": res.to_json()})
             out.cases.append(res)
         nom = score_scene(sc, f, cfg, model, job.windows.get(sc.scene_id, []), job.gate_specs, ec.nominal,
-                          ec.injection.max_agents)
+                          ec.injection.max_agents, job.trace_config)
         _write(root / "nominal" / f"{_key(jh, 'scene', sc.scene_id)}.json", {"hash": jh, "payload": nom.to_json()})
         out.nominal.append(nom)
-    out.model_s = model.seconds - m0
+        model_s += model.seconds - m0
+    out.model_s = model_s
     out.seconds = time.perf_counter() - t_item
     _write(ipath, {"hash": jh, "payload": {"cases": [c.key for c in out.cases],
                                            "scenes": [n.scene_id for n in out.nominal],

@@ -87,6 +87,7 @@ class CaseResult:
     eval_hash: str  # content hash of the InjectionConfig the case was built under
     model_id: str
     runs: tuple[RunMetrics, ...]
+    trace: dict[str, Any] | None = None  # `operating.CaseTrace.to_json` (the gate-independent inputs), or None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -95,6 +96,14 @@ class CaseResult:
     def from_json(d: dict[str, Any]) -> CaseResult:
         runs = tuple(RunMetrics(**r) for r in d["runs"])
         return CaseResult(**{**d, "runs": runs})
+
+    def case_trace(self) -> Any:
+        """The `operating.CaseTrace` of this case (ValueError when the result carries none)."""
+        from .operating import CaseTrace
+
+        if self.trace is None:
+            raise ValueError(f"case {self.key} carries no trace")
+        return CaseTrace.from_json(self.trace)
 
     def run(self, config: str, arm: str, injected: bool, variant: str = "full",
             eligibility: str = "deployed") -> RunMetrics | None:
@@ -150,9 +159,31 @@ def _metrics(spec: RunSpec, res: Any, case: ReplayCase, injected: bool, dt: floa
                       round(statistics.median(res.compute_ms), 3) if res.compute_ms else 0.0)
 
 
+def trace_case(case: ReplayCase, cfg: ExperimentConfig, model: IntentModel, memo: Any = None) -> tuple[Any, int | None]:
+    """(`operating.Trace`, Baseline exit cycle) of ``case`` along the Baseline's path: the Intent Only arm under
+    ``cfg`` with a gate that never raises (`operating.never_raise`)."""
+    import dataclasses
+
+    from ..cycle import DeadlineIntent
+    from ..replay.harness import closed_loop
+    from .operating import never_raise, trace_from_outputs
+
+    tcfg = dataclasses.replace(cfg, gate=never_raise(cfg.gate))
+    intent = DeadlineIntent(model, tcfg.runtime.intent_budget_ms, False)
+    outs, rates, exit_cycle = [], [], None
+    for c in closed_loop(case, tcfg, "intent_only", intent, memo=memo):
+        assert c.inp.pose is not None and c.outcome.layer is not None
+        if exit_cycle is None and abs(c.inp.pose.y) > tcfg.envelope.half_width:
+            exit_cycle = c.outcome.cycle
+        outs.append(c.outcome.layer)
+        rates.append(c.inp.ego.committed_lateral_rate)
+    return trace_from_outputs(outs, rates), exit_cycle
+
+
 def evaluate_case(case: ReplayCase, control: ReplayCase, specs: Sequence[RunSpec], model: IntentModel,
-                  eval_hash: str) -> CaseResult:
-    """Run every spec on the injected case and on its uninjected control."""
+                  eval_hash: str, trace_cfg: ExperimentConfig | None = None) -> CaseResult:
+    """Run every spec on the injected case and on its uninjected control; with ``trace_cfg``, trace both along
+    the Baseline's path (`trace_case`) for the operating-point sweep."""
     from ..cycle.memo import StepMemo
     from ..replay.harness import compute_anchors
     from .replay import replay_case
@@ -171,6 +202,14 @@ def evaluate_case(case: ReplayCase, control: ReplayCase, specs: Sequence[RunSpec
                 a = compute_anchors(c, res, spec.cfg)
                 onset, exit_s = a.drift_onset_s, a.corridor_exit_s
             runs.append(_metrics(spec, res, c, injected, dt))
+    trace = None
+    if trace_cfg is not None:
+        from .operating import CaseTrace
+
+        inj, exit_cycle = trace_case(case, trace_cfg, model, memo)
+        ctl, _ = trace_case(control, trace_cfg, model, memo)
+        k0 = int(np.ceil((case.t0_s or 0.0) / dt - 1e-9))
+        trace = CaseTrace(case.name, case.source, case.scene_id, k0, exit_cycle, inj, ctl).to_json()
     return CaseResult(case.name, case.source, case.scene_id, case.interaction_agent or "", case.interaction_kind,
                       case.side, round(case.ego_speed, 4), float(case.t0_s or 0.0), float(case.disturb_end_s or 0.0),
-                      len(case.frames), onset, exit_s, eval_hash, model.model_id, tuple(runs))
+                      len(case.frames), onset, exit_s, eval_hash, model.model_id, tuple(runs), trace)

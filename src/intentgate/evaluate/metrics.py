@@ -136,3 +136,45 @@ def matched_fp_point(points: Sequence[SweepPoint], target_fp: float) -> SweepPoi
 def matched_fp_target(best_points: Sequence[SweepPoint]) -> float:
     """The common FP level of the matched rows: the lowest FP among the variants' best-J points."""
     return min(p.fp for p in best_points) if best_points else 0.0
+
+
+def interp_detection(fp: Sequence[float] | np.ndarray, detection: Sequence[float] | np.ndarray, target: float) -> float:
+    """Detection at false-positive rate ``target`` along a swept curve, linearly interpolated.
+
+    The curve is anchored at (0, 0) (a flag that never rises) and (1, 1) (one that always does); at each FP
+    the best detection reached at or below it counts (a rule may always be made more conservative).
+
+    >>> interp_detection([0.1, 0.3], [0.5, 0.9], 0.2)
+    0.7
+    >>> interp_detection([0.1, 0.3], [0.5, 0.9], 0.05)
+    0.25
+    """
+    f = np.r_[0.0, np.asarray(fp, float), 1.0]
+    d = np.r_[0.0, np.asarray(detection, float), 1.0]
+    order = np.lexsort((d, f))
+    f, d = f[order], np.maximum.accumulate(d[order])
+    uf, last = np.unique(f[::-1], return_index=True)  # the last (highest) detection at each FP
+    ud = d[::-1][last]
+    return round(float(np.interp(target, uf, ud)), 12)
+
+
+def track_flags(ts: TrackScores, thetas: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """``(flagged (len(thetas), n_tracks) bool, positive (n_tracks,) bool)``: `theta_sweep`'s flag per track."""
+    track = np.asarray(ts.track)
+    if track.size == 0:
+        return np.zeros((len(thetas), 0), bool), np.zeros(0, bool)
+    n_tr = int(track.max()) + 1
+    positive = np.zeros(n_tr, bool)
+    positive[track[ts.conflict]] = True
+    out = np.zeros((len(thetas), n_tr), bool)
+    for i, th in enumerate(thetas):
+        out[i, track[ts.eligible & (ts.s_bar >= th)]] = True
+    return out, positive
+
+
+def curve_at(flags: np.ndarray, positive: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(fp, detection) per θ of ``flags`` with per-track ``weights`` (a bootstrap draw; ones: the sample)."""
+    wp, wn = weights * positive, weights * ~positive
+    det = flags.astype(float) @ wp / max(float(wp.sum()), 1e-12)
+    fp = flags.astype(float) @ wn / max(float(wn.sum()), 1e-12)
+    return fp, det

@@ -78,6 +78,7 @@ class SceneNominal:
     source: str
     dt: float  # s
     counts: tuple[GateCounts, ...]
+    trace: dict[str, Any] | None = None  # `operating.SceneTrace.to_json` of the nominal segments, or None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -86,7 +87,15 @@ class SceneNominal:
     def from_json(d: dict[str, Any]) -> SceneNominal:
         counts = tuple(GateCounts(**{**c, "anatomy": tuple(Trigger(**a) for a in c["anatomy"])})
                        for c in d["counts"])
-        return SceneNominal(d["scene_id"], d["source"], float(d["dt"]), counts)
+        return SceneNominal(d["scene_id"], d["source"], float(d["dt"]), counts, d.get("trace"))
+
+    def scene_trace(self) -> Any:
+        """The `operating.SceneTrace` of this scene (ValueError when the result carries none)."""
+        from .operating import SceneTrace
+
+        if self.trace is None:
+            raise ValueError(f"scene {self.scene_id} carries no trace")
+        return SceneTrace.from_json(self.trace)
 
 
 def covered(t: np.ndarray, starts: Sequence[float], span: float) -> np.ndarray:
@@ -128,11 +137,14 @@ def _softmax(z: np.ndarray, tau: float) -> np.ndarray:
 
 
 def score_scene(scene: Scene, f: SceneFeatures, cfg: CorpusConfig, model: Any, windows: Sequence[tuple[float, str]],
-                specs: Sequence[GateSpec], ncfg: NominalConfig, max_agents: int) -> SceneNominal:
+                specs: Sequence[GateSpec], ncfg: NominalConfig, max_agents: int,
+                trace_config: str | None = None) -> SceneNominal:
     """Every gate of ``specs`` over the nominal segments and the merge windows of one scene.
 
     Args:
         windows: (t, label) of every labelled window of this scene (any agent).
+        trace_config: keep the gate-independent per-cycle inputs (`operating.SceneTrace`) as the spec of this
+            configuration name scores them (its serializer), for the operating-point sweep.
     """
     dt = cfg.scene.dt
     T = len(scene.t)
@@ -159,6 +171,7 @@ def score_scene(scene: Scene, f: SceneFeatures, cfg: CorpusConfig, model: Any, w
     merge_mask = covered(t, [tw for tw, lab in windows if lab == "merge"], ncfg.merge_window_s)
     by_ser: dict[Any, tuple[np.ndarray, np.ndarray]] = {}
     counts = []
+    trace: dict[str, Any] | None = None
     for spec in specs:
         ser = spec.cfg.serializer
         if ser not in by_ser:
@@ -169,6 +182,13 @@ def score_scene(scene: Scene, f: SceneFeatures, cfg: CorpusConfig, model: Any, w
         probs, _ = by_ser[ser]
         li = probs.argmax(axis=1) if len(probs) else np.zeros(0, np.int64)
         conf = probs.max(axis=1) if len(probs) else np.zeros(0)
+        if trace is None and trace_config is not None and spec.config == trace_config:
+            from .operating import SceneTrace, Trace
+
+            tr = Trace.from_rows(flat_k, conf, li, mode_idx, [a.phase == "post" for a, _, _ in described],
+                                 np.where(f.ego_valid, ego_modes, MODES.index("ambiguous")),
+                                 np.where(f.ego_valid, np.nan_to_num(np.asarray(f.ego_lat_rate, float)), 0.0))
+            trace = SceneTrace(scene.scene_id, scene.source, dt, tuple(segs), tr).to_json()
         g = spec.cfg.gate
         s_flat = gate_batch(conf, li, mode_idx, g).s if len(conf) else np.zeros(0)
         # focal agent per cycle: highest raw score, first in id order on ties (the replay layer's rule)
@@ -211,4 +231,4 @@ def score_scene(scene: Scene, f: SceneFeatures, cfg: CorpusConfig, model: Any, w
             m_r = bool((risk[merge_mask] == 2).any())
         counts.append(GateCounts(spec.config, spec.variant, spec.eligibility, n_cyc, trig, yel, red, m_cyc, m_y, m_r,
                                  tuple(anatomy)))
-    return SceneNominal(scene.scene_id, scene.source, dt, tuple(counts))
+    return SceneNominal(scene.scene_id, scene.source, dt, tuple(counts), trace)

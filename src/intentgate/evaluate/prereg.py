@@ -21,13 +21,22 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .config import PreregConfig
-
 CRITERIA: dict[str, str] = {
     "A1": "false triggers (v2b, full, deployed) <= {a1_max_triggers_per_min}/min on the nominal segments",
     "A2": "flag (v2b Full, Red) before the drift onset in all replay cases (main case and fault injection)",
     "A3": "main-case outcomes (exits, repaired) under v2a and v2b unchanged from {a3_reference_config}",
     "A4": "merge control (descriptive): Yellow and Red inside merge windows, v1 vs v2b",
+}
+
+
+#: Round 3 (the operating point, docs/spec.md §9): registered in its own file beside A1–A4's.
+CRITERIA_ROUND3: dict[str, str] = {
+    "B1": "held-out false triggers (design {b3_design}, thresholds fitted on training folds) <= "
+          "{b1_max_triggers_per_min}/min on >= {b1_min_minutes} nominal minutes from >= {b1_min_sources} sources",
+    "B2": "held-out clean-case gate-before-exit (design {b3_design}) >= {b2_min_gate_before_exit}",
+    "B3": "main case under {b3_design}: Baseline exits, Intent Only and Full 0/10 and repaired, with this model",
+    "B4": "Full vs Geometry Only detection at matched FP with a 95 % interval, on >= {b4_min_positive_tracks} "
+          "positive tracks (descriptive beyond the count)",
 }
 
 
@@ -39,8 +48,12 @@ def _digest(criteria: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(criteria, sort_keys=True).encode()).hexdigest()
 
 
-def register(path: Path, cfg: PreregConfig) -> dict[str, Any]:
-    """Write the thresholds (first run) or verify them (later runs); returns the registered thresholds."""
+def register(path: Path, cfg: Any, criteria: dict[str, str] | None = None) -> dict[str, Any]:
+    """Write the thresholds (first run) or verify them (later runs); returns the registered thresholds.
+
+    ``cfg``: a frozen `PreregConfig` (A1–A4, ``criteria`` `CRITERIA`) or `Prereg3Config` (``CRITERIA_ROUND3``).
+    """
+    criteria = CRITERIA if criteria is None else criteria
     path = Path(path)
     want = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
     if path.exists():
@@ -59,7 +72,7 @@ def register(path: Path, cfg: PreregConfig) -> dict[str, Any]:
         return crit
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {"criteria": want, "sha256": _digest(want), "config_hash": cfg.content_hash(),
-            "text": {k: v.format(**want) for k, v in CRITERIA.items()}}
+            "text": {k: v.format(**want) for k, v in criteria.items()}}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(blob, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, path)

@@ -194,6 +194,96 @@ def _speed(ev: Evaluation) -> list[Block]:
             ("table", ["stage", "s"], rows)]
 
 
+def _fig_operating(points: Sequence[dict[str, Any]], path: Path) -> Path:
+    """Held-out false triggers per minute (x) against clean-case gate-before-exit (y) per design; the paper's
+    frozen points and the points calibrated on training folds marked, with their 95 % scene intervals."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.0, 4.6))
+    curves: dict[str, list[tuple[float, float]]] = {}
+    for p in points:
+        if p["calibrated_on"] == "curve" and math.isfinite(p["false_triggers_per_min"]):
+            curves.setdefault(p["config"], []).append((p["false_triggers_per_min"], p["gate_before_exit"]))
+    for i, (name, xy) in enumerate(sorted(curves.items())):
+        xy.sort()
+        best: list[tuple[float, float]] = []  # the upper envelope over the design's candidates and thresholds
+        for x, y in xy:
+            if not best or y > best[-1][1]:
+                best.append((x, y))
+        ax.step([b[0] for b in best], [b[1] for b in best], where="post", color=f"C{i}", label=f"{name} (best of "
+                f"its candidates)")
+        for q in points:
+            if q["config"] == name and q["calibrated_on"] == "train_folds":
+                (x0, x1), (y0, y1) = q["false_triggers_ci"], q["gate_before_exit_ci"]
+                ax.errorbar([q["false_triggers_per_min"]], [q["gate_before_exit"]],
+                            xerr=[[q["false_triggers_per_min"] - x0], [x1 - q["false_triggers_per_min"]]],
+                            yerr=[[q["gate_before_exit"] - y0], [y1 - q["gate_before_exit"]]], fmt="o", color=f"C{i}",
+                            ms=8, mec="k", capsize=3)
+    for q in points:
+        if q["calibrated_on"] == "paper":
+            ax.plot([q["false_triggers_per_min"]], [q["gate_before_exit"]], "kx", ms=9)
+            ax.annotate(q["config"], (q["false_triggers_per_min"], q["gate_before_exit"]), textcoords="offset points",
+                        xytext=(4, -10), fontsize=8)
+    ax.axvline(0.5, color="0.5", ls=":", lw=1)
+    ax.axhline(0.8, color="0.5", ls=":", lw=1)
+    ax.set_xscale("symlog", linthresh=0.5)
+    ax.set_xlabel("held-out false triggers per nominal minute")
+    ax.set_ylabel("clean-case gate before exit")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("Operating curve (o: thresholds fitted on training folds, x: the paper's)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _operating_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
+    op = ev.extra.get("operating")
+    if not op:
+        return []
+    pts = op["points"]
+    e = ev.extra.get("evaluation", {})
+    B: list[Block] = [("h2", "Operating point on held-out scenes (docs/spec.md §9)")]
+    B.append(("p", f"Intent scored {e.get('intent', '?').replace('_', ' ')} ({e.get('folds', 0)} scene folds, "
+                   f"{e.get('scenes', 0)} scenes): every scene's cases and nominal minutes are scored by a model that "
+                   "never saw it, and each design's thresholds are fitted on the other folds' scenes by the written "
+                   "rule (maximise clean-case gate-before-exit subject to ≤ 0.5 false triggers/min), then applied to "
+                   "the fold's own scenes; the held-out counts of all folds are pooled. Detection here is the first "
+                   "Red of the Intent Only arm (the gate on the Baseline's path), on clean cases (control never Red, "
+                   "not Red at t0)."))
+    B.append(("img", _fig_operating(pts, figdir / "operating.png"),
+              "operating curve: held-out false triggers per minute against clean-case gate before exit"))
+    rows = []
+    for q in pts:
+        if q["calibrated_on"] == "curve":
+            continue
+        th = q["theta_on"]
+        th_s = f"{th:g}" if not isinstance(th, list) else ", ".join(f"{t:g}" for t in th)
+        (f0, f1), (d0, d1) = q["false_triggers_ci"], q["gate_before_exit_ci"]
+        rows.append([q["config"], q["calibrated_on"], th_s, f"{q['false_triggers_per_min']:.2f} ({f0:.2f}–{f1:.2f})",
+                     f"{q['nominal_minutes']:.1f}", len(q["nominal_sources"]),
+                     f"{q['gate_before_exit']:.3f} ({d0:.3f}–{d1:.3f})", q["clean_positive"]])
+    B.append(("table", ["design", "thresholds from", "θ_on (per fold)", "false triggers/min (95 %)", "nominal min",
+                        "sources", "gate before exit (95 %)", "clean exiting cases"], rows))
+    for m in ev.extra.get("matched_fp", []):
+        lo, hi = m["difference_ci"]
+        B.append(("p", f"Matched FP (paper Table IV question): at track FP {m['fp']:.3f}, Full detects "
+                       f"{m['detection_full']:.3f} and Geometry Only {m['detection_geometry']:.3f} of "
+                       f"{m['positive_tracks']} positive tracks (difference {m['difference']:+.3f}, 95 % {lo} to {hi}, "
+                       "each interpolated along its own θ sweep at the same FP)."))
+    r3 = ev.extra.get("prereg_round3", [])
+    if r3:
+        B.append(("table", ["id", "criterion", "value", "verdict"],
+                  [[v["id"], v["criterion"], v["value"], v["verdict"]] for v in r3]))
+    with (figdir.parent / "operating_points.csv").open("w", newline="") as fh:
+        keys = [k for k in pts[0] if k != "nominal_sources"] if pts else []
+        w = csv.writer(fh)
+        w.writerow(keys)
+        for q in pts:
+            w.writerow([q[k] for k in keys])
+    return B
+
+
 def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     """Every section of the report as blocks."""
     figdir.mkdir(parents=True, exist_ok=True)
@@ -205,6 +295,7 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
                    f"(val, J {ev.fused.val_j:.3f}). Timings: "
               + ", ".join(f"{k} {v:.1f} s" for k, v in ev.timings.items())
               + f". Cache: {ev.cache}."))
+    B += _operating_blocks(ev, figdir)
     # main case
     rows = []
     for r in ev.main_case.rows:

@@ -16,17 +16,17 @@ from typing import Any
 
 import numpy as np
 
-from ..config import content_hash, get_config
+from ..config import config_names, content_hash, get_config
 from ..data.config import CorpusConfig
 from .anticipation import AnticipationRow, FusedFit, anticipation_table, fit_fused, track_set
 from .cases import Skipped
-from .config import PRIMARY_ARM, PRIMARY_CONFIG, EvalConfig, PreregConfig
+from .config import PRIMARY_ARM, PRIMARY_CONFIG, EvalConfig, Prereg3Config, PreregConfig
 from .corpus import check_config, interactions_by_scene, read_corpus, resolve_data_root, work_items
 from .engine import RUNNERS, EvalJob, ItemOutput
 from .faults import GATE_FREE, CaseResult, red_at_t0, run_specs
 from .metrics import SweepPoint, median_or_none, rate
 from .nominal import GateSpec, SceneNominal, Trigger
-from .prereg import CRITERIA, keep_failures, register
+from .prereg import CRITERIA, CRITERIA_ROUND3, keep_failures, register
 
 MODEL_KWARG: dict[str, str] = {"lm": "adapter", "classical": "path"}  # how --adapter reaches each model
 
@@ -63,7 +63,11 @@ class Evaluation:
                 "anticipation": [{k: v for k, v in asdict(r).items()
                                   if k in ("variant", "eligibility", "theta", "detection", "fp", "anticipated",
                                            "lead_s", "matched_fp")} for r in self.anticipation],
-                "fault_injection": self.fault_injection, "prereg": self.prereg}
+                "fault_injection": self.fault_injection, "prereg": self.prereg,
+                **({"evaluation": self.extra["evaluation"]} if "evaluation" in self.extra else {}),
+                **({"operating_points": self.extra["operating"]["points"]} if "operating" in self.extra else {}),
+                **({"matched_fp": self.extra["matched_fp"]} if "matched_fp" in self.extra else {}),
+                **({"prereg_round3": self.extra["prereg_round3"]} if "prereg_round3" in self.extra else {})}
 
 
 def _gate_specs(ec: EvalConfig, fused: FusedFit) -> list[GateSpec]:
@@ -207,6 +211,115 @@ def fault_block(cases: Sequence[CaseResult], skipped: Sequence[Skipped]) -> dict
             "uninjected_false_trigger_rate": s["uninjected_false_trigger_rate"]}
 
 
+#: The traced inputs of a report (`write_traces`), beside its index.md: what `gate calibrate` fits on.
+TRACES_FILE = "traces.json.gz"
+
+
+def write_traces(path: Path, cases: Sequence[CaseResult], nominal: Sequence[SceneNominal], tables: Any, corpus: Path,
+                 model_id: str, scored_by: str, intent_eval: str, scene_fold: dict[str, int]) -> None:
+    """Every case's and scene's trace with the provenance a calibration card needs, self-hashed (gzip JSON)."""
+    import gzip
+    import json
+    import os
+
+    from ..intent.train import corpus_hash
+
+    split = dict(zip(tables.windows["scene_id"].tolist(), tables.windows["split"].tolist(), strict=True))
+    body = {"model": model_id, "scored_by": scored_by, "intent_eval": intent_eval, "corpus_hash": corpus_hash(corpus),
+            "scene_split": dict(sorted(split.items())), "scene_fold": dict(sorted(scene_fold.items())),
+            "cases": [c.trace for c in cases if c.trace is not None],
+            "scenes": [n.trace for n in nominal if n.trace is not None]}
+    blob = {"hash": content_hash(json.loads(json.dumps(body))), **body}
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with gzip.open(tmp, "wt") as fh:
+        json.dump(blob, fh, separators=(",", ":"))
+    os.replace(tmp, path)
+
+
+def read_traces(path: Path) -> dict[str, Any]:
+    """`write_traces`'s blob, its hash checked (ValueError naming the file otherwise)."""
+    import gzip
+    import json
+
+    try:
+        with gzip.open(path, "rt") as fh:
+            blob = json.load(fh)
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{path}: unreadable traces ({str(exc)[:120]}); rerun intentgate report") from None
+    if not isinstance(blob, dict) or content_hash({k: v for k, v in blob.items() if k != "hash"}) != blob.get("hash"):
+        raise ValueError(f"{path}: traces edited or damaged (hash mismatch); rerun intentgate report")
+    return blob
+
+
+def operating_block(cases: Sequence[CaseResult], nominal: Sequence[SceneNominal], fold_set: Any, model_id: str,
+                    ec: EvalConfig) -> dict[str, Any]:
+    """`operating.operating_points` over the traced cases and scenes (scene folds from ``fold_set``; without one,
+    `intent cv`'s folds over the traced scenes, so the thresholds are still fitted off the scenes they score)."""
+    from ..intent.classical import group_folds
+    from .operating import operating_points
+
+    ctr = [c.case_trace() for c in cases if c.trace is not None]
+    strc = [n.scene_trace() for n in nominal if n.trace is not None]
+    if fold_set is not None:
+        scene_fold = fold_set.scene_fold
+    else:
+        scenes = sorted({c.scene_id for c in ctr} | {s.scene_id for s in strc})
+        scene_fold = {s: k for k, g in enumerate(group_folds(scenes, "scene")) for s in g} if len(scenes) > 1 else {}
+    paper = {c: get_config(c).gate for c in ec.configs}
+    return operating_points(ctr, strc, scene_fold, model_id, ec.sweep.grid(), paper)
+
+
+def round3_verdicts(points: Sequence[dict[str, Any]], main: Any, mfp: dict[str, Any],
+                    crit: dict[str, Any]) -> list[dict[str, str]]:
+    """B1–B4 from the measured values (thresholds from the registered round-3 file)."""
+    from ..config import get_config as _get
+
+    design = crit["b3_design"]
+    out: list[dict[str, str]] = []
+    fam = None
+    try:
+        fam = _get(design).gate.version
+    except KeyError:
+        pass
+    held = next((p for p in points if p["calibrated_on"] == "train_folds" and p["config"] == fam), None)
+    if held is None:
+        for bid in ("B1", "B2"):
+            out.append({"id": bid, "criterion": CRITERIA_ROUND3[bid].format(**crit),
+                        "value": f"design {design} not registered or not traced", "verdict": "fail"})
+    else:
+        n_src = sum(1 for v in held["nominal_sources"].values() if v > 0)
+        ok1 = (held["false_triggers_per_min"] <= crit["b1_max_triggers_per_min"]
+               and held["nominal_minutes"] >= crit["b1_min_minutes"] and n_src >= crit["b1_min_sources"])
+        lo, hi = held["false_triggers_ci"]
+        out.append({"id": "B1", "criterion": CRITERIA_ROUND3["B1"].format(**crit),
+                    "value": f"{held['false_triggers_per_min']:.3f}/min (95 % {lo:.3f}–{hi:.3f}; {held['triggers']} "
+                             f"triggers in {held['nominal_minutes']:.1f} min from {n_src} sources)",
+                    "verdict": "pass" if ok1 else "fail"})
+        lo, hi = held["gate_before_exit_ci"]
+        ok2 = held["gate_before_exit"] >= crit["b2_min_gate_before_exit"]
+        out.append({"id": "B2", "criterion": CRITERIA_ROUND3["B2"].format(**crit),
+                    "value": f"{held['gate_before_exit']:.3f} (95 % {lo:.3f}–{hi:.3f}) of {held['clean_positive']} "
+                             f"clean cases", "verdict": "pass" if ok2 else "fail"})
+    rows = {(r.config, r.arm): r for r in main.rows}
+    b, io, fu = rows.get((design, "baseline")), rows.get((design, "intent_only")), rows.get((design, "full"))
+    if b is None or io is None or fu is None:
+        out.append({"id": "B3", "criterion": CRITERIA_ROUND3["B3"].format(**crit),
+                    "value": f"design {design} not in the main case", "verdict": "fail"})
+    else:
+        n = len(main.results[(design, "baseline")])
+        ok3 = b.exits == n and io.exits == 0 and fu.exits == 0 and io.repaired and fu.repaired
+        out.append({"id": "B3", "criterion": CRITERIA_ROUND3["B3"].format(**crit),
+                    "value": f"Baseline {b.exits}/{n}, Intent Only {io.exits}/{n}, Full {fu.exits}/{n}",
+                    "verdict": "pass" if ok3 else "fail"})
+    lo, hi = mfp["difference_ci"]
+    ok4 = mfp["positive_tracks"] >= crit["b4_min_positive_tracks"]
+    out.append({"id": "B4", "criterion": CRITERIA_ROUND3["B4"].format(**crit),
+                "value": f"at FP {mfp['fp']:.3f}: Full {mfp['detection_full']:.3f} vs Geometry Only "
+                         f"{mfp['detection_geometry']:.3f}, difference {mfp['difference']:+.3f} (95 % {lo} to {hi}) on "
+                         f"{mfp['positive_tracks']} positive tracks", "verdict": "pass" if ok4 else "fail"})
+    return out
+
+
 def _main_case(model: Any, configs: Sequence[str], replays: int) -> Any:
     from ..replay.harness import run_experiment
     from ..scenarios import build_case
@@ -241,6 +354,8 @@ def prereg_verdicts(ft: list[dict[str, Any]], cases: Sequence[CaseResult], main:
     ref = crit["a3_reference_config"]
     diffs = []
     for (c, arm), r in mrow.items():
+        if c not in ("v2a", "v2b"):
+            continue  # A3 is about the paper's v2 configurations (a design of ours runs beside them)
         rr = mrow.get((ref, arm))
         if c != ref and rr is not None and (r.exits, r.repaired) != (rr.exits, rr.repaired):
             diffs.append(f"{c}/{arm}: exits {r.exits} repaired {r.repaired} vs {rr.exits}/{rr.repaired}")
@@ -332,8 +447,14 @@ def reliability(windows: Any, model: Any, split: str, bins: int = 10) -> dict[st
 def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapter: str | None = None,
                    split: str = "val", engine: str = "local", workers: int | None = None, data: Path | None = None,
                    main_replays: int = 10, quiet: bool = False, ec: EvalConfig | None = None,
-                   max_files: int | None = None, compare: Sequence[str] = ()) -> Evaluation:
-    """Run every experiment of the report; per-case results are cached under ``out/cache``."""
+                   max_files: int | None = None, compare: Sequence[str] = (),
+                   intent_eval: str = "auto") -> Evaluation:
+    """Run every experiment of the report; per-case results are cached under ``out/cache``.
+
+    ``intent_eval``: ``out_of_fold`` (every scene of the replays and the nominal set scored by a fold model that
+    never saw it: `folds.fit_fold_models`; cheap models only), ``in_sample`` (the model as given), or ``auto``
+    (out of fold for the cheap models, else in sample; the heuristic trains on nothing).
+    """
     import os
 
     from ..intent import create_model
@@ -348,6 +469,7 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
     crit = register(out / "prereg.json", PreregConfig())  # written (or verified) before anything runs
+    crit3 = register(out / "prereg_round3.json", Prereg3Config(), CRITERIA_ROUND3)
     tables = read_corpus(corpus)
     ccfg = CorpusConfig()
     check_config(tables, ccfg)
@@ -363,8 +485,25 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
             raise ValueError(f"--adapter is not used by model {model_name!r}")
         kwargs = ((MODEL_KWARG[model_name], str(adapter)),)
     t = time.perf_counter()
-    model = MemoIntent(create_model(model_name, **dict(kwargs)))
+    fit_kw = {"corpus": str(corpus)} if model_name in ("gbm", "gbm+logreg") and adapter is None else {}
+    model = MemoIntent(create_model(model_name, **dict(kwargs), **fit_kw))  # gbm / the blend: fitted on train
     timings["model_load_s"] = time.perf_counter() - t
+    from ..intent.classical import CHEAP_MODELS
+
+    if intent_eval == "auto":
+        intent_eval = "out_of_fold" if model_name in CHEAP_MODELS and adapter is None else "in_sample"
+    if intent_eval not in ("out_of_fold", "in_sample"):
+        raise ValueError(f"intent_eval must be out_of_fold, in_sample or auto, got {intent_eval!r}")
+    fold_set = None
+    if intent_eval == "out_of_fold":
+        if model_name not in CHEAP_MODELS or adapter is not None:
+            raise ValueError(f"out-of-fold evidence fits the cheap models {CHEAP_MODELS} per fold; {model_name!r}"
+                             + (" with --adapter" if adapter is not None else "") + " has no fold models here")
+        from .folds import fit_fold_models
+
+        t = time.perf_counter()
+        fold_set = fit_fold_models(corpus, model_name, out / "cache" / "folds")
+        timings["fold_fit_s"] = time.perf_counter() - t
     # anticipation + fused fit (train → weights, val → threshold)
     t = time.perf_counter()
     base = get_config(PRIMARY_CONFIG)
@@ -387,8 +526,10 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     for sid, tt, lab in zip(tables.windows["scene_id"].tolist(), tables.windows["t"].tolist(),
                             tables.windows["label"].tolist(), strict=True):
         wins[sid].append((float(tt), lab))
-    job = EvalJob(ccfg, ec, model_name, kwargs, model.model_id, tuple(specs), tuple(gspecs),
-                  interactions_by_scene(tables), dict(wins), str(out / "cache"))
+    job = EvalJob(ccfg, ec, model_name, kwargs, model.model_id if fold_set is None else fold_set.model_id,
+                  tuple(specs), tuple(gspecs), interactions_by_scene(tables), dict(wins), str(out / "cache"),
+                  PRIMARY_CONFIG, {} if fold_set is None else fold_set.scene_fold,
+                  () if fold_set is None else fold_set.models())
     workers = workers or (1 if model_name == "lm" else (os.cpu_count() or 1))
     t = time.perf_counter()
     outputs: list[ItemOutput] = RUNNERS[engine](job, items, workers, quiet)
@@ -404,7 +545,9 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
             src = next((i.source for i in tables.interactions if i.scene_id == sid), "")
             skipped.append(Skipped(src, sid, aid, kind, t0, "scene not re-read (its file is unreadable or unlisted)"))
     t = time.perf_counter()
-    main = _main_case(model.model, ec.configs, main_replays)  # unwrapped: its latencies are real compute
+    design = crit3["b3_design"]
+    main_cfgs = [*ec.configs, *([design] if design in config_names() and design not in ec.configs else [])]
+    main = _main_case(model.model, main_cfgs, main_replays)  # unwrapped: its latencies are real compute
     timings["main_case_s"] = time.perf_counter() - t
     ft = false_trigger_rows(nominal)
     verdicts = prereg_verdicts(ft, cases, main, nominal, crit)
@@ -429,6 +572,23 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
                               f"{ec.injection.duration_s} s from {ec.injection.delay_frames} frame(s) after t0")
     # per-cycle compute from the main case's unmemoised Full replays (fault-injection runs share a
     # StepMemo, so their recorded durations are lookups, not compute)
+    t = time.perf_counter()
+    ev.extra["evaluation"] = {"intent": intent_eval, "folds": 0 if fold_set is None else len(fold_set.paths),
+                              "scenes": len({c.scene_id for c in cases} | {n.scene_id for n in nominal})}
+    ev.extra["operating"] = operating_block(cases, nominal, fold_set, ev.model_id if fold_set is None
+                                            else fold_set.model_id, ec)
+    write_traces(out / TRACES_FILE, cases, nominal, tables, corpus, model.model_id,
+                 ev.model_id if fold_set is None else fold_set.model_id, intent_eval,
+                 {} if fold_set is None else fold_set.scene_fold)
+    from .anticipation import matched_fp, oof_track_set
+
+    ts_all = oof_track_set(tables.windows, fold_set.paths, ec.sweep.conflict_labels) if fold_set is not None else \
+        track_set(tables.windows, model, "all", ec.sweep.conflict_labels)
+    ev.extra["matched_fp"] = [matched_fp(ts_all, base, ec.sweep, ev.model_id if fold_set is None
+                                         else fold_set.model_id)]
+    ev.extra["prereg_round3"] = keep_failures(out / "prereg_ledger.json", key + ":round3", round3_verdicts(
+        ev.extra["operating"]["points"], main, ev.extra["matched_fp"][0], crit3))
+    timings["operating_s"] = time.perf_counter() - t
     full_runs = main.results.get((PRIMARY_CONFIG, "full"), ())
     ev.extra["stats_median_compute_ms"] = statistics.median(
         [ms for r in full_runs for ms in r.compute_ms] or [0.0])

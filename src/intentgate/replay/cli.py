@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import ExperimentConfig, config_names, get_config
+from ..config import ExperimentConfig, config_names, get_config, load_config_file, resolve_config
 from ..intent import IntentModel
 from ..scenarios import Case, build_case, case_names
 from .harness import ARMS, Experiment, format_table, run_experiment, write_json_atomic
@@ -194,7 +194,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     else:
         raise ValueError("give a case name (e.g. main-case) or --descriptors FILE")
     names = args.config or (["v1", "v2a", "v2b"] if not args.descriptors else ["v2b"])
-    cfgs = [get_config(n) for n in names]
+    cfgs = [resolve_config(n) for n in names]
     arms = args.arm or list(ARMS)
     for a in arms:
         if a not in ARMS:
@@ -206,6 +206,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     model_name = args.model or _default_model_name()
     model = CountingModel(_make_model(model_name, args.adapter, cfgs))
     print(f"model: {model.model_id} (tau={model.tau:.3f})", file=sys.stderr)
+    for n in names:
+        if n.endswith(".json"):  # a derived config serves the model it was calibrated for, and only that one
+            load_config_file(n, model.model_id)
     out = Path(args.out) if args.out else None
     log_dir = (out / "logs") if out else (Path(args.log_dir) if args.log_dir else None)
     marks: list[tuple[int, int]] = []
@@ -322,7 +325,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("case", nargs="?", help=f"built-in case: {', '.join(case_names())} (omit with --descriptors)")
     p.add_argument("--descriptors",
                    help="descriptors.jsonl from `intentgate perceive` (video replay; default: none, replay CASE)")
-    p.add_argument("--config", action="append", help=f"config preset (repeatable): {', '.join(config_names())} "
+    p.add_argument("--config", action="append", help=f"config preset (repeatable): {', '.join(config_names())}, "
+                                                     "or a config file from `intentgate gate calibrate` "
                                                      "(default: v1, v2a, v2b; v2b with --descriptors)")
     p.add_argument("--arm", action="append", help=f"arm (repeatable): {', '.join(ARMS)} (default: all four)")
     p.add_argument("--replays", type=int, default=10, help="replays per (config, arm) (default: %(default)s)")
