@@ -129,11 +129,12 @@ class Prereg3Config(_Hashable):
     b3_design: str = "xg1"  # B3: the registered design whose main case must be repaired (every shipped model)
     b4_min_positive_tracks: int = 300  # B4: matched-FP comparison answered on at least this many positive tracks
     design_rule: str = (
-        "per candidate design (v2b, veto_post, fused_lift, geo_d), fit its thresholds by the calibration rule on "
-        "the train-split scenes with the classical and the gbm+logreg models (out-of-fold traces); a design "
+        "per candidate design (v2b, veto_post, fused_lift, geo_d, excursion), fit its thresholds by the calibration "
+        "rule on the train-split scenes with the classical and the gbm+logreg models (out-of-fold traces); a design "
         "qualifies when both fits are within b1_max_triggers_per_min; among qualifying designs the highest mean "
         "train gate-before-exit wins, ties within 0.01 to the one with fewer fitted parameters "
-        "(v2b < veto_post < geo_d < fused_lift); if none qualifies, the lowest mean train false-trigger rate")
+        "(v2b < veto_post < geo_d < excursion < fused_lift); if none qualifies, the lowest mean train "
+        "false-trigger rate; the winner is registered as b3_design with its classical train-split fit")
 
 
 @dataclass(frozen=True, slots=True)
