@@ -8,9 +8,11 @@ nothing with the fast path (``intentgate.data.descriptors`` / ``labels`` / ``cor
 - takes every speed from position differences (``speed_source="spec"``: the annotated speed unless it
   contradicts the positions by more than ``velocity_check_tol``);
 - decides lane membership against the ego lane at t, world-anchored for the whole window (never the
-  ego frame): the map lane the ego is on at t and the lanes that continue it forward and backward (joined
-  by shared end points; at a fork the lane the ego drives along, else the straightest), or, where a scene
-  has no map or the ego is on no lane, a band of ± half a lane width around the ego's recorded path.
+  ego frame): the map lane the ego is on at t (lanes the ego's recorded positions lie on first, then the
+  nearest) and the lanes that continue it forward and backward (joined by shared end points; only lanes
+  the ego's recorded positions lie on; at a fork the lane the ego drives along, else the straightest), or,
+  where a scene has no map or the ego is on no lane, a band of ± half a lane width around the ego's
+  recorded path.
 
 The rule (SPEC §3), with precedence merge, pass, yield, block, uncertain:
 
@@ -18,7 +20,8 @@ The rule (SPEC §3), with precedence merge, pass, yield, block, uncertain:
   (entry) step, its own lateral distance to that lane shrank at
   ``merge_lateral_rate`` or faster, its heading is within ``merge_max_heading_deg`` of the ego's at t and at
   the entry step (crossing and turning-in traffic are not merges), and it moves at ``merge_min_speed`` or
-  faster at the entry step;
+  faster at the entry step; a closing rate above ``merge_max_lateral_rate`` is a lane-geometry fault, never a
+  merge;
 - ``pass``: its ego-frame longitudinal position changes sign while it is never inside the ego lane;
 - ``yield``: its speed drops by ``yield_decel`` or more while the gap (centre distance) does not
   shrink by more than ``gap_tolerance``;
@@ -164,6 +167,7 @@ class ReferenceLabeller:
         self._ego_lane_cache: dict[int, EgoLane] = {}
         self._path, self._path_steps = self._ego_path()
         self._hits: dict[int, int] = {}
+        self._carries: dict[int, bool] = {}
         self.lane_ids: dict[int, list[str]] = {}  # step → lane ids of the ego lane chain (map scenes)
 
     # --- geometry -------------------------------------------------------------------------------
@@ -202,6 +206,26 @@ class ReferenceLabeller:
             self._hits[i] = sum(1 for p in near if abs(ln.project(p)[1]) <= ln.project(p)[2])
         return self._hits[i]
 
+    def carries_ego(self, i: int) -> bool:
+        """Do the ego's recorded positions lie on lane ``i``? Of the path points whose nearest point on the
+        lane is not beyond one of its ends, at least one and at least ``lane_chain_min_share`` are inside it."""
+        if i not in self._carries:
+            ln = self.lanes[i]
+            inside = interior = 0
+            for p in self._path:
+                if not ((p >= ln.pts.min(0) - 5.0) & (p <= ln.pts.max(0) + 5.0)).all():
+                    continue
+                d, off, half, _ = ln.project(p)
+                first, last = ln.pts[1] - ln.pts[0], ln.pts[-1] - ln.pts[-2]
+                before = float((p - ln.pts[0]) @ first) < 0 and np.isclose(d, np.hypot(*(p - ln.pts[0])))
+                beyond = float((p - ln.pts[-1]) @ last) > 0 and np.isclose(d, np.hypot(*(p - ln.pts[-1])))
+                if before or beyond:
+                    continue
+                interior += 1
+                inside += abs(off) <= half
+            self._carries[i] = inside >= 1 and inside >= self.cfg.lane_chain_min_share * interior
+        return self._carries[i]
+
     def _turn(self, i: int, j: int, forward: bool) -> float:
         """Heading change (deg) where lane ``j`` joins lane ``i`` (``j`` after ``i`` when ``forward``)."""
         a, b = (self.lanes[i], self.lanes[j]) if forward else (self.lanes[j], self.lanes[i])
@@ -216,7 +240,7 @@ class ReferenceLabeller:
         i, dist = start, 0.0
         while dist < self.cfg.lane_path_reach:
             options = [j for j in graph[i] if j != start and j not in out
-                       and self._turn(i, j, forward) <= self.cfg.lane_chain_heading_deg]
+                       and self._turn(i, j, forward) <= self.cfg.lane_chain_heading_deg and self.carries_ego(j)]
             if not options:
                 break
             i = max(options, key=lambda j: (self._ego_hits(j), -self._turn(i, j, forward), -j))
@@ -232,7 +256,7 @@ class ReferenceLabeller:
         p, h = np.asarray(ego.xy[k], float), float(ego.heading[k])
         hv = np.array([math.cos(h), math.sin(h)])
         near = np.flatnonzero(((p >= self.box_lo - 10.0) & (p <= self.box_hi + 10.0)).all(1)) if self.lanes else []
-        candidates = []  # heading-compatible lanes the ego is on: (-distance, -index)
+        candidates = []  # heading-compatible lanes the ego is on: (carries the ego, -distance, -index)
         for i in near:
             ln = self.lanes[i]
             d, _, half, direction = ln.project(p)
@@ -240,9 +264,9 @@ class ReferenceLabeller:
                 continue
             if float(direction @ hv) < math.cos(math.radians(self.lane_heading_deg)):
                 continue
-            candidates.append((-d, -int(i)))
-        # the nearest; ties (overlapping lanes): the lowest index
-        best = -max(candidates)[1] if candidates else None
+            candidates.append((self.carries_ego(int(i)), -d, -int(i)))
+        # lanes the ego's recorded positions lie on first, then the nearest; ties (overlapping lanes): the lowest index
+        best = -max(candidates)[2] if candidates else None
         if best is not None:
             ids = self._chain(best, self.predecessors, False)[::-1] + [best] + self._chain(best, self.successors, True)
             self.lane_ids[k] = [self.lanes[i].name for i in ids]
@@ -391,8 +415,8 @@ class ReferenceLabeller:
         moving = v[entry] if entry in v else 0.0
         q.update({"lat0": off0, "lat_entry": off1, "lat_rate": rate, "heading_off": head, "speed_entry": moving,
                   "outside_target_at_t": abs(off0) > half0})
-        holds = (abs(off0) > half0 and rate >= cfg.merge_lateral_rate and head <= cfg.merge_max_heading_deg
-                 and moving >= cfg.merge_min_speed)
+        holds = (abs(off0) > half0 and cfg.merge_lateral_rate <= rate <= cfg.merge_max_lateral_rate
+                 and head <= cfg.merge_max_heading_deg and moving >= cfg.merge_min_speed)
         return holds, q
 
 

@@ -72,7 +72,12 @@ def test_stats_contract(built: Path, tmp_path: Path, capsys: pytest.CaptureFixtu
     assert main(["corpus", "stats", str(built), "--json", str(js)]) == 0
     s = json.loads(js.read_text())
     assert set(s) == {"windows", "tracks", "scenes", "by_label", "by_source", "split", "interactions",
-                      "nominal_scenes", "schema_version", "config_hash"}
+                      "nominal_scenes", "schema_version", "config_hash", "positive_tracks", "split_by_source",
+                      "merged_scenes", "duplicate_scenes", "pseudo_ego_scenes"}
+    comp = s["split_by_source"]  # the per-source composition of each split
+    assert sum(c["windows"] for sp in comp.values() for c in sp.values()) == s["windows"]
+    assert sum(c["scenes"] for sp in comp.values() for c in sp.values()) == s["scenes"]
+    assert sum(c["positive_tracks"] for sp in comp.values() for c in sp.values()) == s["positive_tracks"]
     assert set(s["by_label"]) == set(LABELS) and sum(s["by_label"].values()) == s["windows"]
     assert sum(s["by_source"].values()) == s["windows"]
     assert len(s["by_source"]) == 4
@@ -80,7 +85,7 @@ def test_stats_contract(built: Path, tmp_path: Path, capsys: pytest.CaptureFixtu
     assert s["scenes"] == len(s["split"]["train_scenes"]) + len(s["split"]["val_scenes"])
     assert s["interactions"] > 0
     out = capsys.readouterr().out
-    assert "uncertain" in out and "share" in out
+    assert "uncertain" in out and "share" in out and "positive tracks" in out
 
 
 def test_rebuild_is_byte_identical_and_leaves_no_temp_files(subset: Path, built: Path, tmp_path: Path):

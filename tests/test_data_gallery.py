@@ -123,3 +123,20 @@ def test_source_and_label_filters(tiny: tuple[Path, Path], tmp_path: Path):
     assert [p.name for p in paths] == ["scenarionet-nuscenes__merge.png"]
     with pytest.raises(GalleryError, match="no windows"):
         build_gallery(corpus, tmp_path / "g", root, GalleryConfig(sources=("kitti",)))
+
+
+def test_a_chosen_window_is_drawn_with_axes_and_its_label(tiny: tuple[Path, Path], tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]):
+    from intentgate.data.gallery import parse_window
+
+    root, corpus = tiny
+    out = tmp_path / "win"
+    spec = "scenarionet-nuscenes/synthetic-0001/merg@1.5"  # an agent id prefix is enough
+    assert main(["corpus", "gallery", str(corpus), "--out", str(out), "--data", str(root), "--window", spec]) == 0
+    pngs = sorted(out.glob("window__*.png"))
+    assert len(pngs) == 1 and pngs[0].stat().st_size > 5_000
+    assert "label merge" in capsys.readouterr().out
+    with pytest.raises(GalleryError, match="SOURCE/SCENE/AGENT@T"):
+        parse_window("scene-only@1.0")
+    assert main(["corpus", "gallery", str(corpus), "--out", str(out), "--data", str(root),
+                 "--window", "scenarionet-nuscenes/synthetic-0001/nobody@1.0"]) == 1

@@ -46,3 +46,21 @@ def make_scene(agents: list[Track], t: np.ndarray, ego_v: float = 10.0, lanes: t
                sid: str = "test/s0") -> Scene:
     ego = straight_track("ego", 0.0, 0.0, ego_v, t, length=4.7)
     return Scene("test", sid, "<memory>", t, ego, tuple(agents), straight_road() if lanes is None else lanes)
+
+
+def load_pickle(p: Path) -> dict:
+    """A scenario pickle of the shared data (trusted: tests craft damaged copies of it)."""
+    import pickle
+
+    with open(p, "rb") as fh:
+        return pickle.load(fh)
+
+
+def dump_pickle(d: dict, p: Path) -> Path:
+    """Write ``d`` as a pickle at ``p`` (parents created)."""
+    import pickle
+
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with open(p, "wb") as fh:
+        pickle.dump(d, fh)
+    return p

@@ -129,7 +129,8 @@ def test_duplicate_scenes_are_dropped_before_the_split():
     fps = {"s/copy-b": ("s", *fp), "s/copy-a": ("s", *fp), "s/other": ("s", *fp_other),
            "t/copy-c": ("t", *fp)}
     dups = find_duplicates(fps, lc)
-    assert [(d["scene_id"], d["duplicate_of"]) for d in dups] == [("s/copy-b", "s/copy-a")]
+    # a copy in another source (folder) is one too: de-duplication runs across every folder
+    assert [(d["scene_id"], d["duplicate_of"]) for d in dups] == [("s/copy-b", "s/copy-a"), ("t/copy-c", "s/copy-a")]
     kept = [s for s in fps if s not in {d["scene_id"] for d in dups}]
     split = split_scenes({"s": [k for k in kept if k.startswith("s/")]}, lc)
     assert "s/copy-b" not in split and set(split) == {"s/copy-a", "s/other"}

@@ -84,7 +84,10 @@ def test_av2_sensor_boxes_into_city_frame():
 def test_commonroad_ngsim():
     need_data("commonroad", "ngsim")
     items = get_reader("commonroad").discover(DATA)
-    assert len(items) == 30
+    # 30 files of the 2020a collections; the 2018b folder (36 files, where present) is found by the same walk
+    assert len([i for i in items if "/ngsim-2018b/" not in i]) == 30
+    if (DATA / "commonroad" / "ngsim-2018b").is_dir():
+        assert len([i for i in items if "/ngsim-2018b/" in i]) == 36
     sc = get_reader("commonroad").read(next(i for i in items if "US101-11" in i), CFG)[0]
     _check_scene(sc, "commonroad-ngsim")
     assert sc.lanes

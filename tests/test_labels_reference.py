@@ -193,3 +193,23 @@ def test_speed_from_positions_or_from_the_annotation_unless_contradicted():
     assert ReferenceLabeller(sc, CFG).speed(near, 15) == pytest.approx(10.0)  # default: positions only
     with pytest.raises(ValueError, match="speed_source"):
         ReferenceLabeller(sc, CFG, speed_source="annotated")
+
+
+@pytest.mark.parametrize("folder,pattern,n", [("scenarionet/womd-gpudrive", "*.pkl", 1),
+                                              ("scenarionet/womd-noego", "*/*.pkl", 1),
+                                              ("commonroad/ngsim-2018b", "*.xml", 4)])
+def test_reference_agrees_with_the_corpus_on_the_new_folders(shared_data: Path, tmp_path: Path, folder: str,
+                                                             pattern: str, n: int):
+    """Bounded (fast suite): the first files of each folder added for issue 27, every window."""
+    files = sorted((shared_data / folder).glob(pattern))[:n]
+    if not files:
+        pytest.skip(f"no {pattern} under {shared_data / folder}")
+    root = tmp_path / "data"
+    for f in files:
+        dest = root / folder / f.relative_to(shared_data / folder)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(f, dest)
+    corpus = _build(root, None, tmp_path / "corpus")
+    counts, bad = compare_corpus(corpus, root, CorpusConfig())
+    assert sum(n for _, n in counts.values()) >= 10
+    _check(counts, bad)

@@ -8,7 +8,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .corpus import ENGINES, CorpusError, build_corpus, corpus_stats, format_table, windows_per_second
+from .corpus import (
+    ENGINES,
+    CorpusError,
+    build_corpus,
+    corpus_stats,
+    format_composition,
+    format_table,
+    windows_per_second,
+)
 
 
 def _build(args: argparse.Namespace) -> int:
@@ -36,18 +44,27 @@ def _stats(args: argparse.Namespace) -> int:
           f"val {len(stats['split']['val_scenes'])}), tracks {stats['tracks']}, "
           f"interactions {stats['interactions']}, nominal scenes {stats['nominal_scenes']}, "
           f"schema {stats['schema_version']}, config {stats['config_hash']}")
+    print(f"positive (block/merge) tracks {stats['positive_tracks']}, pseudo-ego scenes "
+          f"{stats['pseudo_ego_scenes']}, duplicates dropped {stats['duplicate_scenes']}, scenes merged into "
+          f"another's split (shared traffic) {stats['merged_scenes']}")
+    print(format_composition(stats["split_by_source"]))
     if args.json:
         Path(args.json).write_text(json.dumps(stats, indent=2) + "\n")
     return 0
 
 
 def _gallery(args: argparse.Namespace) -> int:
-    from .gallery import GalleryConfig, GalleryError, build_gallery
+    from .gallery import GalleryConfig, GalleryError, build_gallery, build_window_gallery
 
     try:
         gcfg = GalleryConfig(per_cell=args.per_cell, seed=args.seed, columns=args.columns, dpi=args.dpi,
                              sources=tuple(args.sources.split(",")) if args.sources else (),
                              labels=tuple(args.labels.split(",")) if args.labels else ())
+        if args.window:
+            paths = build_window_gallery(Path(args.corpus), Path(args.out), Path(args.data), args.window, gcfg,
+                                         log=None if args.quiet else print)
+            print(f"wrote {len(paths)} window panels to {args.out}")
+            return 0
         paths = build_gallery(Path(args.corpus), Path(args.out), Path(args.data), gcfg,
                               log=None if args.quiet else print)
     except GalleryError as exc:
@@ -119,6 +136,9 @@ def register(sub: Any) -> None:
     g.add_argument("--dpi", type=int, default=gd.dpi, help="PNG resolution")
     g.add_argument("--sources", default="", help="comma-separated sources to draw (default: all)")
     g.add_argument("--labels", default="", help="comma-separated labels to draw (default: all)")
+    g.add_argument("--window", action="append", default=[], metavar="SOURCE/SCENE/AGENT@T",
+                   help="draw this window instead of random ones (repeatable; AGENT may be an id prefix), e.g. "
+                        "scenarionet-nuscenes/scene-0061/22907d34@11.0")
     g.add_argument("--quiet", action="store_true", help="do not print each written file")
     g.set_defaults(func=_gallery)
 

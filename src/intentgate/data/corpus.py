@@ -38,7 +38,19 @@ from ..parallel import pool_map
 from .budget import OVER_BUDGET, item_problem
 from .config import SCHEMA_VERSION, CorpusConfig
 from .descriptors import SceneFeatures, describe, held_state, scene_features
-from .labels import FutureKinematics, cap_majority, find_duplicates, label_future, scene_fingerprint, split_scenes
+from .labels import (
+    FutureKinematics,
+    TrackPrint,
+    cap_majority,
+    find_duplicates,
+    find_shared_traffic,
+    group_scenes,
+    label_future,
+    merge_geometry_fault,
+    scene_fingerprint,
+    split_scenes,
+    traffic_fingerprint,
+)
 from .lanepath import EgoLanePaths
 from .mining import Interaction, mine_interactions, nominal_scenes
 from .readers import discover_all, get_reader
@@ -62,6 +74,8 @@ INTERACTION_COLUMNS: tuple[tuple[str, str], ...] = (
     ("t0", "float64"),
 )
 ENGINES: tuple[str, ...] = ("local", "ray")
+#: labels whose tracks count as positive (the agent acts on the ego's lane)
+POSITIVE_LABELS: tuple[str, ...] = ("block", "merge")
 _SER_V1, _SER_V2 = SerializerConfig(version=1), SerializerConfig(version=2)
 _SER_V5 = SerializerConfig(version=5)
 
@@ -82,6 +96,9 @@ class SceneResult:
     issues: tuple[str, ...]
     diagnostics: dict[str, int] = field(default_factory=dict)  # `label_windows` diagnostics
     fingerprint: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    ego_id: str = ""  # track id of the ego (a pseudo-ego's where ``pseudo_ego``)
+    pseudo_ego: bool = False  # the reader chose the ego (no ego in the source)
+    traffic: dict[str, TrackPrint] = field(default_factory=dict)  # `labels.traffic_fingerprint`
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,7 +121,8 @@ def _window_kinematics(f: SceneFeatures, i: int, k: int, obs: np.ndarray, paths:
     (`scene.position_speed`; the descriptor speed where that is undefined) at each step."""
     H = int(round(cfg.label.horizon_s / cfg.scene.dt))
     sl = slice(k, k + H + 1)
-    lat, half = paths.offsets(k, xy[sl])
+    lat, half = paths.track_offsets(k, f.agent_ids[i], xy)
+    lat, half = lat[sl], half[sl]
     sp = np.where(np.isfinite(speed[sl]), speed[sl], f.speed[i, sl])
     return FutureKinematics(f.x[i, sl], lat, half, np.abs(f.heading_offset[i, sl]), f.rng[i, sl], sp, obs,
                             cfg.scene.dt)
@@ -126,13 +144,16 @@ def _nan(v: float | None) -> float:
     return math.nan if v is None else v
 
 
-def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[list[tuple[Any, ...]],
-                                                                                 dict[str, int]]:
+def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig,
+                  paths: EgoLanePaths | None = None) -> tuple[list[tuple[Any, ...]], dict[str, int]]:
     """Labelled windows of one scene (docs/spec.md §3): every ``window_step_s`` for every described agent.
 
     Returns the rows and diagnostics: ``truncated`` (windows skipped because the agent's track ends inside
     the horizon), ``velocities_repaired`` (track steps of the scene whose annotated velocity the positions
-    contradicted).
+    contradicted), ``ego_path_windows`` (labelled windows whose ego lane is the ego's recorded path: no map,
+    or the ego on no map lane at t), ``merge_geometry_faults`` (windows whose entry into the ego lane was
+    faster than ``merge_max_lateral_rate``: not merges), ``lane_width_fallbacks`` (the scene's lanes whose
+    map width left the plausible range).
     """
     lc, dc, dt = cfg.label, cfg.descriptors, cfg.scene.dt
     H = int(round(lc.horizon_s / dt))
@@ -140,8 +161,8 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
     T = len(scene.t)
     rows: list[tuple[Any, ...]] = []
     tracks = {a.track_id: a for a in scene.agents if a.kind in dc.agent_kinds}
-    paths = EgoLanePaths(scene, cfg)
-    truncated = 0
+    paths = paths or EgoLanePaths(scene, cfg)
+    truncated = on_path = faults = 0
     for i, aid in enumerate(f.agent_ids):
         tr = tracks[aid]
         seen = np.flatnonzero(tr.valid)
@@ -164,6 +185,8 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
             obs[0] = True  # the held (occluded) estimate is the current state
             fk = _window_kinematics(f, i, k, obs, paths, xy, speed, cfg)
             label = label_future(fk, lc)
+            on_path += paths.key(k) < 0
+            faults += merge_geometry_fault(fk, lc)
             agent, ego, pi = describe(f, i, k, cfg)
             rows.append((scene.source, scene.scene_id, aid, float(scene.t[k]), "", label,
                          serialize(agent, ego, pi, _SER_V1), serialize(agent, ego, pi, _SER_V2),
@@ -173,7 +196,9 @@ def label_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> tuple[li
                          _nan(agent.speed_rate), _nan(agent.closing_rate), _nan(ego.accel)))
     repaired = scene.ego.velocity_repaired + sum(a.velocity_repaired for a in scene.agents)
     return rows, {"truncated": truncated, "velocities_repaired": int(repaired),
-                  "library_warnings": int(getattr(scene, "library_warnings", 0))}
+                  "library_warnings": int(getattr(scene, "library_warnings", 0)),
+                  "ego_path_windows": int(on_path), "merge_geometry_faults": int(faults),
+                  "lane_width_fallbacks": int(getattr(scene, "lane_width_fallbacks", 0))}
 
 
 def scene_windows(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[tuple[Any, ...]]:
@@ -189,12 +214,16 @@ def process_item(reader: str, item: str, cfg: CorpusConfig) -> ItemResult:
         out = []
         for sc in scenes:
             f = scene_features(sc, cfg)
-            rows, diag = label_windows(sc, f, cfg)
+            paths = EgoLanePaths(sc, cfg)  # shared by the labels and the mining
+            rows, diag = label_windows(sc, f, cfg, paths)
             others = [a.xy[a.valid] for a in sc.agents]
             fp = scene_fingerprint(sc.ego.xy[sc.ego.valid],
                                    np.concatenate(others) if others else np.zeros((0, 2)), cfg.label)
-            out.append(SceneResult(sc.source, sc.scene_id, sc.path, rows, mine_interactions(sc, f, cfg),
-                                   sc.issues, diag, fp))
+            traffic = traffic_fingerprint([(t.track_id, t.xy, t.valid) for t in (sc.ego, *sc.agents)
+                                           if t.kind == "vehicle"], cfg.scene.dt, cfg.label)
+            out.append(SceneResult(sc.source, sc.scene_id, sc.path, rows, mine_interactions(sc, f, cfg, paths),
+                                   sc.issues, diag, fp, sc.ego.track_id, bool(getattr(sc, "pseudo_ego", False)),
+                                   traffic))
     except SceneError as exc:
         where = "" if os.path.abspath(exc.path) == os.path.abspath(item) else f"{os.path.basename(exc.path)}: "
         return ItemResult(reader, item, error=where + exc.reason, damaged=getattr(exc, "damaged", True),
@@ -308,6 +337,9 @@ def label_diagnostics(scenes: Sequence[SceneResult], before_cap: Sequence[tuple[
     Returns:
         source → ``windows_truncated`` (skipped: the agent's track ends inside the horizon),
         ``velocities_repaired`` (track steps whose annotated velocity the positions contradicted),
+        ``windows_on_ego_path`` (labelled windows measured against the ego's recorded path instead of a
+        map lane), ``merge_geometry_faults`` (entries into the ego lane too fast to be a merge),
+        ``lane_width_fallbacks`` (lanes whose map width left the plausible range), ``pseudo_ego_scenes``,
         ``labels_before_cap`` / ``labels_after_cap`` (label → windows), ``duplicate_scenes`` (dropped),
         ``library_warnings_silenced`` (notices a reader's library printed and the reader counted instead).
     """
@@ -324,6 +356,10 @@ def label_diagnostics(scenes: Sequence[SceneResult], before_cap: Sequence[tuple[
             "labels_after_cap": {lab: after.get(lab, 0) for lab in LABELS},
             "duplicate_scenes": sum(1 for d in duplicates if d["source"] == src),
             "library_warnings_silenced": sum(sc.diagnostics.get("library_warnings", 0) for sc in mine),
+            "windows_on_ego_path": sum(sc.diagnostics.get("ego_path_windows", 0) for sc in mine),
+            "merge_geometry_faults": sum(sc.diagnostics.get("merge_geometry_faults", 0) for sc in mine),
+            "lane_width_fallbacks": sum(sc.diagnostics.get("lane_width_fallbacks", 0) for sc in mine),
+            "pseudo_ego_scenes": sum(1 for sc in mine if sc.pseudo_ego),
         }
     return out
 
@@ -395,6 +431,17 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
         raise CorpusError("strict build failed, nothing written:\n  " + "\n  ".join(problems))
     duplicates = find_duplicates({sc.scene_id: (sc.source, *sc.fingerprint) for sc in scenes}, cfg.label)
     dropped = {d["scene_id"] for d in duplicates}
+    source_of = {sc.scene_id: sc.source for sc in scenes}
+    shared = find_shared_traffic({sc.scene_id: (sc.ego_id, sc.traffic) for sc in scenes}, cfg.label)
+    for pair in shared:  # the same ego and (nearly) all of its traffic under a shift: a copy, dropped
+        sid, other = pair["scene_id"], pair["other"]
+        if sid in dropped or other in dropped or not pair["ego_shared"]:
+            continue
+        if pair["shared"] >= cfg.label.dedup_min_overlap * pair["tracks"]:
+            duplicates.append({"scene_id": sid, "duplicate_of": other, "source": source_of[sid],
+                               "overlap": round(pair["shared"] / max(pair["tracks"], 1), 4)})
+            dropped.add(sid)
+    duplicates.sort(key=lambda d: d["scene_id"])
     for d in duplicates:
         d["file"] = next(_rel(sc.path, root) for sc in scenes if sc.scene_id == d["scene_id"])
     scenes = [sc for sc in scenes if sc.scene_id not in dropped]  # de-duplicated before the split
@@ -409,7 +456,9 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
     for sc in scenes:
         if sc.rows:
             by_source[sc.source].append(sc.scene_id)
-    split = split_scenes(by_source, cfg.label)
+    with_rows = sorted(s for ids in by_source.values() for s in ids)
+    groups = group_scenes(with_rows, [(p["scene_id"], p["other"]) for p in shared])  # shared traffic: one split
+    split = split_scenes(by_source, cfg.label, groups)
     keys = [f"{r[1]}\x1f{r[2]}\x1f{r[3]!r}" for r in rows]
     keep = cap_majority([r[5] for r in rows], keys, cfg.label)
     labels_by_scene: dict[str, list[str]] = defaultdict(list)
@@ -433,6 +482,7 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
     source_counts = Counter(r[0] for r in rows)
     diagnostics = label_diagnostics(scenes, [(r[0], r[5]) for sc in scenes for r in sc.rows],
                                     [(r[0], r[5]) for r in rows], duplicates)
+    merged = {s: h for s, h in groups.items() if s != h}
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "config_hash": chash,
@@ -447,12 +497,19 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
             "interactions": len(inter),
             "interactions_by_kind": dict(sorted(Counter(i.kind for i in inter).items())),
             "nominal_scenes": len(nominal),
+            "positive_tracks": len({(r[1], r[2]) for r in rows if r[5] in POSITIVE_LABELS}),
+            "merged_scenes": len(merged),
+            "pseudo_ego_scenes": sum(1 for sc in scenes if sc.pseudo_ego and sc.scene_id in split),
             "skipped_files": len(skipped),
             "skipped_over_budget": sum(r.startswith(OVER_BUDGET) for _, r in skipped),
             "issues": len(issues),
         },
         "split": {"train_scenes": sorted(s for s, v in split.items() if v == "train"),
                   "val_scenes": sorted(s for s, v in split.items() if v == "val")},
+        "split_by_source": split_composition([(r[0], r[1], r[2], r[4], r[5]) for r in rows]),
+        "split_groups": dict(sorted(merged.items())),  # scene → the scene whose split it shares (shared traffic)
+        "shared_traffic": [p for p in shared if p["scene_id"] not in dropped and p["other"] not in dropped],
+        "pseudo_egos": {sc.scene_id: sc.ego_id for sc in scenes if sc.pseudo_ego and sc.scene_id in split},
         "files": sorted(_rel(it, root) for _, it in items),
         "skipped": [{"file": f, "reason": r} for f, r in sorted(skipped)],
         "duplicates": duplicates,
@@ -470,6 +527,40 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
                        read_seconds)
 
 
+def split_composition(rows: Sequence[tuple[str, str, str, str, str]]) -> dict[str, dict[str, dict[str, int]]]:
+    """split → source → ``scenes``, ``windows``, ``positive_tracks`` (tracks with a block or merge window) of
+    (source, scene_id, agent_id, split, label) rows.
+
+    >>> split_composition([("s", "s/a", "1", "train", "merge"), ("s", "s/a", "1", "train", "pass")])
+    {'train': {'s': {'scenes': 1, 'windows': 2, 'positive_tracks': 1}}}
+    """
+    scenes: dict[tuple[str, str], set[str]] = defaultdict(set)
+    pos: dict[tuple[str, str], set[tuple[str, str]]] = defaultdict(set)
+    windows: Counter[tuple[str, str]] = Counter()
+    for src, sid, aid, sp, lab in rows:
+        scenes[(sp, src)].add(sid)
+        windows[(sp, src)] += 1
+        if lab in POSITIVE_LABELS:
+            pos[(sp, src)].add((sid, aid))
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for sp, src in sorted(windows):
+        out.setdefault(sp, {})[src] = {"scenes": len(scenes[(sp, src)]), "windows": windows[(sp, src)],
+                                       "positive_tracks": len(pos[(sp, src)])}
+    return out
+
+
+def format_composition(comp: dict[str, dict[str, dict[str, int]]]) -> str:
+    """The per-source composition of each split as a table (scenes / windows / positive tracks)."""
+    lines = [f"{'split':<6}{'source':<24}{'scenes':>8}{'windows':>9}{'positive tracks':>17}"]
+    for sp in sorted(comp):
+        tot: Counter[str] = Counter()
+        for src, c in sorted(comp[sp].items()):
+            lines.append(f"{sp:<6}{src:<24}{c['scenes']:>8}{c['windows']:>9}{c['positive_tracks']:>17}")
+            tot.update(c)
+        lines.append(f"{sp:<6}{'all':<24}{tot['scenes']:>8}{tot['windows']:>9}{tot['positive_tracks']:>17}")
+    return "\n".join(lines)
+
+
 def corpus_stats(folder: Path) -> dict[str, Any]:
     """The statistics of a built corpus (the `corpus stats --json` contract)."""
     import pyarrow.parquet as pq
@@ -480,6 +571,7 @@ def corpus_stats(folder: Path) -> dict[str, Any]:
         pf = pq.ParquetFile(wpath)
         meta = {k.decode(): v.decode() for k, v in (pf.schema_arrow.metadata or {}).items()}
         t = pf.read(columns=["source", "scene_id", "agent_id", "split", "label"]).to_pydict()
+        manifest = json.loads((folder / "manifest.json").read_text())
         inter = pq.read_metadata(folder / "interactions.parquet").num_rows
         nominal = json.loads((folder / "nominal_scenes.json").read_text())
     except (OSError, ValueError) as exc:
@@ -499,6 +591,13 @@ def corpus_stats(folder: Path) -> dict[str, Any]:
         "nominal_scenes": len(nominal),
         "schema_version": meta.get("schema_version", ""),
         "config_hash": meta.get("config_hash", ""),
+        "positive_tracks": len({(s, a) for s, a, lab in zip(t["scene_id"], t["agent_id"], t["label"], strict=True)
+                                if lab in POSITIVE_LABELS}),
+        "split_by_source": split_composition(list(zip(t["source"], t["scene_id"], t["agent_id"], t["split"],
+                                                      t["label"], strict=True))),
+        "merged_scenes": len(manifest.get("split_groups", {})),
+        "duplicate_scenes": len(manifest.get("duplicates", [])),
+        "pseudo_ego_scenes": len(manifest.get("pseudo_egos", {})),
     }
 
 
@@ -528,5 +627,5 @@ def windows_per_second(report: BuildReport) -> float:
     return report.windows / max(report.seconds, 1e-9)
 
 
-__all__ = ["WINDOW_COLUMNS", "BuildReport", "CorpusError", "build_corpus", "corpus_stats", "format_table",
-           "label_windows", "np", "window_kinematics"]
+__all__ = ["WINDOW_COLUMNS", "BuildReport", "CorpusError", "build_corpus", "corpus_stats", "format_composition",
+           "format_table", "label_windows", "np", "split_composition", "window_kinematics"]

@@ -1,11 +1,13 @@
 """``intentgate corpus gallery``: bird's-eye panels of random corpus windows, one grid per source × label.
 
-Each panel shows one window in the ego frame at t (x forward, y left): the lane lines and the ego-lane
-reference path the rule measured against, the ego and the agent over t … t + 2 s (boxes at t, dots every
-0.5 s), and the label with the quantities that decided it (`label_window_explain`). The scenes are read
-again through the readers from the files the corpus manifest lists, so a person can audit the labels by
-eye. The windows are drawn with a seeded generator per cell: the same corpus and seed give the same
-pictures.
+Each panel shows one window in the ego frame at t (x forward, y left, metre axes at equal scale): the
+lane lines and the ego-lane band the rule measured against, at the width its in-lane test used, the ego
+and the agent over t … t + 2 s (boxes at t, a dot every 0.1 s cycle, larger every 0.5 s, so the 0.3 s
+merge dwell can be counted), and the label with the quantities that decided it (`label_window_explain`;
+speeds from positions, docs/spec.md §3). The scenes are read again through the readers from the files the
+corpus manifest lists, so a person can audit the labels by eye. The windows are drawn with a seeded
+generator per cell: the same corpus and seed give the same pictures; `build_window_gallery` draws chosen
+windows (``corpus gallery --window SOURCE/SCENE/AGENT@T``).
 
 >>> GalleryConfig().per_cell, GalleryConfig().seed
 (6, 0)
@@ -201,19 +203,22 @@ def explain_text(e: dict[str, Any]) -> str:
     """The deciding quantities of an explanation, three short lines.
 
     >>> print(explain_text({"lat0": 3.2, "lat_end": 0.4, "x0": 10, "x_end": 8, "speed0": 9, "speed_end": 9.2,
-    ...                     "dv_max": 0.3, "dgap": -2.0, "in_lane_steps": 12, "entry_step": 6,
+    ...                     "dv_max": 0.3, "dgap": -2.0, "in_lane_steps": 12, "entry_step": 6, "half_width0": 1.8,
     ...                     "lateral_rate": 1.1, "heading_off_entry": 8.0, "speed_entry": 9.1}))
-    lat +3.2→+0.4 m  x 10→8 m  in-lane 12 steps
+    lat +3.2→+0.4 m  x 10→8 m  in-lane 12 steps (±1.8)
     v 9.0→9.2 m/s  |Δv|max 0.3  Δgap -2.0 m
     entry +0.6 s  lat rate 1.1 m/s  head 8°  v 9.1
     """
     lines = [f"lat {_fmt(e.get('lat0'), '+.1f')}→{_fmt(e.get('lat_end'), '+.1f')} m  "
-             f"x {_fmt(e.get('x0'), '.0f')}→{_fmt(e.get('x_end'), '.0f')} m  in-lane {e.get('in_lane_steps')} steps",
+             f"x {_fmt(e.get('x0'), '.0f')}→{_fmt(e.get('x_end'), '.0f')} m  in-lane {e.get('in_lane_steps')} steps"
+             + (f" (±{e['half_width0']:.1f})" if e.get("half_width0") is not None else ""),
              f"v {_fmt(e.get('speed0'))}→{_fmt(e.get('speed_end'))} m/s  |Δv|max {_fmt(e.get('dv_max'))}  "
              f"Δgap {_fmt(e.get('dgap'), '+.1f')} m"]
     if e.get("entry_step") is not None and not e.get("in_lane0"):  # it entered the ego lane after t
         lines.append(f"entry +{e['entry_step'] / 10:.1f} s  lat rate {_fmt(e.get('lateral_rate'))} m/s  "
                      f"head {_fmt(e.get('heading_off_entry'), '.0f')}°  v {_fmt(e.get('speed_entry'))}")
+    if e.get("geometry_fault"):
+        lines.append("entry too fast: lane-geometry fault, no merge")
     if e.get("lane_known") is False:
         lines.append("ego lane unknown")
     return "\n".join(lines)
@@ -227,9 +232,9 @@ def draw_panel(ax: Any, ex: WindowExplainer, w: WindowRef, gcfg: GalleryConfig) 
     H = int(round(cfg.label.horizon_s / dt))
     agent = next((a for a in scene.agents if a.track_id == w.agent_id), None)
     got = ex.explain(w.agent_id, w.t) if agent is not None else None
-    ax.set_xticks([])
-    ax.set_yticks([])
     if got is None or agent is None:
+        ax.set_xticks([])
+        ax.set_yticks([])
         ax.text(0.5, 0.5, f"{w.scene_id}\nagent {w.agent_id} t={w.t:.1f}\nwindow not reproducible",
                 ha="center", va="center", transform=ax.transAxes, fontsize=7, color="#c62828")
         return None
@@ -264,10 +269,13 @@ def draw_panel(ax: Any, ex: WindowExplainer, w: WindowRef, gcfg: GalleryConfig) 
             ax.plot(q[:, 0], q[:, 1], "-", color="#64b5f6", lw=1.0, alpha=0.8, zorder=2)
     colour = LABEL_COLOURS.get(w.label, "k")
     every = max(1, int(round(0.5 / dt)))
-    ax.plot(ego_xy[:, 0], ego_xy[:, 1], "-", color="#1e88e5", lw=1.4, zorder=3)
-    ax.plot(ego_xy[::every, 0], ego_xy[::every, 1], "o", color="#1e88e5", ms=2.5, zorder=3)
-    ax.plot(ag_xy[:, 0], ag_xy[:, 1], "-", color=colour, lw=1.4, zorder=4)
-    ax.plot(ag_xy[::every, 0], ag_xy[::every, 1], "o", color=colour, ms=2.5, zorder=4)
+    ax.plot(ego_xy[:, 0], ego_xy[:, 1], ".-", color="#1e88e5", lw=1.0, ms=1.6, zorder=3)  # a dot per cycle
+    ax.plot(ego_xy[::every, 0], ego_xy[::every, 1], "o", color="#1e88e5", ms=2.8, zorder=3)
+    ax.plot(ag_xy[:, 0], ag_xy[:, 1], ".-", color=colour, lw=1.0, ms=1.6, zorder=4)
+    ax.plot(ag_xy[::every, 0], ag_xy[::every, 1], "o", color=colour, ms=2.8, zorder=4)
+    j = e.get("entry_step")
+    if j is not None and not e.get("in_lane0") and np.isfinite(ag_xy[j]).all():  # where it entered the ego lane
+        ax.plot(ag_xy[j, 0], ag_xy[j, 1], "x", color="k", ms=4, zorder=6)
     ego_box = _box(np.zeros(2), 0.0, scene.ego.length, scene.ego.width)
     ax.fill(ego_box[:, 0], ego_box[:, 1], color="#1e88e5", alpha=0.5, zorder=5)
     yaw = float(agent.heading[k] - scene.ego.heading[k])
@@ -276,6 +284,10 @@ def draw_panel(ax: Any, ex: WindowExplainer, w: WindowRef, gcfg: GalleryConfig) 
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
     ax.set_aspect("equal", adjustable="box")
+    ax.tick_params(labelsize=5, length=2, pad=1)
+    ax.set_ylabel("y left (m)", fontsize=5, labelpad=1)
+    ax.text(0.99, 0.01, "x forward (m)", transform=ax.transAxes, ha="right", va="bottom", fontsize=5, color="#616161")
+    ax.grid(True, lw=0.3, alpha=0.4)
     name = w.scene_id.split("/", 1)[-1]
     ax.set_title(f"{name[:26]} | {w.agent_id[:8]} | t={w.t:.1f} s", fontsize=7)
     mark = "" if e["label"] == w.label else f" (now {e['label']})"
@@ -283,6 +295,79 @@ def draw_panel(ax: Any, ex: WindowExplainer, w: WindowRef, gcfg: GalleryConfig) 
             weight="bold")
     ax.set_xlabel(explain_text(e), fontsize=6.3, family="monospace", loc="left")
     return str(e["label"])
+
+
+#: What the marks of a panel mean (printed above every grid).
+LEGEND = ("ego blue, ego-lane band light blue at the in-lane test's width, a dot per 0.1 s (large every 0.5 s), "
+          "x: entry; speeds from positions")
+
+
+def parse_window(spec: str) -> tuple[str, str, float]:
+    """``SOURCE/SCENE/AGENT@T`` → (scene_id ``SOURCE/SCENE``, agent id, t in s); `GalleryError` if malformed.
+
+    >>> parse_window("scenarionet-nuscenes/scene-0061/22907d34@11.0")
+    ('scenarionet-nuscenes/scene-0061', '22907d34', 11.0)
+    """
+    head, at, t = spec.rpartition("@")
+    scene_id, slash, agent = head.rpartition("/")
+    try:
+        tt = float(t)
+    except ValueError:
+        tt = math.nan
+    if not at or not slash or "/" not in scene_id or not agent or not math.isfinite(tt):
+        raise GalleryError(f"--window {spec!r}: expected SOURCE/SCENE/AGENT@T (e.g. "
+                           "scenarionet-nuscenes/scene-0061/22907d34@11.0)")
+    return scene_id, agent, tt
+
+
+def build_window_gallery(corpus: Path, out: Path, data: Path, windows: Iterable[str],
+                         gcfg: GalleryConfig | None = None, cfg: CorpusConfig | None = None,
+                         log: Callable[[str], None] | None = None) -> list[Path]:
+    """Draw chosen windows, one PNG each (``window__<scene>__<agent>@<t>.png``); returns the written paths.
+
+    An agent id may be a prefix of the full id (unique in its scene); a window the corpus does not hold (the
+    majority cap dropped it, or no window starts at t) is drawn with the label the rule gives it now.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gcfg, cfg = gcfg or GalleryConfig(), cfg or CorpusConfig()
+    manifest, rows = read_corpus_windows(Path(corpus))
+    held = {(r.scene_id, r.agent_id, round(r.t, 3)): r for r in rows}
+    store = SceneStore(Path(data), list(manifest["files"]), cfg)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for spec in windows:
+        scene_id, agent, t = parse_window(spec)
+        scene = store.get(scene_id)
+        if scene is None:
+            raise GalleryError(f"--window {spec}: scene {scene_id} is not in the corpus's data files")
+        ids = [a.track_id for a in scene.agents if a.track_id == agent] or \
+              [a.track_id for a in scene.agents if a.track_id.startswith(agent)]
+        if len(ids) != 1:
+            raise GalleryError(f"--window {spec}: agent {agent!r} matches {len(ids)} tracks of {scene_id}")
+        ex = WindowExplainer(scene, cfg)
+        got = ex.explain(ids[0], t)
+        ref = held.get((scene_id, ids[0], round(t, 3)))
+        label = ref.label if ref is not None else (str(got[0]["label"]) if got is not None else "uncertain")
+        w = WindowRef(scene.source, scene_id, ids[0], t, label)
+        fig, ax = plt.subplots(figsize=(gcfg.panel_w * 1.6, gcfg.panel_h * 1.6 + 0.3))
+        drawn = draw_panel(ax, ex, w, gcfg)
+        fig.suptitle(f"{scene_id} agent {ids[0]} t={t:.1f} s — "
+                     + ("in the corpus" if ref is not None else "not a corpus window (drawn as the rule labels it)")
+                     + f"\n{LEGEND}", fontsize=6.5)
+        fig.tight_layout()
+        safe = "".join(ch if ch.isalnum() or ch in "-_.@" else "_" for ch in f"{scene_id}__{ids[0][:12]}@{t:.1f}")
+        dest = out / f"window__{safe}.png"
+        fig.savefig(dest, dpi=max(gcfg.dpi, 120), metadata={"Software": None})
+        plt.close(fig)
+        written.append(dest)
+        if log is not None:
+            log(f"wrote {dest} ({'label ' + str(drawn) if drawn is not None else 'window not reproducible'})")
+    return written
 
 
 def build_gallery(corpus: Path, out: Path, data: Path, gcfg: GalleryConfig | None = None,
@@ -332,9 +417,8 @@ def build_gallery(corpus: Path, out: Path, data: Path, gcfg: GalleryConfig | Non
                             transform=ax.transAxes, fontsize=7, color="#c62828")
         for ax in axes.ravel()[len(windows):]:
             ax.axis("off")
-        fig.suptitle(f"{source}: {label} — {len(windows)} random windows (seed {gcfg.seed}); ego blue, "
-                     f"ego-lane band light blue, dots every 0.5 s over t … t + {cfg.label.horizon_s:g} s",
-                     fontsize=8)
+        fig.suptitle(f"{source}: {label} — {len(windows)} random windows (seed {gcfg.seed}); {LEGEND} over t … "
+                     f"t + {cfg.label.horizon_s:g} s", fontsize=8)
         fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / (gcfg.panel_h * nrow + 0.35)))
         dest = out / f"{source}__{label}.png"
         fig.savefig(dest, dpi=gcfg.dpi, metadata={"Software": None})
@@ -345,5 +429,5 @@ def build_gallery(corpus: Path, out: Path, data: Path, gcfg: GalleryConfig | Non
     return written
 
 
-__all__ = ["GalleryConfig", "GalleryError", "WindowRef", "build_gallery", "explain_text", "read_corpus_windows",
-           "sample_windows", "WindowExplainer"]
+__all__ = ["GalleryConfig", "GalleryError", "WindowRef", "build_gallery", "build_window_gallery", "explain_text",
+           "parse_window", "read_corpus_windows", "sample_windows", "WindowExplainer"]

@@ -9,7 +9,8 @@ a 0.5 m/s annotation artefact would flip labels at the 1.0 / 1.5 m/s thresholds)
 lane* at a step where its lateral offset from the lane centre is at most half the lane width there.
 
 - ``merge``: it is outside the ego lane at t and enters it (stays ``merge_dwell_s``), closing laterally at
-  ``merge_lateral_rate`` or faster on average from t to the entry step; its heading is within
+  ``merge_lateral_rate`` or faster on average from t to the entry step, but not faster than
+  ``merge_max_lateral_rate`` (beyond it the lane geometry is at fault, not the agent); its heading is within
   ``merge_max_heading_deg`` of the ego's at t and at the entry step, and its speed at the entry step is at
   least ``merge_min_speed``;
 - ``pass``: its longitudinal position changes sign while it stays out of the ego lane;
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import random
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -85,16 +87,40 @@ def _merge_entry(fk: FutureKinematics, cfg: LabelConfig) -> int | None:
     return None
 
 
-def _is_merge(fk: FutureKinematics, cfg: LabelConfig) -> bool:
+def _merge_rate(fk: FutureKinematics, cfg: LabelConfig) -> float | None:
+    """m/s, mean lateral closing rate from t to the merge entry step of an agent outside the ego lane at t
+    that enters it; None where it does not (or the lane is unknown)."""
     if not fk.lane_known or fk.in_lane()[0]:
-        return False
+        return None
     j = _merge_entry(fk, cfg)
     if j is None:
+        return None
+    return float((abs(fk.lat[0]) - abs(fk.lat[j])) / (j * fk.dt))
+
+
+def merge_geometry_fault(fk: FutureKinematics, cfg: LabelConfig) -> bool:
+    """A merge in every other respect (heading within ``merge_max_heading_deg`` of the ego's, moving) whose
+    entry into the ego lane closes faster than ``merge_max_lateral_rate``: no car moves sideways that fast
+    along a lane, the lane geometry jumped (counted by the corpus; never a merge). Crossing traffic closes
+    fast too, but fails the heading test and is no fault."""
+    rate = _merge_rate(fk, cfg)
+    if rate is None or rate <= cfg.merge_max_lateral_rate:
         return False
-    rate = (abs(fk.lat[0]) - abs(fk.lat[j])) / (j * fk.dt)
+    j = _merge_entry(fk, cfg)
+    assert j is not None
     heading = max(float(fk.heading_off[0]), float(fk.heading_off[j]))
-    return bool(rate >= cfg.merge_lateral_rate and heading <= cfg.merge_max_heading_deg
-                and fk.speed[j] >= cfg.merge_min_speed)
+    return bool(heading <= cfg.merge_max_heading_deg and fk.speed[j] >= cfg.merge_min_speed)
+
+
+def _is_merge(fk: FutureKinematics, cfg: LabelConfig) -> bool:
+    rate = _merge_rate(fk, cfg)
+    if rate is None:
+        return False
+    j = _merge_entry(fk, cfg)
+    assert j is not None
+    heading = max(float(fk.heading_off[0]), float(fk.heading_off[j]))
+    return bool(cfg.merge_lateral_rate <= rate <= cfg.merge_max_lateral_rate
+                and heading <= cfg.merge_max_heading_deg and fk.speed[j] >= cfg.merge_min_speed)
 
 
 def _is_pass(fk: FutureKinematics) -> bool:
@@ -142,7 +168,8 @@ def label_window_explain(fk: FutureKinematics, cfg: LabelConfig) -> dict[str, An
     ``heading_off_entry`` (deg, the larger heading offset to the ego at t and at entry) and
     ``speed_entry`` (m/s); ``x0`` / ``x_end`` (m, longitudinal);
     ``speed0`` / ``speed_end`` / ``dv`` (m/s, end − start) / ``dv_max`` (m/s, max |v − v0|);
-    ``gap0`` / ``gap_end`` / ``dgap`` (m); and the booleans ``merge``, ``pass``, ``yield``, ``block``.
+    ``gap0`` / ``gap_end`` / ``dgap`` (m); and the booleans ``merge``, ``pass``, ``yield``, ``block`` and
+    ``geometry_fault`` (`merge_geometry_fault`).
 
     >>> fk = FutureKinematics.build(x=[12, 11.9, 11.8], lat=[0, 0, 0], rng=[12, 11.9, 11.8],
     ...                             speed=[8, 8, 8], dt=1.0)
@@ -166,7 +193,7 @@ def label_window_explain(fk: FutureKinematics, cfg: LabelConfig) -> dict[str, An
         "gap0": round(float(fk.rng[0]), 3), "gap_end": round(float(fk.rng[-1]), 3),
         "dgap": round(float(fk.rng[-1] - fk.rng[0]), 3),
         "merge": _is_merge(fk, cfg), "pass": _is_pass(fk), "yield": _is_yield(fk, cfg),
-        "block": _is_block(fk, cfg),
+        "block": _is_block(fk, cfg), "geometry_fault": merge_geometry_fault(fk, cfg),
     }
     if j is not None:
         out["lateral_rate"] = round(float((abs(fk.lat[0]) - abs(fk.lat[j])) / (j * fk.dt)), 3)
@@ -197,6 +224,164 @@ def scene_fingerprint(xy_ego: np.ndarray, xy_agents: np.ndarray, cfg: LabelConfi
     return ego, np.union1d(ego, h(xy_agents, 0))
 
 
+_MIX = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _id_tag(track_id: str) -> np.uint64:
+    return np.uint64(int.from_bytes(hashlib.blake2b(track_id.encode(), digest_size=8).digest(), "little"))
+
+
+def _hash_rows(tag: np.uint64, q: np.ndarray) -> np.ndarray:
+    """(n,) uint64 hashes of the int64 rows (n, 2) ``q`` tagged with ``tag``."""
+    if len(q) == 0:
+        return np.zeros(0, np.uint64)
+    with np.errstate(over="ignore"):
+        h = (q[:, 0].astype(np.uint64) * _MIX) ^ (q[:, 1].astype(np.uint64) + tag)
+        return (h ^ (h >> np.uint64(31))) * _MIX
+
+
+@dataclass(frozen=True, slots=True)
+class TrackPrint:
+    """What de-duplication keeps of one track: its motion up to a rigid shift and a time offset."""
+
+    standing: bool  # its whole displacement is under ``LabelConfig.dedup_min_motion``
+    anchor: np.ndarray  # (n, 2) float m: moving — its positions at the steps of ``moves``; standing — (1, 2) median
+    moves: np.ndarray  # (n, 2) int64, displacements over ``dedup_motion_lag_s`` on the ``dedup_round`` grid
+    steps: np.ndarray  # (n,) int64, the scene cycles the displacements start at (empty for a standing track)
+
+
+def traffic_fingerprint(tracks: Sequence[tuple[str, np.ndarray, np.ndarray]], dt: float,
+                        cfg: LabelConfig) -> dict[str, TrackPrint]:
+    """The `TrackPrint` of every track of a scene (for `find_shared_traffic`).
+
+    A moving track keeps its displacements over ``dedup_motion_lag_s`` (rounded to ``dedup_round``; those
+    under ``dedup_min_motion`` m dropped) and where they start; a standing one its median position.
+
+    Args:
+        tracks: (track id, xy (T, 2) m world positions, valid (T,) bool) of the ego and every agent.
+    """
+    lag = max(1, int(round(cfg.dedup_motion_lag_s / dt)))
+    out: dict[str, TrackPrint] = {}
+    for tid, xy, valid in tracks:
+        xy = np.asarray(xy, float)
+        ok = np.asarray(valid, bool) & np.isfinite(xy).all(1)
+        if ok.sum() < 2:
+            continue
+        p = xy[ok]
+        if float(np.hypot(*(p.max(0) - p.min(0)))) < cfg.dedup_min_motion:
+            out[tid] = TrackPrint(True, np.median(p, axis=0)[None], np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
+            continue
+        both = ok[:-lag] & ok[lag:] if len(ok) > lag else np.zeros(0, bool)
+        d = (xy[lag:] - xy[:-lag])[both]
+        keep = np.hypot(d[:, 0], d[:, 1]) >= cfg.dedup_min_motion
+        if keep.any():
+            out[tid] = TrackPrint(False, xy[:-lag][both][keep], np.round(d[keep] / cfg.dedup_round).astype(np.int64),
+                                  np.flatnonzero(both)[keep].astype(np.int64))
+    return out
+
+
+def _keys(prints: Mapping[str, TrackPrint]) -> list[tuple[str, np.ndarray]]:
+    """Shift- and time-invariant hashes per track: a moving track's id-tagged displacements; a standing
+    track's offsets (1 m grid) to every other standing track, both ids in the tag."""
+    out = [(tid, np.unique(_hash_rows(_id_tag(tid), pr.moves))) for tid, pr in prints.items() if not pr.standing]
+    standing = sorted((tid, pr.anchor[0]) for tid, pr in prints.items() if pr.standing)
+    for tid, c in standing:
+        hs = [_hash_rows(_id_tag(f"{tid}\x1f{oid}"), np.round(oc - c).astype(np.int64)[None])
+              for oid, oc in standing if oid != tid]
+        if hs:
+            out.append((tid, np.unique(np.concatenate(hs))))
+    return out
+
+
+def _shift_votes(a: TrackPrint, b: TrackPrint, cell: float) -> set[tuple[int, int, int]]:
+    """(shift cell x, y on a ``cell`` m grid, time offset in cycles) that carry track ``a`` onto track ``b``
+    where both move equally; a standing pair votes its median offset with time offset 0 (unknown)."""
+    if a.standing != b.standing:
+        return set()
+    if a.standing:
+        d = np.floor((b.anchor[0] - a.anchor[0]) / cell).astype(int)
+        return {(int(d[0]), int(d[1]), 0)}
+    where: dict[tuple[int, int], list[int]] = {}
+    for n, m in enumerate(a.moves.tolist()):
+        where.setdefault((m[0], m[1]), []).append(n)
+    votes: set[tuple[int, int, int]] = set()
+    for n, m in enumerate(b.moves.tolist()):
+        for i in where.get((m[0], m[1]), ()):
+            d = np.floor((b.anchor[n] - a.anchor[i]) / cell).astype(int)
+            votes.add((int(d[0]), int(d[1]), int(b.steps[n] - a.steps[i])))
+    return votes
+
+
+def find_shared_traffic(traffic: Mapping[str, tuple[str, Mapping[str, TrackPrint]]],
+                        cfg: LabelConfig) -> list[dict[str, Any]]:
+    """Pairs of scenes that carry the same vehicles up to a rigid shift of the frame and a time offset
+    (a recording cut into scenes more than once, under another origin), across every source and folder.
+
+    Candidate pairs are scenes whose tracks share id-tagged shift-invariant hashes (`_keys`; found through
+    one sorted array of every hash, so the cost grows with the hashes, not the pairs of scenes). A pair is
+    confirmed by a vote: every same-id pair of moving tracks proposes the frame shifts (1 m cells) and time
+    offsets that carry one onto the other at equal displacements; the vehicles behind the most-voted (shift,
+    offset) — its shift within a neighbouring cell — are shared, and so are the standing vehicles whose
+    median offset falls there (standing pairs alone vote where no vehicle moves in both).
+
+    Args:
+        traffic: scene_id → (ego track id, `traffic_fingerprint` of its tracks).
+    Returns:
+        One entry per pair sharing at least ``dedup_min_shared_tracks`` vehicles, sorted:
+        ``{"scene_id", "other", "shared", "tracks", "other_tracks", "ego_shared", "shift"}`` (``scene_id``
+        the larger id; ``tracks``: its fingerprinted tracks; ``ego_shared``: its ego is one of the shared
+        vehicles; ``shift``: m, the shift from ``other`` to ``scene_id``).
+    """
+    sids = sorted(traffic)
+    keys, owner, names = [], [], []
+    for si, sid in enumerate(sids):
+        for tid, h in _keys(traffic[sid][1]):
+            if len(h):
+                keys.append(h)
+                owner.append(np.full(len(h), len(names), np.int64))
+                names.append((si, tid))
+    if not keys:
+        return []
+    k, o = np.concatenate(keys), np.concatenate(owner)
+    order = np.argsort(k, kind="stable")
+    k, o = k[order], o[order]
+    dup = np.flatnonzero(k[1:] == k[:-1])
+    linked: dict[tuple[int, int], set[str]] = {}
+    if len(dup):
+        starts = dup[np.r_[True, np.diff(dup) > 1]]
+        ends = dup[np.r_[np.diff(dup) > 1, True]] + 2
+        for st, en in zip(starts.tolist(), ends.tolist(), strict=True):
+            run = sorted({names[x] for x in o[st:en].tolist()})
+            for x in range(len(run)):
+                for y in range(x + 1, len(run)):
+                    if run[x][0] != run[y][0] and run[x][1] == run[y][1]:
+                        linked.setdefault((run[x][0], run[y][0]), set()).add(run[x][1])
+    cell = 1.0  # m, shift vote grid
+    out = []
+    for (sa, sb), tids in sorted(linked.items()):
+        if len(tids) < min(2, cfg.dedup_min_shared_tracks):
+            continue
+        pa, pb = traffic[sids[sa]][1], traffic[sids[sb]][1]
+        votes = {tid: _shift_votes(pa[tid], pb[tid], cell) for tid in sorted(set(pa) & set(pb))}
+        moving = {tid for tid in votes if not pa[tid].standing}
+        tally: Counter[tuple[int, int, int]] = Counter(v for tid, vs in votes.items() if tid in moving for v in vs)
+        if not tally:
+            tally = Counter(v for vs in votes.values() for v in vs)
+        if not tally:
+            continue
+        best = min(tally, key=lambda c: (-tally[c], c))
+        near = {(best[0] + dx, best[1] + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
+        shared = {tid for tid, vs in votes.items()
+                  if any(v[:2] in near and (v[2] == best[2] or tid not in moving) for v in vs)}
+        if len(shared) < cfg.dedup_min_shared_tracks:
+            continue
+        sid, other = sids[sb], sids[sa]
+        out.append({"scene_id": sid, "other": other, "shared": len(shared), "tracks": len(pb),
+                    "other_tracks": len(pa), "ego_shared": traffic[sid][0] in shared,
+                    "shift": [round((best[0] + 0.5) * cell, 1), round((best[1] + 0.5) * cell, 1)]})
+    return out
+
+
 def _overlap(a: np.ndarray, b: np.ndarray) -> float:
     union = len(np.union1d(a, b))
     return len(np.intersect1d(a, b, assume_unique=True)) / union if union else 1.0
@@ -204,7 +389,7 @@ def _overlap(a: np.ndarray, b: np.ndarray) -> float:
 
 def find_duplicates(fingerprints: dict[str, tuple[str, np.ndarray, np.ndarray]],
                     cfg: LabelConfig) -> list[dict[str, Any]]:
-    """Scenes carrying the same recorded traffic under different names.
+    """Scenes carrying the same recorded traffic under different names, in any source or folder.
 
     Args:
         fingerprints: scene_id → (source, ego hashes, all hashes) from `scene_fingerprint`.
@@ -222,8 +407,9 @@ def find_duplicates(fingerprints: dict[str, tuple[str, np.ndarray, np.ndarray]],
     for sid in ids:
         src, ego, allh = fingerprints[sid]
         for kid in kept:
-            ksrc, kego, kall = fingerprints[kid]
-            if ksrc != src:
+            _, kego, kall = fingerprints[kid]
+            lo, hi = sorted((len(allh), len(kall)))
+            if lo < cfg.dedup_min_overlap * hi:  # a Jaccard index of at least this needs sizes this close
                 continue
             ov = _overlap(allh, kall)
             if ov >= cfg.dedup_min_overlap and _overlap(ego, kego) >= cfg.dedup_min_overlap:
@@ -234,24 +420,65 @@ def find_duplicates(fingerprints: dict[str, tuple[str, np.ndarray, np.ndarray]],
     return out
 
 
-def split_scenes(scenes_by_source: Mapping[str, Sequence[str]], cfg: LabelConfig) -> dict[str, str]:
+def split_scenes(scenes_by_source: Mapping[str, Sequence[str]], cfg: LabelConfig,
+                 groups: Mapping[str, str] | None = None) -> dict[str, str]:
     """scene_id → "train" | "val": per source, the sorted scenes are shuffled with ``cfg.seed`` and
     ``round(val_fraction · n)`` (at least 1 where a source has 2+ scenes) go to validation.
+
+    ``groups`` maps a scene to the scene whose split it takes (scenes carrying shared traffic, pseudo-egos
+    of one recording): only the group heads are drawn, in their own source, and every member follows its
+    head, so no traffic is in both splits.
 
     >>> s = split_scenes({"a": [f"a/{i}" for i in range(10)]}, LabelConfig())
     >>> sorted(s.values()).count("val")
     2
     """
     out: dict[str, str] = {}
+    head = dict(groups or {})
     for source in sorted(scenes_by_source):
-        ids = sorted(set(scenes_by_source[source]))
+        ids = sorted({sid for sid in scenes_by_source[source] if head.get(sid, sid) == sid})
         random.Random(f"{cfg.seed}/{source}").shuffle(ids)
         n_val = int(round(cfg.val_fraction * len(ids)))
         if len(ids) >= 2:
             n_val = max(1, n_val)
         for j, sid in enumerate(ids):
             out[sid] = "val" if j < n_val else "train"
+    for source in sorted(scenes_by_source):
+        for sid in scenes_by_source[source]:
+            if head.get(sid, sid) != sid:
+                out[sid] = out[head[sid]] if head[sid] in out else "train"
     return out
+
+
+def group_scenes(scene_ids: Sequence[str], links: Sequence[tuple[str, str]]) -> dict[str, str]:
+    """scene_id → group head (the smallest id of its connected group) for scenes joined by ``links``
+    (pairs sharing traffic) or by one recording (``ID`` and ``ID#ego…``, pseudo-egos of one file).
+
+    >>> group_scenes(["a", "b", "c", "c#ego4"], [("b", "a")])
+    {'a': 'a', 'b': 'a', 'c': 'c', 'c#ego4': 'c'}
+    """
+    parent = {s: s for s in scene_ids}
+
+    def find(x: str) -> str:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    def join(a: str, b: str) -> None:
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            lo, hi = sorted((ra, rb))
+            parent[hi] = lo
+
+    for a, b in links:
+        if a in parent and b in parent:
+            join(a, b)
+    for s in scene_ids:
+        base = s.split("#ego", 1)[0]
+        if base != s and base in parent:
+            join(s, base)
+    return {s: find(s) for s in sorted(scene_ids)}
 
 
 def cap_majority(labels: Sequence[str], keys: Sequence[str], cfg: LabelConfig) -> np.ndarray:
@@ -280,4 +507,5 @@ def cap_majority(labels: Sequence[str], keys: Sequence[str], cfg: LabelConfig) -
 
 
 __all__ = ["LABELS", "FutureKinematics", "cap_majority", "find_duplicates", "label_future",
-           "label_window_explain", "scene_fingerprint", "split_scenes"]
+           "label_window_explain", "merge_geometry_fault", "scene_fingerprint", "split_scenes",
+           "traffic_fingerprint", "find_shared_traffic", "group_scenes"]

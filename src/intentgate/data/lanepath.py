@@ -5,11 +5,13 @@ A `LanePath` is a centre polyline with a width per point. Lateral positions meas
 agent's lateral offset from it changes only through the agent's own motion.
 
 - With a map (ScenarioNet, Argoverse 2, CommonRoad lanelets) the ego lane at cycle k is the
-  heading-compatible lane whose centre line is nearest to the ego (`EgoLanePaths._match_ego`), chained
-  with its geometric successors and predecessors (`LabelConfig.lane_chain_gap`,
-  `lane_chain_heading_deg`) up to `LabelConfig.lane_path_reach` metres;
-  where a lane has several, the one the ego's recorded path runs along most is taken (else the
-  smallest turn at the joint).
+  heading-compatible lane whose centre line is nearest to the ego (`EgoLanePaths._match_ego`; lanes the
+  ego's recorded positions lie on first), chained with its geometric successors and predecessors
+  (`LabelConfig.lane_chain_gap`, `lane_chain_heading_deg`; no map connectivity is read, so maps without
+  it chain the same way) up to `LabelConfig.lane_path_reach` metres. Only lanes the ego's recorded
+  positions lie on are chained (`EgoLanePaths.carries_ego`, `LabelConfig.lane_chain_min_share`): a
+  lay-by, a fork branch or a cross street the ego never enters is not; where a lane has several, the one
+  the ego's recorded path runs along most is taken (else the smallest turn at the joint).
 - Without a map (KITTI), or where the ego is on no lane at k, the ego lane is the ego's recorded path
   (positions, standstill repeats dropped) within `LabelConfig.lane_path_reach` metres along it of the
   ego's position at k, with the default lane width.
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -61,11 +64,13 @@ class LanePath:
         w = np.r_[np.full(len(head), w[0]), w, np.full(len(tail), w[-1])]
         return LanePath(p, w, np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
 
-    def frenet(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def frenet(self, xy: np.ndarray, tree: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Project world points onto the path (nearest segment among those next to the nearest points).
 
         Args:
             xy: (M, 2) m, world frame.
+            tree: optional ``scipy.spatial.cKDTree`` over ``points`` (finds the nearest points faster; same
+                result).
         Returns:
             s (M,) m arc length of the foot point, d (M,) m signed lateral offset (+ left of the driving
             direction), half (M,) m half lane width at the foot, tangent (M,) rad direction of the path there.
@@ -73,8 +78,11 @@ class LanePath:
         q = np.asarray(xy, float).reshape(-1, 2)
         n_seg = len(self.points) - 1
         kk = min(4, len(self.points))
-        d2 = ((q[:, None, :] - self.points[None]) ** 2).sum(-1)
-        near = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
+        if tree is not None:
+            near = np.asarray(tree.query(q, k=kk)[1]).reshape(len(q), kk)
+        else:
+            d2 = ((q[:, None, :] - self.points[None]) ** 2).sum(-1)
+            near = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
         cand = np.clip(np.concatenate([near - 1, near], axis=1), 0, n_seg - 1)  # (M, C) segment ids
         a, b = self.points[cand], self.points[cand + 1]
         seg = b - a
@@ -122,6 +130,23 @@ def project(centre: np.ndarray, half: np.ndarray, q: np.ndarray) -> tuple[np.nda
     return dist[rows, j], np.copysign(dist[rows, j], side), (1 - uj) * ha[j] + uj * hb[j], dirn
 
 
+def within(centre: np.ndarray, half: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) bool each: point inside the lane (|offset| <= half width at the foot) and foot inside the centre
+    line's extent (not before its first or beyond its last point)."""
+    a, ab = centre[:-1], np.diff(centre, axis=0)
+    l2 = np.maximum((ab * ab).sum(1), 1e-12)
+    u_raw = ((q[:, None, :] - a[None]) * ab[None]).sum(-1) / l2[None]  # (M, S)
+    u = np.clip(u_raw, 0.0, 1.0)
+    rel = q[:, None, :] - (a[None] + u[..., None] * ab[None])
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    j = dist.argmin(1)
+    rows = np.arange(len(q))
+    uj, ur = u[rows, j], u_raw[rows, j]
+    hw = (1 - uj) * half[:-1][j] + uj * half[1:][j]
+    interior = ~(((j == 0) & (ur < 0.0)) | ((j == len(ab) - 1) & (ur > 1.0)))
+    return dist[rows, j] <= hw, interior
+
+
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
     """Angle (deg) between two direction vectors."""
     c = float(np.dot(a, b) / max(float(np.hypot(*a) * np.hypot(*b)), 1e-12))
@@ -134,12 +159,13 @@ class EgoLanePaths:
     def __init__(self, scene: Scene, cfg: CorpusConfig) -> None:
         self.scene, self.cfg = scene, cfg
         self._cache: dict[int, LanePath] = {}
+        self._trees: dict[int, Any] = {}  # key → cKDTree over the path's points
+        self._track_memo: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         ego = scene.ego
         ok = ego.valid & np.isfinite(ego.xy).all(1) & np.isfinite(ego.heading)
         self._ego_xy = ego.xy[ok]
         self._hits: dict[int, int] = {}
-        # (T,) index into scene.lanes of the ego's lane, -1: on no lane (or no map)
-        self.lane_at = self._match_ego(ok) if scene.lanes else np.full(len(scene.t), -1, int)
+        self._carries: dict[int, bool] = {}
         # the ego's recorded path: valid positions, standstill repeats (< 5 cm) dropped, arc length per cycle
         pts: list[np.ndarray] = []
         self._arc_at = np.zeros(len(scene.t))  # (T,) m, arc length of the ego's last path point up to k
@@ -152,6 +178,8 @@ class EgoLanePaths:
             self._arc_at[k] = arc
         self._path_xy = np.array(pts) if pts else np.zeros((0, 2))
         self._path_s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(self._path_xy, axis=0).T))] if pts else np.zeros(0)
+        # (T,) index into scene.lanes of the ego's lane, -1: on no lane (or no map)
+        self.lane_at = self._match_ego(ok) if scene.lanes else np.full(len(scene.t), -1, int)
 
     def key(self, k: int) -> int:
         """Identity of the ego lane at cycle ``k``: its index in ``Scene.lanes``, or -1 - k for the ego's
@@ -174,8 +202,25 @@ class EgoLanePaths:
         ok = np.isfinite(xy).all(1)
         lat, half = np.full(len(xy), np.nan), np.full(len(xy), np.nan)
         if ok.any():
-            _, lat[ok], half[ok], _ = self.path(k).frenet(xy[ok])
+            key = self.key(k)
+            path = self.path(k)
+            if key not in self._trees:
+                from scipy.spatial import cKDTree
+
+                self._trees[key] = cKDTree(path.points)
+            _, lat[ok], half[ok], _ = path.frenet(xy[ok], self._trees[key])
         return lat, half
+
+    def track_offsets(self, k: int, token: str, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`offsets` of a whole track's positions ``xy`` (T, 2) from the ego lane of cycle ``k``, computed once
+        per (``token``, ego lane) and reused by every window of that track on the same lane (each point's
+        projection does not depend on the others, so the values are those of `offsets`)."""
+        key = self.key(k)
+        if key < 0:  # the recorded path around k: its own lane, not shared with other cycles
+            return self.offsets(k, xy)
+        if (token, key) not in self._track_memo:
+            self._track_memo[(token, key)] = self.offsets(k, xy)
+        return self._track_memo[(token, key)]
 
     def _ego_path(self, k: int) -> LanePath:
         sc, lc = self.cfg.scene, self.cfg.label
@@ -205,6 +250,22 @@ class EgoLanePaths:
                 self._hits[lane] = int((np.abs(d) <= half).sum())
         return self._hits[lane]
 
+    def carries_ego(self, lane: int) -> bool:
+        """Whether the ego's recorded positions lie on lane ``lane``: of the ego's path points whose foot on
+        the lane's centre line falls inside its extent (not beyond an end), at least one and at least
+        ``LabelConfig.lane_chain_min_share`` lie inside the lane (|offset| <= half width)."""
+        if lane not in self._carries:
+            ln = self.scene.lanes[lane]
+            p = self._path_xy
+            near = p[((p >= ln.centre.min(0) - 5.0) & (p <= ln.centre.max(0) + 5.0)).all(1)] if len(p) else p
+            ok = False
+            if len(near) and len(ln.centre) >= 2:
+                inside, interior = within(ln.centre, ln.width / 2, near)
+                n_in = int((inside & interior).sum())
+                ok = n_in >= 1 and n_in >= self.cfg.label.lane_chain_min_share * int(interior.sum())
+            self._carries[lane] = ok
+        return self._carries[lane]
+
     def _next(self, lane: int, forward: bool, visited: set[int]) -> int | None:
         """The lane that continues ``lane`` forward (successor) or backward (predecessor): its end point
         within ``lane_chain_gap``, turn at the joint within ``lane_chain_heading_deg``; at a fork the one
@@ -225,7 +286,7 @@ class EgoLanePaths:
             if float(np.hypot(*(start - end))) > lc.lane_chain_gap:
                 continue
             turn = _angle(dirn, odir)
-            if turn > lc.lane_chain_heading_deg:
+            if turn > lc.lane_chain_heading_deg or not self.carries_ego(m):
                 continue
             cands.append((-self._on_lane(m), turn, m))
         return min(cands)[2] if cands else None
@@ -233,7 +294,8 @@ class EgoLanePaths:
     def _match_ego(self, ok: np.ndarray) -> np.ndarray:
         """(T,) index of the ego's lane per cycle (-1: none): the lane whose centre line is nearest to the
         ego among those whose direction there is within ``DescriptorConfig.lane_heading_tol_deg`` of the
-        ego heading, if that distance is at most half the lane width + ``DescriptorConfig.offroad_margin``."""
+        ego heading, if that distance is at most half the lane width + ``DescriptorConfig.offroad_margin``;
+        lanes that carry the ego (`carries_ego`) before those that do not."""
         dc = self.cfg.descriptors
         ego, lanes = self.scene.ego, self.scene.lanes
         out = np.full(len(self.scene.t), -1, int)
@@ -245,13 +307,14 @@ class EgoLanePaths:
             q = ego.xy[k]
             hv = np.array([math.cos(ego.heading[k]), math.sin(ego.heading[k])])
             cand = np.flatnonzero(((q >= lo - reach[:, None]) & (q <= hi + reach[:, None])).all(1))
-            best, best_d = -1, math.inf
+            best, best_key = -1, (True, math.inf)
             for m in cand:
                 dist, _, half, u = project(lanes[m].centre, lanes[m].width / 2, q[None])
                 if dist[0] > half[0] + dc.offroad_margin or float(u[0] @ hv) < cos_tol:
                     continue
-                if dist[0] < best_d:
-                    best, best_d = int(m), float(dist[0])
+                key = (not self.carries_ego(int(m)), float(dist[0]))
+                if key < best_key:
+                    best, best_key = int(m), key
             out[k] = best
         return out
 

@@ -38,10 +38,12 @@ class Interaction:
     t0: float  # s since scene start
 
 
-def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list[Interaction]:
-    """All interactions of one scene, ordered by agent then t0."""
+def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig,
+                      paths: EgoLanePaths | None = None) -> list[Interaction]:
+    """All interactions of one scene, ordered by agent then t0 (``paths``: the scene's ego-lane paths, if
+    the caller has them already)."""
     mc, dc, lc = cfg.mining, cfg.descriptors, cfg.label
-    paths = EgoLanePaths(scene, cfg)
+    paths = paths or EgoLanePaths(scene, cfg)
     tracks = {a.track_id: a for a in scene.agents if a.kind in dc.agent_kinds}
     dwell = max(1, int(round(cfg.label.merge_dwell_s / cfg.scene.dt)))
     out: list[Interaction] = []
@@ -80,7 +82,8 @@ def mine_interactions(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> list
                 continue
             if max(hoff[k - 1], hoff[k]) > lc.merge_max_heading_deg or speed[k] < lc.merge_min_speed:
                 continue
-            lat, half = paths.offsets(k - 1, xy[k - 1:k + dwell])
+            lat, half = paths.track_offsets(k - 1, aid, xy)
+            lat, half = lat[k - 1:k + dwell], half[k - 1:k + dwell]
             inside = np.abs(lat) <= half
             if (not inside[0] and inside[1:].all() and abs(lat[0]) > abs(lat[1])
                     and max(f.ego_speed[k], f.speed[i, k]) >= mc.min_speed):

@@ -82,6 +82,8 @@ class Scene:
     lines: tuple[RoadLine, ...] = ()
     issues: tuple[str, ...] = field(default_factory=tuple)  # non-fatal problems met while reading
     library_warnings: int = 0  # known, harmless notices of a reader's library, silenced and counted
+    pseudo_ego: bool = False  # the ego is a logged vehicle chosen by a reader (no ego in the source)
+    lane_width_fallbacks: int = 0  # lanes whose map width left the plausible range somewhere (`bound_lane_width`)
 
     @property
     def has_map(self) -> bool:
@@ -106,17 +108,20 @@ def derive_velocity(xy: np.ndarray, valid: np.ndarray, dt: float, half: int,
     Single-step runs (no difference possible) get ``undefined`` (0 by default, NaN to mark them)."""
     T = len(xy)
     v = np.full((T, 2), np.nan)
+    valid = np.asarray(valid, bool)
+    if T == 0:
+        return v
     idx = np.arange(T)
-    # run id: steps of one contiguous valid run share it
-    run = np.cumsum(np.r_[True, valid[1:] != valid[:-1]])
-    for k in idx[valid]:
-        lo, hi = max(0, k - half), min(T - 1, k + half)
-        while lo < k and (not valid[lo] or run[lo] != run[k]):
-            lo += 1
-        while hi > k and (not valid[hi] or run[hi] != run[k]):
-            hi -= 1
-        if hi > lo:
-            v[k] = (xy[hi] - xy[lo]) / ((hi - lo) * dt)
+    # run id: steps of one contiguous valid run share it; each step's run starts / ends here
+    run = np.cumsum(np.r_[True, valid[1:] != valid[:-1]]) - 1
+    starts = np.flatnonzero(np.r_[True, valid[1:] != valid[:-1]])
+    ends = np.r_[starts[1:] - 1, T - 1]
+    k = idx[valid]
+    lo = np.maximum(k - half, starts[run[k]])
+    hi = np.minimum(k + half, ends[run[k]])
+    ok = hi > lo
+    k, lo, hi = k[ok], lo[ok], hi[ok]
+    v[k] = (xy[hi] - xy[lo]) / ((hi - lo) * dt)[:, None]
     v[valid & np.isnan(v[:, 0])] = undefined
     return v
 
@@ -187,22 +192,22 @@ def resample_track(track_id: str, kind: str, t_src: np.ndarray, xy: np.ndarray, 
         pv = velocity[ok][order] if velocity is not None else None
         j = np.searchsorted(ts, t_grid)  # ts[j-1] < t <= ts[j]
         tol = cfg.dt * 0.25
-        for k, tk in enumerate(t_grid):
-            jk = j[k]
-            if jk < len(ts) and abs(ts[jk] - tk) <= tol:
-                a = b = jk
-            elif jk > 0 and abs(ts[jk - 1] - tk) <= tol:
-                a = b = jk - 1
-            elif 0 < jk < len(ts) and ts[jk] - ts[jk - 1] <= cfg.max_interp_gap_s:
-                a, b = jk - 1, jk
-            else:
-                continue
-            w = 0.0 if a == b else (tk - ts[a]) / (ts[b] - ts[a])
-            out_xy[k] = (1 - w) * pxy[a] + w * pxy[b]
-            out_h[k] = (1 - w) * ph[a] + w * ph[b]
-            if pv is not None:
-                out_v[k] = (1 - w) * pv[a] + w * pv[b]
-            out_ok[k] = True
+        n = len(ts)
+        jc, jp = np.minimum(j, n - 1), np.maximum(j - 1, 0)
+        at_j = (j < n) & (np.abs(ts[jc] - t_grid) <= tol)  # a source sample on the grid step (first choice)
+        at_prev = ~at_j & (j > 0) & (np.abs(ts[jp] - t_grid) <= tol)
+        between = ~at_j & ~at_prev & (j > 0) & (j < n) & (ts[jc] - ts[jp] <= cfg.max_interp_gap_s)
+        a = np.where(at_j, jc, jp)
+        b = np.where(between, jc, a)
+        out_ok = at_j | at_prev | between
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.where(between, (t_grid - ts[a]) / np.where(between, ts[b] - ts[a], 1.0), 0.0)
+        k = np.flatnonzero(out_ok)
+        a, b, wk = a[k], b[k], w[k]
+        out_xy[k] = (1 - wk)[:, None] * pxy[a] + wk[:, None] * pxy[b]
+        out_h[k] = (1 - wk) * ph[a] + wk * ph[b]
+        if pv is not None:
+            out_v[k] = (1 - wk)[:, None] * pv[a] + wk[:, None] * pv[b]
     repaired = 0
     if velocity is None:
         out_v = derive_velocity(out_xy, out_ok, cfg.dt, cfg.velocity_half_window)
@@ -234,6 +239,19 @@ def resample_polyline(p: np.ndarray, spacing: float) -> np.ndarray:
     n = max(2, int(math.ceil(s[-1] / spacing)) + 1)
     q = np.linspace(0.0, s[-1], n)
     return np.c_[np.interp(q, s, p[:, 0]), np.interp(q, s, p[:, 1])]
+
+
+def bound_lane_width(width: np.ndarray, cfg: SceneConfig) -> tuple[np.ndarray, bool]:
+    """(N,) m lane widths from a map with every value outside [``lane_width_min``, ``lane_width_max``] (or
+    not finite) replaced by ``default_lane_width``; and whether any was.
+
+    >>> w, fell_back = bound_lane_width(np.array([3.2, 97.0, 1.0]), SceneConfig())
+    >>> w.tolist(), fell_back
+    ([3.2, 3.6, 3.6], True)
+    """
+    w = np.asarray(width, float)
+    bad = ~np.isfinite(w) | (w < cfg.lane_width_min) | (w > cfg.lane_width_max)
+    return np.where(bad, cfg.default_lane_width, w), bool(bad.any())
 
 
 def line_kind(style: str, colour: str) -> str:

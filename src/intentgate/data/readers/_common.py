@@ -7,8 +7,8 @@ from types import ModuleType
 
 import numpy as np
 
-from ..config import SceneConfig
-from ..scene import SceneError, Track, resample_track
+from ..config import CorpusConfig, SceneConfig
+from ..scene import Lane, Scene, SceneError, Track, resample_track
 
 
 def require(module: str, package: str, path: str) -> ModuleType:
@@ -65,3 +65,49 @@ def check_ego(path: str, ego: Track | None, cfg: SceneConfig, issues: list[str] 
     if ego.valid.mean() < 0.9:
         raise SceneError(path, f"ego track valid at only {ego.valid.mean():.0%} of cycles")
     return ego
+
+
+def track_travel(tr: Track) -> float:
+    """m, path length of a track over its observed steps."""
+    p = tr.xy[tr.valid]
+    return float(np.hypot(*np.diff(p, axis=0).T).sum()) if len(p) > 1 else 0.0
+
+
+def pseudo_ego_candidates(tracks: list[Track], lanes: tuple[Lane, ...], cfg: CorpusConfig) -> list[tuple[Track, str]]:
+    """Every vehicle of a scene without an ego with why it does or does not qualify as a pseudo-ego
+    (`PseudoEgoConfig`: observed long enough, moving, on a map lane), the qualifying ones first in the
+    order they are chosen (observed longest, then the longest travel, then the lowest id).
+
+    Returns:
+        (track, reason) pairs; ``reason`` is ``"qualifies"`` or what it lacks.
+    """
+    from ..descriptors import LaneIndex
+
+    pc, dc, dt = cfg.pseudo_ego, cfg.descriptors, cfg.scene.dt
+    index = LaneIndex.build(Scene("", "", "", np.zeros(0), tracks[0], (), lanes)) if lanes and tracks else None
+    out: list[tuple[tuple[int, int, float, str], Track, str]] = []
+    for tr in tracks:
+        n = int(tr.valid.sum())
+        travel = track_travel(tr)
+        if tr.kind != "vehicle":
+            why = f"not a vehicle ({tr.kind})"
+        elif (n - 1) * dt < pc.min_duration_s - 1e-9:
+            why = f"observed {(n - 1) * dt:.1f} s < {pc.min_duration_s:g} s"
+        elif travel < pc.min_travel:
+            why = f"travels {travel:.1f} m < {pc.min_travel:g} m (not moving)"
+        else:
+            on = 0.0
+            if index is not None:
+                ok = tr.valid & np.isfinite(tr.heading)
+                idx, dist = index.match(tr.xy[ok], tr.heading[ok], dc)
+                on = float((dist <= index.widths[idx] / 2 + dc.offroad_margin).mean()) if ok.any() else 0.0
+            why = "qualifies" if on >= pc.min_on_lane else f"on a lane at {on:.0%} of its steps < {pc.min_on_lane:.0%}"
+        out.append(((0 if why == "qualifies" else 1, -n, -round(travel, 3), tr.track_id), tr, why))
+    out.sort(key=lambda e: (e[0][0], e[0][1], e[0][2], len(e[0][3]), e[0][3]))  # "9" before "10"
+    return [(tr, why) for _, tr, why in out]
+
+
+def crop_track(tr: Track, sl: slice) -> Track:
+    """The track on the cycles ``sl`` of its grid."""
+    return Track(tr.track_id, tr.kind, tr.xy[sl], tr.heading[sl], tr.velocity[sl], tr.valid[sl], tr.length,
+                 tr.width, tr.velocity_repaired)

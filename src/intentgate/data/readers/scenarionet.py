@@ -20,9 +20,9 @@ import numpy as np
 
 from ..budget import DEFAULT_BUDGET, MapBudget, ReaderBudget, check_timeline, read_bytes, scan_pickle
 from ..config import CorpusConfig
-from ..scene import Lane, RoadLine, Scene, SceneError, grid, line_kind, resample_polyline
+from ..scene import Lane, RoadLine, Scene, SceneError, Track, bound_lane_width, grid, line_kind, resample_polyline
 from . import Reader, register_reader
-from ._common import build_track, check_ego
+from ._common import build_track, check_ego, crop_track, pseudo_ego_candidates
 
 #: ScenarioNet object types → scene kinds. Any other type is reported and the track skipped.
 TYPE_MAP: dict[str, str] = {
@@ -120,7 +120,7 @@ def parse_line_type(raw: str) -> str:
 
 def discover(root: Path) -> list[str]:
     base = Path(root) / "scenarionet"
-    return sorted(str(p) for p in base.glob("*/*.pkl")) if base.is_dir() else []
+    return sorted(str(p) for p in base.rglob("*.pkl") if p.is_file()) if base.is_dir() else []
 
 
 def _size(state: dict[str, Any], key: str, valid: np.ndarray, default: float) -> float:
@@ -163,19 +163,31 @@ _FIELDS: tuple[tuple[str, type, tuple[int, ...]], ...] = (
     ("position", float, (2, 3)), ("valid", bool, ()), ("heading", float, ()), ("velocity", float, (2,)))
 
 
-def _map(features: dict[str, Any], cfg: CorpusConfig,
-         path: str = "<map>") -> tuple[tuple[Lane, ...], tuple[RoadLine, ...]]:
+def _map(features: dict[str, Any], cfg: CorpusConfig, path: str = "<map>") -> tuple[tuple[Lane, ...],
+                                                                                  tuple[RoadLine, ...], int]:
+    """Lanes (every ``LANE_*`` type, coarse ``LANE_UNKNOWN`` included: a lane is a lane), road lines and
+    edges (``ROAD_EDGE_*``, coarse ones included) and how many lanes fell back to the default width
+    (`scene.bound_lane_width`). A map with lane features of which none has a usable polyline is refused
+    (`SceneError`): its scene would silently be labelled against the ego's path."""
     lanes: list[Lane] = []
     lines: list[RoadLine] = []
     sc = cfg.scene
     room = MapBudget(path, sc.lane_point_spacing)  # extent, line length, points: before resampling
+    n_lane_features = 0
+    width_fallbacks = 0
     for fid in sorted(features, key=str):
         f = features[fid]
+        if not isinstance(f, dict):
+            continue
         ftype = str(f.get("type", ""))
+        n_lane_features += ftype.startswith("LANE")
         if "polyline" not in f:
             continue
-        poly = np.asarray(f["polyline"], float)
-        if poly.ndim != 2 or len(poly) < 2:
+        try:
+            poly = np.asarray(f["polyline"], float)
+        except (TypeError, ValueError):
+            continue
+        if poly.ndim != 2 or len(poly) < 2 or poly.shape[1] < 2:
             continue
         room.add(f"map feature {fid}", poly)
         if ftype.startswith("LANE"):
@@ -191,6 +203,8 @@ def _map(features: dict[str, Any], cfg: CorpusConfig,
                     if np.isfinite(tot).all() and (tot > 0).all():
                         s_src = np.linspace(0, 1, len(tot))
                         w = np.interp(np.linspace(0, 1, len(centre)), s_src, tot)
+            w, fell_back = bound_lane_width(w, sc)
+            width_fallbacks += fell_back
             left = f.get("left_boundaries") or []
             right = f.get("right_boundaries") or []
             lk = parse_line_type(left[0]["boundary_type"]) if left else "unknown_unknown"
@@ -198,7 +212,10 @@ def _map(features: dict[str, Any], cfg: CorpusConfig,
             lanes.append(Lane(str(fid), centre, w, lk, rk))
         elif ftype.startswith("ROAD_LINE") or ftype.startswith("ROAD_EDGE"):
             lines.append(RoadLine(str(fid), poly[:, :2].copy(), parse_line_type(ftype)))
-    return tuple(lanes), tuple(lines)
+    if n_lane_features and not lanes:
+        raise SceneError(path, f"map has {n_lane_features} lane feature(s) but no usable lane polyline "
+                               "(empty or malformed)")
+    return tuple(lanes), tuple(lines), width_fallbacks
 
 
 def read(path: str, cfg: CorpusConfig) -> list[Scene]:
@@ -229,12 +246,14 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
     check_timeline(path, float(ts[-1]), ts.size)  # before the cycle grid is made
     t_grid = grid(float(ts[-1]), cfg.scene)
     issues: list[str] = []
-    ego = None
-    agents = []
+    has_ego = "sdc_id" in md  # no ego marked: pseudo-egos (`PseudoEgoConfig`)
     sdc = str(md.get("sdc_id", ""))
-    _check_shapes(path, d["tracks"] if isinstance(d["tracks"], dict) else {})
-    for tid in sorted(d["tracks"], key=str):
-        tr = d["tracks"][tid]
+    tracks = d["tracks"] if isinstance(d["tracks"], dict) else {}
+    _check_shapes(path, tracks)
+    _check_states(path, tracks, len(ts))
+    built: list[Track] = []
+    for tid in sorted(tracks, key=str):
+        tr = tracks[tid]
         raw_type = str(tr.get("type", ""))
         if raw_type not in TYPE_MAP:
             issues.append(f"track {tid}: unknown agent type {raw_type!r}, skipped")
@@ -255,17 +274,65 @@ def read(path: str, cfg: CorpusConfig) -> list[Scene]:
         width = _size(st, "width", valid[:n], 1.8)
         track = build_track(issues, str(tid), TYPE_MAP[raw_type], ts[:n], pos[:n], heading[:n], vel[:n],
                             valid[:n], length, width, t_grid, cfg.scene)
-        if track is None:
-            continue
-        if str(tid) == sdc:
-            ego = track
-        else:
-            agents.append(track)
-    ego = check_ego(path, ego, cfg.scene, issues, sdc)
-    lanes, lines = _map(d.get("map_features", {}) or {}, cfg, path)
+        if track is not None:
+            built.append(track)
+    lanes, lines, width_fallbacks = _map(d.get("map_features", {}) or {}, cfg, path)
     scene_name = str(md.get("scenario_id", md.get("id", Path(path).stem)))
-    return [Scene(source, f"{source}/{scene_name}", path, t_grid, ego, tuple(agents), lanes, lines,
-                  tuple(issues))]
+    if has_ego:
+        ego = next((t for t in built if t.track_id == sdc), None)
+        ego = check_ego(path, ego, cfg.scene, issues, sdc)
+        return [Scene(source, f"{source}/{scene_name}", path, t_grid, ego,
+                      tuple(t for t in built if t.track_id != sdc), lanes, lines, tuple(issues),
+                      lane_width_fallbacks=width_fallbacks)]
+    chosen = [tr for tr, why in pseudo_ego_candidates(built, lanes, cfg) if why == "qualifies"]
+    if not chosen:
+        raise SceneError(path, "no ego marked and no vehicle qualifies as pseudo-ego (observed "
+                               f"{cfg.pseudo_ego.min_duration_s:g} s, moving {cfg.pseudo_ego.min_travel:g} m, "
+                               f"on a lane {cfg.pseudo_ego.min_on_lane:.0%})", damaged=False)
+    scenes = []
+    for n_ego, ego in enumerate(chosen[: cfg.pseudo_ego.per_scene]):
+        seen = np.flatnonzero(ego.valid)
+        sl = slice(int(seen[0]), int(seen[-1]) + 1)  # cropped to the pseudo-ego's observed span
+        ego_c = check_ego(path, crop_track(ego, sl), cfg.scene, issues, ego.track_id)
+        agents = tuple(c for c in (crop_track(t, sl) for t in built if t.track_id != ego.track_id)
+                       if c.valid.sum() >= cfg.scene.min_track_steps)
+        sid = f"{source}/{scene_name}" + ("" if n_ego == 0 else f"#ego{ego.track_id}")
+        scenes.append(Scene(source, sid, path, np.round(t_grid[sl] - t_grid[sl][0], 6), ego_c, agents, lanes,
+                            lines, tuple(issues), pseudo_ego=True, lane_width_fallbacks=width_fallbacks))
+    return scenes
+
+
+#: rad, a heading beyond this (2π and a rounding margin) in any track means degrees, not radians
+MAX_ABS_HEADING = 2 * np.pi + 1e-3
+
+
+def _check_states(path: str, tracks: dict[Any, Any], n_ts: int) -> None:
+    """Refuse a file whose track arrays disagree in length with each other or with the timestamps, or
+    whose headings are not radians (|heading| > 2π: degrees), naming the track (`SceneError`): both would
+    be silently mislabelled otherwise."""
+    for tid in sorted(tracks, key=str):
+        st = tracks[tid].get("state") if isinstance(tracks[tid], dict) else None
+        if not isinstance(st, dict):
+            continue
+        lens = {}
+        for key in ("position", "heading", "velocity", "valid"):
+            try:
+                lens[key] = len(st[key])
+            except (KeyError, TypeError):
+                continue
+        if len(set(lens.values())) > 1 or any(v != n_ts for v in lens.values()):
+            shown = ", ".join(f"{k} {v}" for k, v in lens.items())
+            raise SceneError(path, f"track {tid}: state arrays disagree in length ({shown}; {n_ts} timestamps)")
+        try:
+            h = np.asarray(st["heading"], float).reshape(-1)
+            ok = np.asarray(st["valid"], bool).reshape(-1)
+        except (KeyError, TypeError, ValueError):
+            continue
+        with np.errstate(invalid="ignore"):
+            big = ok & np.isfinite(h) & (np.abs(h) > MAX_ABS_HEADING)
+        if big.any():
+            raise SceneError(path, f"track {tid}: heading {float(h[big][0]):.1f} beyond ±2π at "
+                                   f"{int(big.sum())} step(s): degrees, not radians")
 
 
 register_reader(Reader("scenarionet", discover, read))
