@@ -26,7 +26,10 @@ from intentgate.evaluate.operating import (
     CaseTrace,
     Design,
     SceneTrace,
+    Fitted,
+    Point,
     Trace,
+    choose_design,
     fit_design,
     select,
     sweep,
@@ -278,3 +281,51 @@ def test_the_excursion_term_reads_the_egos_own_rate() -> None:
         st, dec = gate_step(st, GateInput(0.9, "uncertain", "crosses_lane", None, False, -4.0), g)
         flags.append(dec.raised)
     assert flags == [False, True, True]
+
+
+def test_a_red_hold_keeps_red_up_and_agrees_between_step_and_batch() -> None:
+    from intentgate.gate import gate_batch
+    from intentgate.types import GateState
+
+    rng = np.random.default_rng(5)
+    n = 120
+    conf = rng.uniform(0.3, 1.0, n)
+    lab = rng.integers(0, 5, n)
+    mode = rng.integers(0, 5, n)
+    rate = np.where(np.arange(n) % 25 < 3, 3.0, 0.2)  # a 3-cycle excursion every 2.5 s
+    for hyst in (False, True):
+        g = dataclasses.replace(DESIGNS["excursion"].candidates()[6], theta_on=0.6, hysteresis=hyst)
+        assert g.red_hold_cycles == 10
+        st, flags = GateState(), []
+        for k in range(n):
+            st, dec = gate_step(st, GateInput(float(conf[k]), LABELS[lab[k]], MODES[mode[k]], None, False,
+                                              float(rate[k])), g)
+            flags.append(dec.raised)
+        batch = gate_batch(conf, lab, mode, g, ego_rate=rate).raised.tolist()
+        assert batch == flags
+        edges = [k for k in range(n) if flags[k] and (k == 0 or not flags[k - 1])]
+        assert edges and all(all(flags[k:k + 10]) for k in edges if k + 10 <= n)  # every Red lasts >= 10 cycles
+
+
+def _fit(design: str, fp: float, det: float) -> Fitted:
+    p = Point(0.5, 0.3, fp, 30.0, int(fp * 30), 100, 100, det, ())
+    return Fitted(design, get_config("v2b").gate, p, fp <= 0.5)
+
+
+def test_the_design_rule_needs_every_model_within_the_bound_and_prefers_the_simpler_on_a_tie() -> None:
+    fits = {"v2b": {"a": _fit("v2b", 0.4, 0.10), "b": _fit("v2b", 0.3, 0.12)},
+            "geo_d": {"a": _fit("geo_d", 0.5, 0.62), "b": _fit("geo_d", 0.2, 0.60)},
+            "excursion": {"a": _fit("excursion", 0.1, 0.625), "b": _fit("excursion", 0.45, 0.60)},
+            "fused_lift": {"a": _fit("fused_lift", 0.2, 0.95), "b": _fit("fused_lift", 0.7, 0.90)}}
+    c = choose_design(fits)
+    # fused_lift is best but its second model breaks the bound; geo_d (mean 0.61) and excursion (0.6125) tie
+    # within 0.01, and geo_d has fewer fitted parameters
+    assert c.qualified == ("v2b", "geo_d", "excursion") and c.winner == "geo_d"
+    fits["excursion"]["b"] = _fit("excursion", 0.45, 0.70)
+    assert choose_design(fits).winner == "excursion"
+    # none within the bound: the lowest mean false-trigger rate
+    none = {d: {m: _fit(d, f.train.false_triggers_per_min + 1.0, f.train.gate_before_exit) for m, f in per.items()}
+            for d, per in fits.items()}
+    assert choose_design(none).qualified == () and choose_design(none).winner == "excursion"  # mean 1.275
+    rows = {r["design"]: r for r in choose_design(fits).table()}
+    assert rows["excursion"]["winner"] and rows["fused_lift"]["b"]["within_bound"] is False

@@ -63,7 +63,8 @@ def test_cli_contract(tmp_path, capsys):
     keys = {"config", "arm", "replays", "exits", "repaired", "identical_decisions", "gate_cycle",
             "latency_ms_mean", "latency_ms_std", "gate_after_onset_ms", "gate_before_exit_ms", "config_hash",
             "triggers", "triggers_per_min", "yellow_frac", "red_frac", "deadline_misses", "cycles",
-            "model_calls", "model_fallbacks", "model_fallback_rate"}  # per-row intent fallbacks (replay/cli.py)
+            "model_calls", "model_fallbacks", "model_fallback_rate",  # per-row intent fallbacks (replay/cli.py)
+            "gate_after_t0_ms", "compute_ms"}  # the decision and its compute, apart
     assert len(r["rows"]) == 12 and all(set(row) == keys for row in r["rows"])
     assert (tmp_path / "figs" / "timeline.png").stat().st_size > 10_000
     assert (tmp_path / "figs" / "birdseye.png").stat().st_size > 10_000

@@ -122,6 +122,9 @@ def test_timeline_and_map_budgets() -> None:
     with pytest.raises(BudgetError, match=r"lane 7 is 3e\+08 m long"):
         check_polyline("a", "lane 7", np.array([[0.0, 0.0], [3e8, 0.0]]))
     assert check_polyline("a", "lane 7", np.array([[0.0, 0.0], [30.0, 40.0]])) == pytest.approx(50.0)
+    # a real city-wide drivable-area outline (nuScenes-mini scene-0796 / scene-0916: 27 km zig-zag) is not a fault
+    zigzag = np.array([[0.0, 0.0], [9000.0, 0.0], [0.0, 10.0], [9000.0, 20.0]])
+    assert check_polyline("a", "boundary_0", zigzag) == pytest.approx(27000.0, rel=1e-3)
 
 
 def _nusc(root: Path, name: str, edit) -> tuple[str, str]:  # noqa: ANN001 - a callable on the scenario dict

@@ -105,12 +105,17 @@ class GateConfig(Hashable):
     # m/s; > 0 (ours): the geometric term is the ego's own excursion, |committed lateral rate| >= this, instead of
     # "the focal forecast is crosses_lane" (which a crossing agent or a slow lane change also sets)
     excursion_rate: float = field(default=0.0, metadata=ADDED)
+    # cycles (ours): a Red that rises is held at least this long — gating removes the excursion that raised it,
+    # so without a dwell the gate would release while the perception fault lasts; 0: no dwell (the paper's)
+    red_hold_cycles: int = field(default=0, metadata=ADDED)
 
     def __post_init__(self) -> None:
         if self.veto_lift not in VETO_LIFTS:
             raise ValueError(f"veto_lift must be one of {VETO_LIFTS}, got {self.veto_lift!r}")
         if not 0.0 <= self.min_confidence <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+        if not 0 <= self.red_hold_cycles <= 1000:
+            raise ValueError(f"red_hold_cycles must be in [0, 1000], got {self.red_hold_cycles}")
         if not 0.0 <= self.excursion_rate <= 100.0:
             raise ValueError(f"excursion_rate must be in [0, 100] m/s, got {self.excursion_rate}")
         for name in ("lam", "alpha", "theta_on", "yellow_offset", "fused_weight"):

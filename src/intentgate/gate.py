@@ -92,12 +92,14 @@ def gate_step(state: GateState, inp: GateInput, cfg: GateConfig) -> tuple[GateSt
     s_bar = cfg.alpha * state.s_bar + (1.0 - cfg.alpha) * s
     eligible = is_eligible(inp, cfg)
     on = s_bar >= cfg.theta_on and eligible
+    held = state.raised and state.hold > 0
     if cfg.hysteresis:
-        raised = True if on else (state.raised and s_bar >= cfg.theta_off)
+        raised = True if on else (state.raised and (s_bar >= cfg.theta_off or held))
     else:
-        raised = on
+        raised = on or held
+    hold = (max(cfg.red_hold_cycles - 1, 0) if not state.raised else max(state.hold - 1, 0)) if raised else 0
     risk = _risk(raised, s_bar, cfg)
-    new = dataclasses.replace(state, s_bar=s_bar, raised=raised, cycles=state.cycles + 1)
+    new = dataclasses.replace(state, s_bar=s_bar, raised=raised, cycles=state.cycles + 1, hold=hold)
     conf = inp.confidence if inp.label is not None else 0.0
     return new, GateDecision(s, s_bar, conf, d, inp.label, inp.pi_pred, eligible, raised, risk,
                              inp.focal_agent)
@@ -166,18 +168,30 @@ def gate_batch(confidence: np.ndarray, label_idx: np.ndarray, mode_idx: np.ndarr
     eligible = np.asarray(get_eligibility(cfg.eligibility).vector(li == LABELS.index(_UNCERTAIN), cfg.abstention),
                           dtype=bool)
     eligible = eligible_batch(eligible, geo > 0, has, c, cfg, post)
-    raised = raise_batch(np.asarray(s_bar), eligible, cfg.theta_on, cfg.theta_off, cfg.hysteresis, raised0)
+    raised = raise_batch(np.asarray(s_bar), eligible, cfg.theta_on, cfg.theta_off, cfg.hysteresis, raised0,
+                         cfg.red_hold_cycles)
     yellow = ~raised & (s_bar >= cfg.theta_off)  # θ_off < θ_on: covers vetoed cycles above θ_on
     risk = np.where(raised, 2, np.where(yellow, 1, 0)).astype(np.int8)
     return GateBatch(s, np.asarray(s_bar), eligible, raised, risk)
 
 
 def raise_batch(s_bar: np.ndarray, eligible: np.ndarray, theta_on: float, theta_off: float, hysteresis: bool,
-                raised0: bool = False) -> np.ndarray:
+                raised0: bool = False, hold: int = 0) -> np.ndarray:
     """(n,) bool Red flag from the smoothed score ``s_bar`` (n,) and ``eligible`` (n,): `gate_batch`'s raise rule
-    at thresholds ``theta_on`` / ``theta_off`` (the operating-point sweep calls it once per θ)."""
+    at thresholds ``theta_on`` / ``theta_off`` (the operating-point sweep calls it once per θ); ``hold``: the
+    dwell of a rising Red in cycles (`GateConfig.red_hold_cycles`; a short loop, the flag depends on its past)."""
     n = s_bar.shape[0]
     on = (s_bar >= theta_on) & eligible
+    if hold > 0:
+        out = np.zeros(n, bool)
+        up, left = raised0, 0
+        keep = (s_bar >= theta_off) if hysteresis else np.zeros(n, bool)
+        for k in range(n):
+            held = up and left > 0
+            new = bool(on[k] or (up and (keep[k] or held)))
+            left = (hold - 1 if not up else max(left - 1, 0)) if new else 0
+            up = out[k] = new
+        return out
     if not hysteresis:
         return np.asarray(on, dtype=bool)
     off = s_bar < theta_off

@@ -182,6 +182,7 @@ class GateState:
     s_bar: float = 0.0  # smoothed divergence s̄_{t-1}
     raised: bool = False  # conflict flag currently raised
     cycles: int = 0  # cycles seen
+    hold: int = 0  # cycles a just-raised Red is still held whatever s̄ does (GateConfig.red_hold_cycles)
 
 
 @dataclass(frozen=True, slots=True)

@@ -45,7 +45,8 @@ class ReaderBudget:
     max_samples: int = 5_000_000  # rows / source time steps of one file
     source_dt_range: tuple[float, float] = (1e-3, 10.0)  # s, plausible declared source time step
     max_extent_m: float = 100_000.0  # m, side of the box holding a scene's map lines
-    max_lane_length_m: float = 20_000.0  # m, longest single lane or line before resampling
+    max_lane_length_m: float = 200_000.0  # m, longest single lane or line before resampling (nuScenes-mini
+    # drivable-area boundaries reach 27 km: a city-wide outline, not a fault)
     max_map_points: int = 5_000_000  # resampled map points of one scene
 
     def __post_init__(self) -> None:

@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c = gsub.add_parser("calibrate", help="fit a design's thresholds (and weights) on the training scenes of a "
                                           "report's traces by the written rule; write a derived, hashed config file")
     c.add_argument("--report", required=True, help="report folder (intentgate report --out) holding traces.json.gz")
-    c.add_argument("--design", default="geo_d", help="design to fit: v2b, veto_post, fused_lift, geo_d")
+    c.add_argument("--design", default="excursion",
+                   help="design to fit: excursion, v2b, veto_post, fused_lift, geo_d (default: %(default)s)")
     c.add_argument("--scenes", default="train", choices=("train", "all"),
                    help="scenes the rule sees: the corpus's train split, or every traced scene")
     c.add_argument("--max-fp", type=float, default=None, help="false triggers per minute the rule allows "
@@ -46,6 +47,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--name", default=None, help="name of the derived config (default: DESIGN@MODEL-HASH)")
     c.add_argument("--out", required=True, help="config file to write (.json)")
     c.set_defaults(func=_calibrate)
+    s = gsub.add_parser("select", help="the round-3 design rule: fit every design on the train-split scenes of "
+                                       "each report (one per model) and name the winner")
+    s.add_argument("--report", action="append", required=True,
+                   help="report folder holding traces.json.gz; give it once per model (classical, gbm+logreg)")
+    s.add_argument("--json", default=None, help="write the rule's table and winner here")
+    s.set_defaults(func=_select)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -83,7 +90,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     import math
 
     from ..config import ConfigFileError, get_config, write_config_file
-    from .operating import DESIGNS, MAX_FP_PER_MIN, RULE, CaseTrace, SceneTrace, fit_design, sweep
+    from .operating import DESIGNS, GATE_FIT_FIELDS, MAX_FP_PER_MIN, RULE, fit_traces
     from .run import TRACES_FILE, read_traces
 
     max_fp = MAX_FP_PER_MIN if args.max_fp is None else args.max_fp
@@ -101,23 +108,15 @@ def _calibrate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"intentgate: error: {exc}", file=sys.stderr)
         return 2
-    cases = [CaseTrace.from_json(c) for c in blob["cases"]]
-    scenes = [SceneTrace.from_json(s) for s in blob["scenes"]]
-    split = blob["scene_split"]
-    fit_on = frozenset(s for s in {c.scene_id for c in cases} | {s.scene_id for s in scenes}
-                       if args.scenes == "all" or split.get(s) == "train")
-    if not fit_on:
-        print(f"intentgate: error: {args.report}: no traced {args.scenes} scenes to calibrate on", file=sys.stderr)
+    try:
+        f, fit_on = fit_traces(blob, args.design, args.scenes, max_fp)
+    except ValueError as exc:
+        print(f"intentgate: error: {args.report}: {exc}", file=sys.stderr)
         return 2
-    from .config import SweepConfig
-
     d = DESIGNS[args.design]
-    curves = [(g, sweep(g, cases, scenes, SweepConfig().grid())) for g in d.candidates()]
-    f = fit_design(curves, fit_on, args.design, max_fp)
     parent = get_config("v2b")
     name = args.name or f"{args.design}@{blob['model']}"
-    cfg = parent.with_gate(**{k: getattr(f.gate, k) for k in ("score", "veto_lift", "lam", "fused_weight",
-                                                                "min_confidence", "theta_on", "yellow_offset")})
+    cfg = parent.with_gate(**{k: getattr(f.gate, k) for k in GATE_FIT_FIELDS})
     import dataclasses
 
     cfg = dataclasses.replace(cfg, name=name)
@@ -135,9 +134,49 @@ def _calibrate(args: argparse.Namespace) -> int:
         print(f"intentgate: error: {exc}", file=sys.stderr)
         return 2
     print(f"calibrated {args.design} on {len(fit_on)} {args.scenes} scenes of {blob['model']}: theta_on "
-          f"{f.gate.theta_on:g}, lambda {f.gate.lam:g}, w {f.gate.fused_weight:g}, min c {f.gate.min_confidence:g}; "
+          f"{f.gate.theta_on:g}, lambda {f.gate.lam:g}, w {f.gate.fused_weight:g}, min c {f.gate.min_confidence:g}, "
+          f"excursion {f.gate.excursion_rate:g} m/s, hold {f.gate.red_hold_cycles}; "
           f"{f.train.false_triggers_per_min:.3f} false triggers/min on {f.train.nominal_minutes:.1f} min, gate before "
           f"exit {f.train.gate_before_exit:.3f} of {f.train.clean_positive} clean cases"
           + ("" if f.within_bound else f" (no point within {max_fp}/min)"))
     print(f"wrote {args.out} (config {out['config_hash']}, file {out['hash']})")
+    return 0
+
+
+def _select(args: argparse.Namespace) -> int:
+    from ..replay.harness import write_json_atomic
+    from .config import Prereg3Config
+    from .operating import DESIGN_PARSIMONY, choose_design, fit_traces
+    from .run import TRACES_FILE, read_traces
+
+    blobs = {}
+    for rep in args.report:
+        try:
+            blob = read_traces(Path(rep) / TRACES_FILE)
+        except ValueError as exc:
+            print(f"intentgate: error: {exc}", file=sys.stderr)
+            return 2
+        if blob["model"] in blobs:
+            print(f"intentgate: error: two reports of model {blob['model']}; give one per model", file=sys.stderr)
+            return 2
+        blobs[blob["model"]] = blob
+    corpora = {b["corpus_hash"] for b in blobs.values()}
+    if len(corpora) > 1:
+        print(f"intentgate: error: the reports were run on different corpora ({sorted(corpora)})", file=sys.stderr)
+        return 2
+    fits = {d: {m: fit_traces(b, d, "train")[0] for m, b in blobs.items()} for d in DESIGN_PARSIMONY}
+    choice = choose_design(fits)
+    table = choice.table()
+    for row in table:
+        per = "  ".join(f"{m} {row[m]['false_triggers_per_min']:.3f}/min det {row[m]['gate_before_exit']:.3f}"
+                        for m in blobs)
+        print(f"{row['design']:<11} {'qualifies' if row['qualifies'] else 'no':<9} "
+              f"{'WINNER' if row['winner'] else '':<6} {per}")
+    print(f"winner: {choice.winner} (rule: {Prereg3Config().design_rule})")
+    if args.json:
+        write_json_atomic(Path(args.json), {
+            "rule": Prereg3Config().design_rule, "prereg_round3_hash": Prereg3Config().content_hash(),
+            "winner": choice.winner, "qualified": list(choice.qualified), "designs": table,
+            "reports": {m: {"traces_hash": b["hash"], "corpus_hash": b["corpus_hash"], "scored_by": b["scored_by"],
+                            "intent_eval": b["intent_eval"]} for m, b in blobs.items()}})
     return 0

@@ -226,7 +226,8 @@ def smoothed(tr: Trace, gate: GateConfig, segments: Sequence[tuple[int, int]] | 
 def trace_raised(tr: Trace, gate: GateConfig) -> np.ndarray:
     """(cycles,) bool Red flag of ``gate`` over a whole trace (from a fresh gate state)."""
     sm = smoothed(tr, gate)[0]
-    return raise_batch(sm.s_bar, sm.eligible, gate.theta_on, gate.theta_off, gate.hysteresis)
+    return raise_batch(sm.s_bar, sm.eligible, gate.theta_on, gate.theta_off, gate.hysteresis, False,
+                       gate.red_hold_cycles)
 
 
 def theta_off_of(theta_on: float, gate: GateConfig) -> float:
@@ -268,9 +269,12 @@ class Point:
 
 
 def raise_grid(s_bar: np.ndarray, eligible: np.ndarray, theta_on: np.ndarray, theta_off: np.ndarray,
-               hysteresis: bool) -> np.ndarray:
+               hysteresis: bool, hold: int = 0) -> np.ndarray:
     """(len(theta_on), n) bool: `gate.raise_batch` at every threshold pair at once (tested identical)."""
     n = s_bar.shape[0]
+    if hold > 0:
+        return np.array([raise_batch(s_bar, eligible, float(a), float(b), hysteresis, False, hold)
+                         for a, b in zip(theta_on, theta_off, strict=True)]).reshape(len(theta_on), n)
     on = (s_bar[None, :] >= theta_on[:, None]) & eligible[None, :]
     if not hysteresis or n == 0:
         return on
@@ -297,14 +301,14 @@ def sweep(gate: GateConfig, cases: Sequence[CaseTrace], scenes: Sequence[SceneTr
         d = slot(sc.scene_id, sc.source)
         d["cyc"] += sum(b - a for a, b in sc.segments)
         for sm in smoothed(sc.trace, gate, sc.segments):
-            r = raise_grid(sm.s_bar, sm.eligible, th_on, th_off, gate.hysteresis)
+            r = raise_grid(sm.s_bar, sm.eligible, th_on, th_off, gate.hysteresis, gate.red_hold_cycles)
             if r.shape[1]:
                 d["trig"] += r[:, 0].astype(np.int64) + (r[:, 1:] & ~r[:, :-1]).sum(axis=1)
     for ct in cases:
         d = slot(ct.scene_id, ct.source)
         inj, ctl = smoothed(ct.injected, gate)[0], smoothed(ct.control, gate)[0]
-        ctl_red = raise_grid(ctl.s_bar, ctl.eligible, th_on, th_off, gate.hysteresis).any(axis=1)
-        r = raise_grid(inj.s_bar, inj.eligible, th_on, th_off, gate.hysteresis)[:, ct.k0:]
+        ctl_red = raise_grid(ctl.s_bar, ctl.eligible, th_on, th_off, gate.hysteresis, gate.red_hold_cycles).any(axis=1)
+        r = raise_grid(inj.s_bar, inj.eligible, th_on, th_off, gate.hysteresis, gate.red_hold_cycles)[:, ct.k0:]
         has = r.any(axis=1)
         first = np.where(has, r.argmax(axis=1) + ct.k0, -1)
         clean = ~ctl_red & (first != ct.k0)  # Red already up at t0: not an answer to the disturbance
@@ -375,6 +379,11 @@ class Design:
         return [dataclasses.replace(self.base, **dict(ch)) for ch in self.grid]
 
 
+#: cycles: the excursion design holds a rising Red for one committed horizon (`PlannerConfig.horizon_s` 1.0 s at
+#: dt 0.1 s): gating flattens the committed path, so the excursion that raised Red is gone the next cycle.
+EXCURSION_HOLD_CYCLES = 10
+
+
 def _designs() -> dict[str, Design]:
     from ..config import GATE_V2B
 
@@ -384,7 +393,7 @@ def _designs() -> dict[str, Design]:
     geo_d = tuple((("score", "geo_d"), ("veto_lift", "crosses_lane"), ("lam", lam), ("fused_weight", 1.0),
                    ("min_confidence", c)) for lam in (0.0, 0.5, 1.0) for c in (0.0, 0.5, 0.6))
     excursion = tuple((("score", sc), ("veto_lift", "crosses_lane"), ("lam", lam), ("fused_weight", w),
-                       ("excursion_rate", r))
+                       ("excursion_rate", r), ("red_hold_cycles", EXCURSION_HOLD_CYCLES))
                       for r in (1.0, 1.5, 2.0, 3.0) for sc, lam, w in (("geo_d", 0.0, 1.0), ("geo_d", 0.5, 1.0),
                                                                       ("fused", 1.0, 2.0)))
     return {d.name: d for d in (
@@ -456,7 +465,8 @@ def _point_json(p: Point, gate: GateConfig, design: str, model: str, calibrated_
     fci, dci = bootstrap_ci(p.scenes, draws)
     return {"config": design, "variant": gate.score, "eligibility": gate.eligibility, "veto_lift": gate.veto_lift,
             "lam": gate.lam, "fused_weight": gate.fused_weight, "min_confidence": gate.min_confidence,
-            "model": model, "theta_on": round(p.theta_on, 6), "theta_off": round(p.theta_off, 6),
+            "excursion_rate": gate.excursion_rate, "red_hold_cycles": gate.red_hold_cycles, "model": model,
+            "theta_on": round(p.theta_on, 6), "theta_off": round(p.theta_off, 6),
             "calibrated_on": calibrated_on,
             "false_triggers_per_min": round(p.false_triggers_per_min, 4), "false_triggers_ci": list(fci),
             "triggers": p.triggers, "nominal_minutes": p.nominal_minutes, "nominal_sources": p.minutes_by_source(),
@@ -517,5 +527,81 @@ def operating_points(cases: Sequence[CaseTrace], scenes: Sequence[SceneTrace], s
 
 def _gate_json(g: GateConfig) -> dict[str, Any]:
     return {"score": g.score, "veto_lift": g.veto_lift, "lam": g.lam, "fused_weight": g.fused_weight,
-            "min_confidence": g.min_confidence, "theta_on": round(g.theta_on, 6),
+            "min_confidence": g.min_confidence, "excursion_rate": g.excursion_rate,
+            "red_hold_cycles": g.red_hold_cycles, "theta_on": round(g.theta_on, 6),
             "yellow_offset": round(g.yellow_offset, 6)}
+
+
+#: The gate fields a design fit sets (what `gate calibrate` copies into the derived config).
+GATE_FIT_FIELDS = ("score", "veto_lift", "lam", "fused_weight", "min_confidence", "excursion_rate",
+                   "red_hold_cycles", "theta_on", "yellow_offset")
+
+#: The design rule's tie order (round-3 preregistration): fewer fitted parameters first.
+DESIGN_PARSIMONY = ("v2b", "veto_post", "geo_d", "excursion", "fused_lift")
+
+
+def fit_traces(blob: dict[str, Any], design: str, scenes: str = "train",
+               max_fp_per_min: float = MAX_FP_PER_MIN) -> tuple[Fitted, frozenset[str]]:
+    """`fit_design` of ``design`` on a report's traces (`run.read_traces`), on its ``scenes`` ("train": the
+    corpus's train split; "all": every traced scene); returns the fit and the scenes it saw."""
+    from .config import SweepConfig
+
+    if design not in DESIGNS:
+        raise ValueError(f"unknown design {design!r}; known: {sorted(DESIGNS)}")
+    cases = [CaseTrace.from_json(c) for c in blob["cases"]]
+    traced = [SceneTrace.from_json(s) for s in blob["scenes"]]
+    split = blob["scene_split"]
+    fit_on = frozenset(s for s in {c.scene_id for c in cases} | {s.scene_id for s in traced}
+                       if scenes == "all" or split.get(s) == "train")
+    if not fit_on:
+        raise ValueError(f"no traced {scenes} scenes to calibrate on")
+    d = DESIGNS[design]
+    curves = [(g, sweep(g, cases, traced, SweepConfig().grid())) for g in d.candidates()]
+    return fit_design(curves, fit_on, design, max_fp_per_min), fit_on
+
+
+@dataclass(frozen=True, slots=True)
+class DesignChoice:
+    """The round-3 design rule's outcome: the winner and every design's fits per model."""
+
+    winner: str
+    qualified: tuple[str, ...]
+    fits: dict[str, dict[str, Fitted]]  # design -> model -> fit on the train-split scenes
+
+    def table(self) -> list[dict[str, Any]]:
+        rows = []
+        for d, per in self.fits.items():
+            rows.append({"design": d, "qualifies": d in self.qualified, "winner": d == self.winner,
+                         "mean_gate_before_exit": round(float(np.mean([f.train.gate_before_exit
+                                                                       for f in per.values()])), 4),
+                         "mean_false_triggers_per_min": round(float(np.mean([f.train.false_triggers_per_min
+                                                                             for f in per.values()])), 4),
+                         **{f"{m}": {"false_triggers_per_min": round(f.train.false_triggers_per_min, 4),
+                                     "gate_before_exit": round(f.train.gate_before_exit, 4),
+                                     "clean_positive": f.train.clean_positive,
+                                     "nominal_minutes": f.train.nominal_minutes, "within_bound": f.within_bound,
+                                     "gate": _gate_json(f.gate)} for m, f in per.items()}})
+        return rows
+
+
+def choose_design(fits: dict[str, dict[str, Fitted]], tie: float = 0.01) -> DesignChoice:
+    """The round-3 design rule (`Prereg3Config.design_rule`) over ``fits`` (design -> model -> train-split fit):
+    a design qualifies when every model's fit is within the bound; the highest mean gate-before-exit wins, ties
+    within ``tie`` to the earlier design of `DESIGN_PARSIMONY`; none qualifying: the lowest mean false-trigger
+    rate (ties: parsimony)."""
+    if not fits:
+        raise ValueError("no design fits to choose from")
+    order = {d: i for i, d in enumerate(DESIGN_PARSIMONY)}
+    rank = sorted(fits, key=lambda d: (order.get(d, len(order)), d))
+    qual = tuple(d for d in rank if all(f.within_bound for f in fits[d].values()))
+
+    def mean(d: str, attr: str) -> float:
+        return float(np.mean([getattr(f.train, attr) for f in fits[d].values()]))
+
+    if qual:
+        best = max(mean(d, "gate_before_exit") for d in qual)
+        winner = next(d for d in qual if mean(d, "gate_before_exit") >= best - tie)
+    else:
+        low = min(mean(d, "false_triggers_per_min") for d in rank)
+        winner = next(d for d in rank if mean(d, "false_triggers_per_min") <= low)
+    return DesignChoice(winner, qual, {d: fits[d] for d in rank})

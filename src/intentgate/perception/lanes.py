@@ -197,11 +197,11 @@ def detect_boundaries(frame: np.ndarray, cfg: LaneConfig, state: LaneState,
     """Raw (unsmoothed) left / right fits of one frame and its paint mask (H, W) bool."""
     h, w = frame.shape[:2]
     mask = paint_mask(frame, cfg)
-    ys, xs = np.nonzero(mask)
-    ys = ys.astype(float)
-    xs = xs.astype(float)
+    ys_i, xs_i = np.nonzero(mask)
+    ys = ys_i.astype(float)
+    xs = xs_i.astype(float)
     if state.left is not None and state.right is not None:
-        split = 0.5 * (state.left.line_x(ys) + state.right.line_x(ys))
+        split: np.ndarray = np.asarray(0.5 * (state.left.line_x(ys) + state.right.line_x(ys)))
     else:
         split = np.full_like(xs, w / 2.0)
     rows = (cfg.roi_top * h, cfg.roi_bottom * h)

@@ -37,6 +37,8 @@ class ArmRow:
     deadline_misses: int | None = None  # intent calls over budget, summed over replays (None: no model);
     # under --realtime each one made its cycle fall back to the geometry-only cue
     cycles: int = 0  # cycles, summed over replays
+    gate_after_t0_ms: float | None = None  # ms from t0 to the start of the acting cycle (the decision; deterministic)
+    compute_ms: float | None = None  # ms, median wall clock of the acting cycle over the replays (this CPU's cost)
 
 
 def check_replay_determinism(results: Sequence[ReplayResult]) -> bool:
@@ -93,7 +95,10 @@ def summarize(results: Sequence[ReplayResult], anchors: Anchors, cfg: Experiment
                   round(trig / minutes, 3) if trig is not None and minutes else None,
                   round(r0.risk.count(LogRisk.YELLOW) / r0.cycles, 4) if has_gate else None,
                   round(r0.risk.count(LogRisk.RED) / r0.cycles, 4) if has_gate else None,
-                  sum(r.deadline_misses for r in results) if has_gate else None, sum(r.cycles for r in results))
+                  sum(r.deadline_misses for r in results) if has_gate else None, sum(r.cycles for r in results),
+                  None if cycle is None or anchors.t0_s is None else _rnd((cycle * dt - anchors.t0_s) * 1e3),
+                  None if cycle is None else _rnd(statistics.median(
+                      r.env_ms[cycle] if acts_by_envelope else r.compute_ms[cycle] for r in results)))
 
 
 def _opt(v: float | None, scale: float, width: int, digits: int) -> str:
@@ -116,15 +121,17 @@ def format_table(exp: Experiment) -> str:
     exit_ = None if a.corridor_exit_s is None or a.t0_s is None else a.corridor_exit_s - a.t0_s
     lines = [f"scenario {exp.scenario}  model {exp.model_id}",
              f"anchors: t0 {a.t0_s} s | drift onset t0+{ms(onset)} | corridor exit t0+{ms(exit_)}",
-             f"{'cfg':<5} {'arm':<14} {'exit':>6} {'repaired':>9} {'latency after t0':>20} "
-             f"{'vs onset':>10} {'before exit':>12} {'same':>5} {'trig/min':>8} {'Y%':>5} {'R%':>5} {'over budget':>11}"
-             "  hash"]
+             f"{'cfg':<5} {'arm':<14} {'exit':>6} {'repaired':>9} {'gate after t0':>13} {'compute':>9} "
+             f"{'latency after t0':>20} {'vs onset':>10} {'before exit':>12} {'same':>5} {'trig/min':>8} {'Y%':>5} "
+             f"{'R%':>5} {'over budget':>11}  hash"]
     for r in exp.rows:
         lat = "n/a" if r.latency_ms_mean is None else f"{r.latency_ms_mean:.1f} ± {r.latency_ms_std:.1f} ms"
         aft = "" if r.gate_after_onset_ms is None else f"{r.gate_after_onset_ms:+.1f}"
         bef = "" if r.gate_before_exit_ms is None else f"{r.gate_before_exit_ms:.1f}"
+        gat = "n/a" if r.gate_after_t0_ms is None else f"{r.gate_after_t0_ms:.0f} ms"
+        cmp_ = "" if r.compute_ms is None else f"{r.compute_ms:.1f} ms"
         lines.append(f"{r.config:<5} {r.arm:<14} {f'{r.exits}/{r.replays}':>6} "
-                     f"{'yes' if r.repaired else 'no':>9} {lat:>20} {aft:>10} {bef:>12} "
+                     f"{'yes' if r.repaired else 'no':>9} {gat:>13} {cmp_:>9} {lat:>20} {aft:>10} {bef:>12} "
                      f"{'yes' if r.identical_decisions else 'NO':>5} {_opt(r.triggers_per_min, 1.0, 8, 2)} "
                      f"{_opt(r.yellow_frac, 100.0, 5, 1)} {_opt(r.red_frac, 100.0, 5, 1)} {_miss(r):>11}"
                      f"  {r.config_hash}")
