@@ -317,3 +317,14 @@ def test_result_json_is_standard_json(tmp_path):
     d = json.loads(p.read_text(), parse_constant=refuse)
     assert d == {"fault_injection": {"median_lead_to_exit_ms": None, "rate": 0.5},
                  "anticipation": [{"lead_s": None}, {"lead_s": None}]}
+
+
+def test_a_fused_fit_at_the_bottom_of_the_grid_is_a_valid_gate():
+    """The sweep caps θ_off at θ_on / 2; a fused θ of 0.05–0.20 (seen with gbm+logreg on the full corpus) must
+    give the same valid gate, not a refused yellow_offset."""
+    from intentgate.config import get_config
+    from intentgate.evaluate.anticipation import FusedFit
+
+    for theta in (0.05, 0.1, 0.2, 0.9):
+        g = get_config("v2b").with_gate(score="fused", **FusedFit(0.5, 1.0, theta, 0.3, 0.2).gate_changes()).gate
+        assert g.theta_on == theta and math.isclose(g.theta_off, max(theta - 0.1, theta / 2))

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from intentgate.config import (
+    PRESET_DESIGNS,
     ConfigFileError,
     GateConfig,
     get_config,
@@ -18,17 +19,20 @@ from intentgate.config import (
     write_config_file,
 )
 from intentgate.evaluate.anticipation import oof_track_set
+from intentgate.evaluate.config import SweepConfig
 from intentgate.evaluate.faults import trace_case
 from intentgate.evaluate.folds import FoldIntentModel, HeldOutError, fit_fold_models
 from intentgate.evaluate.metrics import interp_detection
 from intentgate.evaluate.operating import (
     DESIGNS,
+    GATE_FIT_FIELDS,
     CaseTrace,
     Design,
-    SceneTrace,
     Fitted,
     Point,
+    SceneTrace,
     Trace,
+    at_theta,
     choose_design,
     fit_design,
     select,
@@ -237,6 +241,24 @@ def test_fields_added_after_the_freeze_keep_every_preset_hash() -> None:
         dataclasses.replace(g, veto_lift="always")
     with pytest.raises(ValueError, match="finite"):
         dataclasses.replace(g, lam=float("nan"))
+
+
+def test_xg1_is_one_candidate_of_its_design_at_a_grid_threshold_and_is_frozen() -> None:
+    """The registered design of ours is exactly a candidate the rule could pick (nothing tuned by hand beside it),
+    its parent's unfitted fields are v2b's, and its hash is pinned (a changed field is a new preset)."""
+    xg1 = get_config("xg1")
+    design = DESIGNS[PRESET_DESIGNS["xg1"]]
+    fitted = {k: getattr(xg1.gate, k) for k in GATE_FIT_FIELDS}
+    cands = [at_theta(c, xg1.gate.theta_on) for c in design.candidates()]
+    assert any({k: getattr(c, k) for k in GATE_FIT_FIELDS} == fitted for c in cands)
+    assert any(math.isclose(t, xg1.gate.theta_on) for t in SweepConfig().grid())
+    v2b = get_config("v2b")
+    for f in dataclasses.fields(GateConfig):
+        if f.name not in (*GATE_FIT_FIELDS, "version"):
+            assert getattr(xg1.gate, f.name) == getattr(v2b.gate, f.name), f.name
+    assert xg1.serializer == v2b.serializer and xg1.forecast == v2b.forecast and xg1.planner == v2b.planner
+    assert xg1.content_hash() == "28cf14de30ae"
+    assert xg1.gate.lam == 0.0 and xg1.gate.excursion_rate == 2.0  # the fit: no intent weight (docs/spec.md §9)
 
 
 def test_main_case_decisions_do_not_depend_on_which_arms_and_configs_run_beside() -> None:

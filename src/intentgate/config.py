@@ -280,6 +280,21 @@ register_config(ExperimentConfig(name="v2c", gate=dataclasses.replace(GATE_V2B, 
 register_config(ExperimentConfig(name="v2d", gate=dataclasses.replace(GATE_V2B, version="v2d"),
                                  serializer=SerializerConfig(version=3)))
 
+# Ours, round 3 (docs/spec.md §9): the design the preregistered design rule chose (`intentgate gate select` over
+# the classical and gbm+logreg reports of the shared corpus, 2026-12-23: "excursion"), frozen with its classical
+# train-split fit (`intentgate gate calibrate --design excursion`, 299 train scenes, 22.5 nominal minutes:
+# 0.488 false triggers/min, gate before the exit in 668 of 668 clean cases). The fit put the intent weight λ at 0:
+# Red comes from the ego's own committed lateral rate ≥ 2 m/s held by s̄ (about five cycles at α 0.7), the
+# `uncertain` veto lifted for that excursion, and Red held for one committed horizon. Its gate's `version` is
+# the preset's name; `PRESET_DESIGNS` says which design it was fitted from.
+GATE_XG1 = dataclasses.replace(GATE_V2B, version="xg1", score="geo_d", veto_lift="crosses_lane", lam=0.0,
+                               fused_weight=1.0, min_confidence=0.0, excursion_rate=2.0, red_hold_cycles=10,
+                               theta_on=0.8, yellow_offset=0.1)
+register_config(ExperimentConfig(name="xg1", gate=GATE_XG1, serializer=SerializerConfig(version=1)))
+
+#: Presets of ours fitted from an operating-point design (`intentgate.evaluate.operating.DESIGNS`): name → design.
+PRESET_DESIGNS: dict[str, str] = {"xg1": "excursion"}
+
 
 #: Layout tag of a derived configuration file (`write_config_file`).
 CONFIG_FILE_FORMAT = "intentgate-config/1"

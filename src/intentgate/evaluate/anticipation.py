@@ -139,8 +139,11 @@ class FusedFit:
         """The fit chose no geometric weight and λ = 1: the fused score is then the full score itself."""
         return self.weight == 0.0 and self.lam == 1.0
 
-    def gate_changes(self) -> dict[str, float]:
-        return {"lam": self.lam, "fused_weight": self.weight, "theta_on": self.theta}
+    def gate_changes(self, yellow_offset: float = 0.10) -> dict[str, float]:
+        """The gate fields of the fit; θ_off as the sweep sets it (θ_on − ``yellow_offset``, capped at θ_on / 2),
+        so a θ the sweep chose at the bottom of its grid (0.05–0.20) stays a valid gate."""
+        return {"lam": self.lam, "fused_weight": self.weight, "theta_on": self.theta,
+                "yellow_offset": min(yellow_offset, self.theta / 2)}
 
 
 def fit_fused(train: TrackSet, val: TrackSet, base: ExperimentConfig, sc: SweepConfig, lams: Sequence[float],

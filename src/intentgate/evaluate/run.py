@@ -79,7 +79,7 @@ def _gate_specs(ec: EvalConfig, fused: FusedFit) -> list[GateSpec]:
                 continue
             ch: dict[str, Any] = {"score": v, "eligibility": e}
             if v == "fused":
-                ch.update(fused.gate_changes())
+                ch.update(fused.gate_changes(ec.sweep.yellow_offset))
             specs.append(GateSpec(ec.ablation_config, v, e, base.with_gate(**ch)))
     return specs
 
@@ -272,13 +272,14 @@ def operating_block(cases: Sequence[CaseResult], nominal: Sequence[SceneNominal]
 def round3_verdicts(points: Sequence[dict[str, Any]], main: Any, mfp: dict[str, Any],
                     crit: dict[str, Any]) -> list[dict[str, str]]:
     """B1–B4 from the measured values (thresholds from the registered round-3 file)."""
+    from ..config import PRESET_DESIGNS
     from ..config import get_config as _get
 
     design = crit["b3_design"]
     out: list[dict[str, str]] = []
     fam = None
     try:
-        fam = _get(design).gate.version
+        fam = PRESET_DESIGNS.get(design, _get(design).gate.version)
     except KeyError:
         pass
     held = next((p for p in points if p["calibrated_on"] == "train_folds" and p["config"] == fam), None)
@@ -520,7 +521,8 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     others[model.model_id] = {"rows": [asdict(r) for r in rows], "fused": asdict(fused)}
     timings["compare_models_s"] = time.perf_counter() - t
     # replays + open-loop scoring per data file
-    specs = run_specs(ec.configs, ec.ablation_config, ec.variants, ec.eligibilities, fused.gate_changes())
+    specs = run_specs(ec.configs, ec.ablation_config, ec.variants, ec.eligibilities,
+                      fused.gate_changes(ec.sweep.yellow_offset))
     gspecs = _gate_specs(ec, fused)
     wins: dict[str, list[tuple[float, str]]] = defaultdict(list)
     for sid, tt, lab in zip(tables.windows["scene_id"].tolist(), tables.windows["t"].tolist(),
