@@ -113,7 +113,9 @@ def test_doc_commands_run(shared_data: Path, tmp_path: Path) -> None:
         dst = root / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         if src.is_dir():
-            dst.symlink_to(src.resolve(), target_is_directory=True)
+            # copied, not linked: the readers do not follow a folder symlinked out of the data root
+            # (`rglob`, and the trust rule of docs/trust.md), so a linked source would silently give nothing
+            shutil.copytree(src, dst)
         else:
             shutil.copy(src, dst)
     work = tmp_path / "repo"
@@ -146,6 +148,51 @@ def test_doc_commands_run(shared_data: Path, tmp_path: Path) -> None:
             log.append(f"ran: {cmd}")
             ran += 1
     assert ran >= 3, "\n".join(log)
+
+
+#: The README is a product page (issue 28): at most this many lines; the lab notebook lives in docs/.
+MAX_README_LINES = 200
+_LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def _broken_links(page: Path, base: Path | None = None) -> list[str]:
+    """Relative links of ``page`` (resolved from ``base``, default its folder) whose file, or ``#anchor`` in a
+    Markdown file, does not exist."""
+    base = page.parent if base is None else base
+    bad = []
+    for target in _LINK.findall(page.read_text(encoding="utf-8")):
+        if re.match(r"[a-z]+:", target):
+            continue  # absolute URLs are not checked here
+        path, _, anchor = target.partition("#")
+        dest = (base / path).resolve() if path else page
+        if not dest.exists():
+            bad.append(target)
+        elif anchor and dest.suffix == ".md":
+            heads = re.findall(r"^#+ (.+)$", dest.read_text(encoding="utf-8"), re.M)
+            if anchor not in {_anchor(h) for h in heads}:
+                bad.append(target)
+    return bad
+
+
+def test_readme_is_short_and_its_doc_links_exist() -> None:
+    text = README.read_text(encoding="utf-8")
+    n = len(text.splitlines())
+    assert n <= MAX_README_LINES, f"README has {n} lines (at most {MAX_README_LINES}; move detail to docs/)"
+    named = set(re.findall(r"\bdocs/[\w./-]+\.md\b", text))
+    assert {"docs/results.md", "docs/models.md", "docs/evaluation.md"} <= named, sorted(named)
+    missing = sorted(d for d in named if not (REPO / d).is_file())
+    assert not missing, f"README names docs that do not exist: {missing}"
+    assert not _broken_links(README, REPO), _broken_links(README, REPO)
+
+
+@pytest.mark.parametrize("page", sorted((REPO / "docs").glob("*.md")), ids=lambda p: p.name)
+def test_docs_links_resolve(page: Path) -> None:
+    assert not _broken_links(page), f"{page.name}: broken links {_broken_links(page)}"
 
 
 def test_ci_runs_the_readme_set_up_and_test_commands() -> None:
