@@ -231,3 +231,28 @@ def test_ray_engine_reports_reader_failures_like_local(tmp_path: Path) -> None:
     assert ray.skipped == local.skipped and len(local.skipped) == 2
     assert all("\x1b" not in r and "\n" not in r and "Traceback" not in r for _, r in ray.skipped)
     assert (tmp_path / "l" / "windows.parquet").read_bytes() == (tmp_path / "r" / "windows.parquet").read_bytes()
+
+
+def test_discovery_follows_linked_folders_once_and_lists_only_regular_files(tmp_path):
+    """A data root made of symlinked folders is read (it was silently empty under `Path.rglob`); a link loop
+    ends; a named pipe or a link to a device is not a scene file."""
+    import os
+
+    from intentgate.data.readers import commonroad, scenarionet
+
+    real = tmp_path / "real" / "womd"
+    real.mkdir(parents=True)
+    (real / "a.pkl").write_bytes(b"x")
+    (real / "sub").mkdir()
+    (real / "sub" / "b.pkl").write_bytes(b"x")
+    os.mkfifo(real / "pipe.pkl")
+    os.symlink("/dev/zero", real / "zero.pkl")
+    root = tmp_path / "root"
+    (root / "scenarionet").mkdir(parents=True)
+    os.symlink(real, root / "scenarionet" / "womd")
+    os.symlink(root / "scenarionet", real / "sub" / "loop")  # a cycle through the links
+    found = scenarionet.discover(root)
+    assert sorted(os.path.basename(f) for f in found) == ["a.pkl", "b.pkl"]
+    (root / "commonroad").mkdir()
+    (root / "commonroad" / "dir.xml").mkdir()  # a folder named like a scene file
+    assert commonroad.discover(root) == []

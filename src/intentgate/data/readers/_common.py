@@ -3,12 +3,33 @@
 from __future__ import annotations
 
 import importlib
+import os
+from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 
 from ..config import CorpusConfig, SceneConfig
 from ..scene import Lane, Scene, SceneError, Track, resample_track
+
+
+def find_files(base: Path, suffix: str) -> list[str]:
+    """Regular files under ``base`` whose name ends in ``suffix``, sorted; folders linked into the data root are
+    followed (a user's data is often a tree of symlinks; `Path.rglob` does not follow them before Python 3.13),
+    each real folder once, so a link loop ends; special files (pipes, devices) are not listed."""
+    if not base.is_dir():
+        return []
+    out: list[str] = []
+    seen: set[str] = set()
+    for here, dirs, files in os.walk(base, followlinks=True):
+        real = os.path.realpath(here)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs.sort()
+        out.extend(os.path.join(here, f) for f in files if f.endswith(suffix) and os.path.isfile(os.path.join(here, f)))
+    return sorted(out)
 
 
 def require(module: str, package: str, path: str) -> ModuleType:

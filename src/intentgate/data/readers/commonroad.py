@@ -18,7 +18,7 @@ from ..budget import MapBudget, check_timeline, checked_file
 from ..config import CorpusConfig
 from ..scene import Lane, RoadLine, Scene, SceneError, grid, line_kind, resample_polyline
 from . import Reader, register_reader
-from ._common import build_track, check_ego, require
+from ._common import build_track, check_ego, find_files, require
 
 #: CommonRoad ObstacleType values → scene kinds. Any other type is reported and the obstacle skipped.
 TYPE_MAP: dict[str, str] = {
@@ -67,7 +67,7 @@ def count_known_notices() -> Iterator[_CountNotices]:
 
 def discover(root: Path) -> list[str]:
     base = Path(root) / "commonroad"
-    return sorted(str(p) for p in base.rglob("*.xml")) if base.is_dir() else []
+    return find_files(base, ".xml")
 
 
 def _states(ob: Any) -> list[Any]:

@@ -22,7 +22,7 @@ from ..budget import DEFAULT_BUDGET, MapBudget, ReaderBudget, check_timeline, re
 from ..config import CorpusConfig
 from ..scene import Lane, RoadLine, Scene, SceneError, Track, bound_lane_width, grid, line_kind, resample_polyline
 from . import Reader, register_reader
-from ._common import build_track, check_ego, crop_track, pseudo_ego_candidates
+from ._common import build_track, check_ego, crop_track, find_files, pseudo_ego_candidates
 
 #: ScenarioNet object types → scene kinds. Any other type is reported and the track skipped.
 TYPE_MAP: dict[str, str] = {
@@ -120,7 +120,7 @@ def parse_line_type(raw: str) -> str:
 
 def discover(root: Path) -> list[str]:
     base = Path(root) / "scenarionet"
-    return sorted(str(p) for p in base.rglob("*.pkl") if p.is_file()) if base.is_dir() else []
+    return find_files(base, ".pkl")
 
 
 def _size(state: dict[str, Any], key: str, valid: np.ndarray, default: float) -> float:
