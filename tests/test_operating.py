@@ -136,6 +136,57 @@ def test_the_calibration_rule_picks_the_known_threshold() -> None:
     assert not ok2 and p2.false_triggers_per_min == pytest.approx(2.0)
 
 
+def test_a_repair_lead_moves_the_known_threshold_down() -> None:
+    """Round 4: the drift exits 5 cycles after t0 (crossing from t0 on, so s̄ after k + 1 cycles is 1 − 0.7^(k+1)).
+    With a lead of L cycles the first Red must come by cycle k0 + 5 − L: θ ≤ 1 − 0.7^(6 − L), i.e. 0.832 for L 1,
+    0.760 for L 2, 0.657 for L 3; within the bound the rule takes the highest grid θ below: 0.80, 0.75, 0.65. Every
+    lead's points equal its own sweep, and lead 1 is round 3's measure."""
+    from intentgate.evaluate.operating import sweep_leads
+
+    geo = dataclasses.replace(get_config("v2b").gate, score="geometry_only", eligibility="pure")
+    scenes = [_burst_scene(10.0, 20, 2)]
+    cases = [_drift_case(i) for i in range(4)]
+    thetas = [round(0.05 * i, 2) for i in range(1, 41)]
+    many = sweep_leads(geo, cases, scenes, thetas, (1, 2, 3))
+    for lead, want in ((1, 0.80), (2, 0.75), (3, 0.65)):
+        assert many[lead] == sweep(geo, cases, scenes, thetas, min_lead=lead)
+        p, ok = select(many[lead])
+        assert ok and p.theta_on == want and p.gate_before_exit == 1.0, lead
+    assert many[1] == sweep(geo, cases, scenes, thetas)
+    with pytest.raises(ValueError, match="min_lead"):
+        sweep(geo, cases, scenes, thetas, min_lead=0)
+
+
+def test_round_four_verdicts_read_the_registered_lead(tmp_path: Path) -> None:
+    """C1/C2 take the held-out point of the registered design fitted at the round's lead, not round 3's."""
+    from intentgate.evaluate.config import Prereg4Config
+    from intentgate.evaluate.prereg import CRITERIA_ROUND4, register
+    from intentgate.evaluate.run import round3_verdicts
+
+    crit = register(tmp_path / "r4.json", Prereg4Config(), CRITERIA_ROUND4)
+    assert crit["min_lead_cycles"] == 2 and crit["b3_design"] == "xg2"
+
+    def pt(lead: int, fp: float, det: float) -> dict:
+        return {"calibrated_on": "train_folds", "config": PRESET_DESIGNS.get("xg2", "excursion"),
+                "min_lead_cycles": lead, "nominal_sources": {"a": 10.0, "b": 10.0, "c": 5.0, "d": 6.0},
+                "false_triggers_per_min": fp, "false_triggers_ci": [0.1, 0.6], "triggers": 9,
+                "nominal_minutes": 31.0, "gate_before_exit": det, "gate_before_exit_ci": [0.8, 0.9],
+                "clean_positive": 500}
+
+    class Main:
+        rows: list = []
+        results: dict = {}
+
+    mfp = {"difference_ci": [-0.1, 0.1], "positive_tracks": 301, "fp": 0.1, "detection_full": 0.4,
+           "detection_geometry": 0.4, "difference": 0.0}
+    v = {x["id"]: x for x in round3_verdicts([pt(1, 0.9, 0.1), pt(2, 0.3, 0.85)], Main(), mfp, crit,
+                                             CRITERIA_ROUND4)}
+    assert list(v) == ["C1", "C2", "C3", "C4"]
+    assert v["C1"]["verdict"] == "pass" and v["C2"]["verdict"] == "pass" and v["C3"]["verdict"] == "fail"
+    v1 = {x["id"]: x for x in round3_verdicts([pt(1, 0.3, 0.85)], Main(), mfp, crit, CRITERIA_ROUND4)}
+    assert v1["C1"]["verdict"] == "fail" and "not registered or not traced" in v1["C1"]["value"]
+
+
 def test_a_red_already_up_at_t0_or_a_red_control_is_not_a_clean_case() -> None:
     g = dataclasses.replace(get_config("v2b").gate, score="geometry_only", eligibility="pure", theta_on=0.5)
     early = _drift_case(0, k0=10)
@@ -243,11 +294,14 @@ def test_fields_added_after_the_freeze_keep_every_preset_hash() -> None:
         dataclasses.replace(g, lam=float("nan"))
 
 
-def test_xg1_is_one_candidate_of_its_design_at_a_grid_threshold_and_is_frozen() -> None:
-    """The registered design of ours is exactly a candidate the rule could pick (nothing tuned by hand beside it),
+@pytest.mark.parametrize("name, digest, rate, theta", [("xg1", "28cf14de30ae", 2.0, 0.8),
+                                                        ("xg2", "cd9047953f6b", 3.0, 0.5)])
+def test_our_designs_are_candidates_of_their_design_at_a_grid_threshold_and_are_frozen(
+        name: str, digest: str, rate: float, theta: float) -> None:
+    """A registered design of ours is exactly a candidate the rule could pick (nothing tuned by hand beside it),
     its parent's unfitted fields are v2b's, and its hash is pinned (a changed field is a new preset)."""
-    xg1 = get_config("xg1")
-    design = DESIGNS[PRESET_DESIGNS["xg1"]]
+    xg1 = get_config(name)
+    design = DESIGNS[PRESET_DESIGNS[name]]
     fitted = {k: getattr(xg1.gate, k) for k in GATE_FIT_FIELDS}
     cands = [at_theta(c, xg1.gate.theta_on) for c in design.candidates()]
     assert any({k: getattr(c, k) for k in GATE_FIT_FIELDS} == fitted for c in cands)
@@ -257,8 +311,9 @@ def test_xg1_is_one_candidate_of_its_design_at_a_grid_threshold_and_is_frozen() 
         if f.name not in (*GATE_FIT_FIELDS, "version"):
             assert getattr(xg1.gate, f.name) == getattr(v2b.gate, f.name), f.name
     assert xg1.serializer == v2b.serializer and xg1.forecast == v2b.forecast and xg1.planner == v2b.planner
-    assert xg1.content_hash() == "28cf14de30ae"
-    assert xg1.gate.lam == 0.0 and xg1.gate.excursion_rate == 2.0  # the fit: no intent weight (docs/spec.md §9)
+    assert xg1.content_hash() == digest
+    assert xg1.gate.lam == 0.0 and xg1.gate.excursion_rate == rate and xg1.gate.theta_on == theta  # the fits
+
 
 
 def test_main_case_decisions_do_not_depend_on_which_arms_and_configs_run_beside() -> None:
@@ -351,3 +406,19 @@ def test_the_design_rule_needs_every_model_within_the_bound_and_prefers_the_simp
     assert choose_design(none).qualified == () and choose_design(none).winner == "excursion"  # mean 1.275
     rows = {r["design"]: r for r in choose_design(fits).table()}
     assert rows["excursion"]["winner"] and rows["fused_lift"]["b"]["within_bound"] is False
+
+
+def test_xg2_repairs_the_main_case_and_xg1_does_not_with_every_cheap_model() -> None:
+    """Round 4's design repairs the main case, round 3's gates one cycle before the exit and does not (the finding
+    behind round 4); with λ 0 neither reads the intent model, so the gate cycle is the same under every model."""
+    case = build_case("main-case")
+    cycles = {}
+    for m in ("heuristic", "classical"):
+        exp = run_experiment(case, [get_config("xg1"), get_config("xg2")], create_model(m), replays=1,
+                             arms=["baseline", "full"])
+        rows = {(r.config, r.arm): r for r in exp.rows}
+        assert rows[("xg2", "baseline")].exits == 1 and rows[("xg1", "baseline")].exits == 1
+        assert rows[("xg2", "full")].exits == 0 and rows[("xg2", "full")].repaired, m
+        assert rows[("xg1", "full")].exits == 1 and not rows[("xg1", "full")].repaired, m
+        cycles[m] = (rows[("xg1", "full")].gate_cycle, rows[("xg2", "full")].gate_cycle)
+    assert cycles["heuristic"] == cycles["classical"]

@@ -65,11 +65,11 @@ def test_cli_contract(tmp_path, capsys):
             "triggers", "triggers_per_min", "yellow_frac", "red_frac", "deadline_misses", "cycles",
             "model_calls", "model_fallbacks", "model_fallback_rate",  # per-row intent fallbacks (replay/cli.py)
             "gate_after_t0_ms", "compute_ms"}  # the decision and its compute, apart
-    assert len(r["rows"]) == 16 and all(set(row) == keys for row in r["rows"])  # v1, v2a, v2b, xg1 × 4 arms
-    assert {row["config"] for row in r["rows"]} == {"v1", "v2a", "v2b", "xg1"}
+    assert len(r["rows"]) == 20 and all(set(row) == keys for row in r["rows"])  # v1, v2a, v2b, xg1, xg2 × 4 arms
+    assert {row["config"] for row in r["rows"]} == {"v1", "v2a", "v2b", "xg1", "xg2"}
     assert (tmp_path / "figs" / "timeline.png").stat().st_size > 10_000
     assert (tmp_path / "figs" / "birdseye.png").stat().st_size > 10_000
-    assert len(list((tmp_path / "figs" / "logs").glob("*.jsonl"))) == 32
+    assert len(list((tmp_path / "figs" / "logs").glob("*.jsonl"))) == 40
     assert "latency after t0" in capsys.readouterr().out
 
 

@@ -292,8 +292,17 @@ GATE_XG1 = dataclasses.replace(GATE_V2B, version="xg1", score="geo_d", veto_lift
                                theta_on=0.8, yellow_offset=0.1)
 register_config(ExperimentConfig(name="xg1", gate=GATE_XG1, serializer=SerializerConfig(version=1)))
 
+# Ours, round 4 (docs/spec.md §9): round 3's rule with a clean case counted only when its first Red leads the
+# Baseline's exit by at least 2 cycles (`Prereg4Config`: xg1's Red came one cycle before the exit, too late to repair
+# the main case). `intentgate gate select --round 4` over the same two reports chose "excursion" again; its classical
+# train-split fit (`gate calibrate --design excursion --min-lead 2`, 299 train scenes, 22.5 nominal minutes):
+# 0.400 false triggers/min, gated 2 cycles before the exit in 643 of 668 clean cases (0.963). λ is 0 again: a faster
+# excursion (3 m/s) and a lower θ_on (0.5: three excursion cycles) instead of 2 m/s and five cycles.
+GATE_XG2 = dataclasses.replace(GATE_XG1, version="xg2", excursion_rate=3.0, theta_on=0.5)
+register_config(ExperimentConfig(name="xg2", gate=GATE_XG2, serializer=SerializerConfig(version=1)))
+
 #: Presets of ours fitted from an operating-point design (`intentgate.evaluate.operating.DESIGNS`): name → design.
-PRESET_DESIGNS: dict[str, str] = {"xg1": "excursion"}
+PRESET_DESIGNS: dict[str, str] = {"xg1": "excursion", "xg2": "excursion"}
 
 
 #: Layout tag of a derived configuration file (`write_config_file`).

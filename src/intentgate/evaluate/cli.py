@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="scenes the rule sees: the corpus's train split, or every traced scene")
     c.add_argument("--max-fp", type=float, default=None, help="false triggers per minute the rule allows "
                                                                  "(default: 0.5, the B1 bound)")
+    c.add_argument("--min-lead", type=int, default=1,
+                   help="a clean case counts as gated when its first Red leads the Baseline's exit by at least this "
+                        "many cycles (round 3: 1; round 4: 2) (default: %(default)s)")
     c.add_argument("--name", default=None, help="name of the derived config (default: DESIGN@MODEL-HASH)")
     c.add_argument("--out", required=True, help="config file to write (.json)")
     c.set_defaults(func=_calibrate)
@@ -51,6 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                        "each report (one per model) and name the winner")
     s.add_argument("--report", action="append", required=True,
                    help="report folder holding traces.json.gz; give it once per model (classical, gbm+logreg)")
+    s.add_argument("--round", type=int, default=3, choices=(3, 4),
+                   help="which preregistered rule: 3 (gate before the exit) or 4 (at least 2 cycles before it) "
+                        "(default: %(default)s)")
     s.add_argument("--json", default=None, help="write the rule's table and winner here")
     s.set_defaults(func=_select)
 
@@ -103,13 +109,16 @@ def _calibrate(args: argparse.Namespace) -> int:
     if not str(args.out).endswith(".json"):
         print("intentgate: error: --out must name a .json file", file=sys.stderr)
         return 2
+    if args.min_lead < 1:
+        print(f"intentgate: error: --min-lead must be at least 1 cycle, got {args.min_lead}", file=sys.stderr)
+        return 2
     try:
         blob = read_traces(Path(args.report) / TRACES_FILE)
     except ValueError as exc:
         print(f"intentgate: error: {exc}", file=sys.stderr)
         return 2
     try:
-        f, fit_on = fit_traces(blob, args.design, args.scenes, max_fp)
+        f, fit_on = fit_traces(blob, args.design, args.scenes, max_fp, args.min_lead)
     except ValueError as exc:
         print(f"intentgate: error: {args.report}: {exc}", file=sys.stderr)
         return 2
@@ -123,7 +132,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     card = {"parent": "v2b", "parent_hash": parent.content_hash(), "design": args.design,
             "design_description": d.description, "model": blob["model"], "scored_by": blob["scored_by"],
             "intent_eval": blob["intent_eval"], "corpus_hash": blob["corpus_hash"], "traces_hash": blob["hash"],
-            "rule": RULE.format(max_fp_per_min=max_fp), "scenes": args.scenes, "fit_scenes": len(fit_on),
+            "rule": RULE.format(max_fp_per_min=max_fp), "min_lead_cycles": args.min_lead, "scenes": args.scenes,
+            "fit_scenes": len(fit_on),
             "within_bound": f.within_bound,
             "fit": {"false_triggers_per_min": round(f.train.false_triggers_per_min, 4),
                     "nominal_minutes": f.train.nominal_minutes, "clean_positive": f.train.clean_positive,
@@ -145,7 +155,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _select(args: argparse.Namespace) -> int:
     from ..replay.harness import write_json_atomic
-    from .config import Prereg3Config
+    from .config import Prereg3Config, Prereg4Config
     from .operating import DESIGN_PARSIMONY, choose_design, fit_traces
     from .run import TRACES_FILE, read_traces
 
@@ -164,7 +174,9 @@ def _select(args: argparse.Namespace) -> int:
     if len(corpora) > 1:
         print(f"intentgate: error: the reports were run on different corpora ({sorted(corpora)})", file=sys.stderr)
         return 2
-    fits = {d: {m: fit_traces(b, d, "train")[0] for m, b in blobs.items()} for d in DESIGN_PARSIMONY}
+    reg: Prereg3Config | Prereg4Config = Prereg3Config() if args.round == 3 else Prereg4Config()
+    lead = getattr(reg, "min_lead_cycles", 1)
+    fits = {d: {m: fit_traces(b, d, "train", min_lead=lead)[0] for m, b in blobs.items()} for d in DESIGN_PARSIMONY}
     choice = choose_design(fits)
     table = choice.table()
     for row in table:
@@ -172,10 +184,11 @@ def _select(args: argparse.Namespace) -> int:
                         for m in blobs)
         print(f"{row['design']:<11} {'qualifies' if row['qualifies'] else 'no':<9} "
               f"{'WINNER' if row['winner'] else '':<6} {per}")
-    print(f"winner: {choice.winner} (rule: {Prereg3Config().design_rule})")
+    print(f"winner: {choice.winner} (round {args.round}, registered as {reg.b3_design}; rule: {reg.design_rule})")
     if args.json:
         write_json_atomic(Path(args.json), {
-            "rule": Prereg3Config().design_rule, "prereg_round3_hash": Prereg3Config().content_hash(),
+            "round": args.round, "rule": reg.design_rule, f"prereg_round{args.round}_hash": reg.content_hash(),
+            "min_lead_cycles": lead, "registers_as": reg.b3_design,
             "winner": choice.winner, "qualified": list(choice.qualified), "designs": table,
             "reports": {m: {"traces_hash": b["hash"], "corpus_hash": b["corpus_hash"], "scored_by": b["scored_by"],
                             "intent_eval": b["intent_eval"]} for m, b in blobs.items()}})

@@ -286,14 +286,27 @@ def raise_grid(s_bar: np.ndarray, eligible: np.ndarray, theta_on: np.ndarray, th
 
 
 def sweep(gate: GateConfig, cases: Sequence[CaseTrace], scenes: Sequence[SceneTrace],
-          thetas: Sequence[float], dt: float = 0.1) -> list[Point]:
-    """The gate at each θ_on of ``thetas`` (θ_off = θ_on − yellow_offset, capped at θ_on / 2) over the traces."""
+          thetas: Sequence[float], dt: float = 0.1, min_lead: int = 1) -> list[Point]:
+    """The gate at each θ_on of ``thetas`` (θ_off = θ_on − yellow_offset, capped at θ_on / 2) over the traces.
+
+    A clean positive case counts as gated before the exit when its first Red comes at least ``min_lead`` cycles
+    before the Baseline's exit cycle (1: any cycle before it; round 4 asks 2, the lead the main case's repair
+    needs)."""
+    return sweep_leads(gate, cases, scenes, thetas, (min_lead,), dt)[min_lead]
+
+
+def sweep_leads(gate: GateConfig, cases: Sequence[CaseTrace], scenes: Sequence[SceneTrace],
+                thetas: Sequence[float], leads: Sequence[int], dt: float = 0.1) -> dict[int, list[Point]]:
+    """`sweep` for several ``leads`` at once (one smoothing pass; each lead's points identical to its own sweep)."""
+    leads = tuple(dict.fromkeys(int(x) for x in leads))
+    if not leads or min(leads) < 1:
+        raise ValueError(f"min_lead must be at least 1 cycle, got {leads}")
     per: dict[str, dict[str, Any]] = {}
 
     def slot(sid: str, src: str) -> dict[str, Any]:
         return per.setdefault(sid, {"source": src, "cyc": 0, "trig": np.zeros(len(thetas), np.int64),
                                     "clean": np.zeros(len(thetas), np.int64), "pos": np.zeros(len(thetas), np.int64),
-                                    "det": np.zeros(len(thetas), np.int64)})
+                                    "det": {ld: np.zeros(len(thetas), np.int64) for ld in leads}})
 
     th_on = np.asarray(thetas, np.float64)
     th_off = np.array([theta_off_of(t, gate) for t in thetas])
@@ -315,19 +328,23 @@ def sweep(gate: GateConfig, cases: Sequence[CaseTrace], scenes: Sequence[SceneTr
         d["clean"] += clean
         if ct.exit_cycle is not None:
             d["pos"] += clean
-            d["det"] += clean & has & (first < ct.exit_cycle)
-    points = []
-    for i, th in enumerate(thetas):
-        aggs = tuple(SceneAgg(sid, d["source"], int(d["cyc"]), int(d["trig"][i]), int(d["clean"][i]),
-                              int(d["pos"][i]), int(d["det"][i])) for sid, d in sorted(per.items()))
-        cyc = sum(a.nominal_cycles for a in aggs)
-        trig = sum(a.triggers for a in aggs)
-        pos = sum(a.clean_positive for a in aggs)
-        minutes = cyc * dt / 60.0
-        points.append(Point(float(th), theta_off_of(th, gate), trig / minutes if minutes else math.inf,
-                            round(minutes, 4), trig, sum(a.clean for a in aggs), pos,
-                            sum(a.gated_before_exit for a in aggs) / pos if pos else 0.0, aggs))
-    return points
+            for ld in leads:
+                d["det"][ld] += clean & has & (first <= ct.exit_cycle - ld)
+    out: dict[int, list[Point]] = {}
+    for ld in leads:
+        points = []
+        for i, th in enumerate(thetas):
+            aggs = tuple(SceneAgg(sid, d["source"], int(d["cyc"]), int(d["trig"][i]), int(d["clean"][i]),
+                                  int(d["pos"][i]), int(d["det"][ld][i])) for sid, d in sorted(per.items()))
+            cyc = sum(a.nominal_cycles for a in aggs)
+            trig = sum(a.triggers for a in aggs)
+            pos = sum(a.clean_positive for a in aggs)
+            minutes = cyc * dt / 60.0
+            points.append(Point(float(th), theta_off_of(th, gate), trig / minutes if minutes else math.inf,
+                                round(minutes, 4), trig, sum(a.clean for a in aggs), pos,
+                                sum(a.gated_before_exit for a in aggs) / pos if pos else 0.0, aggs))
+        out[ld] = points
+    return out
 
 
 def bootstrap_ci(aggs: Sequence[SceneAgg], draws: int = 2000, seed: int = 0,
@@ -472,19 +489,54 @@ def _point_json(p: Point, gate: GateConfig, design: str, model: str, calibrated_
             "triggers": p.triggers, "nominal_minutes": p.nominal_minutes, "nominal_sources": p.minutes_by_source(),
             "clean_cases": p.clean_cases, "clean_positive": p.clean_positive,
             "gate_before_exit": round(p.gate_before_exit, 4), "gate_before_exit_ci": list(dci),
-            "selected": selected, "gate_hash": gate.content_hash()}
+            "selected": selected, "gate_hash": gate.content_hash(), "min_lead_cycles": 1}
+
+
+def heldout_point(curves: Sequence[tuple[GateConfig, Sequence[Point]]], cases: Sequence[CaseTrace],
+                  scenes: Sequence[SceneTrace], scene_fold: dict[str, int], design: Design, model: str,
+                  min_lead: int = 1) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """A design calibrated out of fold: for each fold, `fit_design` on the other folds' scenes (``curves``: the
+    design's candidates swept with the same ``min_lead``), that gate scored on the fold's own scenes; the held-out
+    aggregates of all folds pooled. Returns the pooled point's JSON (``calibrated_on`` "train_folds") and the
+    per-fold fits."""
+    all_scenes = frozenset({c.scene_id for c in cases} | {s.scene_id for s in scenes})
+    folds = sorted(set(scene_fold.get(s, 0) for s in all_scenes))
+    held: list[SceneAgg] = []
+    per_fold: list[dict[str, Any]] = []
+    for k in folds:
+        test = frozenset(s for s in all_scenes if scene_fold.get(s, 0) == k)
+        f = fit_design(curves, all_scenes - test, design.name)
+        gk = f.gate
+        hp = sweep(gk, [c for c in cases if c.scene_id in test], [s for s in scenes if s.scene_id in test],
+                   [gk.theta_on], min_lead=min_lead)[0]
+        held.extend(hp.scenes)
+        per_fold.append({"fold": k, "gate": _gate_json(gk), "train_fp_per_min": round(
+            f.train.false_triggers_per_min, 4), "train_gate_before_exit": round(f.train.gate_before_exit, 4),
+            "within_bound": f.within_bound, "heldout_scenes": len(test)})
+    pooled = _pool(held, math.nan, math.nan)
+    rep = per_fold[0]["gate"]
+    p_json = _point_json(pooled, at_theta(dataclasses.replace(design.base, **{
+        k: v for k, v in rep.items() if k not in ("theta_on", "yellow_offset")}), rep["theta_on"]), design.name,
+        model, "train_folds", True)
+    p_json["theta_on"] = [pf["gate"]["theta_on"] for pf in per_fold]
+    p_json["theta_off"] = [round(pf["gate"]["theta_on"] - pf["gate"]["yellow_offset"], 6) for pf in per_fold]
+    p_json["min_lead_cycles"] = min_lead
+    return p_json, per_fold
 
 
 def operating_points(cases: Sequence[CaseTrace], scenes: Sequence[SceneTrace], scene_fold: dict[str, int],
                      model: str, thetas: Sequence[float], paper: dict[str, GateConfig],
-                     designs: dict[str, Design] | None = None, curve_draws: int = 200) -> dict[str, Any]:
+                     designs: dict[str, Design] | None = None, curve_draws: int = 200,
+                     leads: Sequence[int] = ()) -> dict[str, Any]:
     """The operating curve, the paper's points and each design calibrated out of fold.
 
     Every design × candidate is swept over ``thetas`` on every traced scene (the curve; each scene is scored by
     its held-out fold's model when the run is out of fold). Calibrated points: for each fold, `fit_design` on the
     other folds' scenes, then that gate on the fold's own scenes; the held-out aggregates of all folds pooled.
     ``scene_fold`` maps scenes to folds (empty: one pseudo-fold per scene is not made — every scene is then
-    fitted and scored in sample, and the points say so).
+    fitted and scored in sample, and the points say so). ``leads``: further detection leads (cycles before the
+    exit, `sweep`) at which each design is also calibrated out of fold (round 4: 2); those held-out points carry
+    ``min_lead_cycles``, the others 1.
     """
     designs = DESIGNS if designs is None else designs
     all_scenes = frozenset({c.scene_id for c in cases} | {s.scene_id for s in scenes})
@@ -495,31 +547,19 @@ def operating_points(cases: Sequence[CaseTrace], scenes: Sequence[SceneTrace], s
         pts = sweep(g, cases, scenes, [g.theta_on])
         out.append(_point_json(pts[0], g, name, model, "paper", False))
     for dname, d in designs.items():
-        curves = [(g, sweep(g, cases, scenes, thetas)) for g in d.candidates()]
+        by_lead = [(g, sweep_leads(g, cases, scenes, thetas, (1, *leads))) for g in d.candidates()]
+        curves = [(g, pl[1]) for g, pl in by_lead]
         for g, pts in curves:
             for p in pts:
                 out.append(_point_json(p, at_theta(g, p.theta_on), dname, model, "curve", False, curve_draws))
-        held: list[SceneAgg] = []
         per_fold: list[dict[str, Any]] = []
         if folds:
-            for k in folds:
-                test = frozenset(s for s in all_scenes if scene_fold.get(s, 0) == k)
-                f = fit_design(curves, all_scenes - test, dname)
-                gk = f.gate
-                hp = sweep(gk, [c for c in cases if c.scene_id in test], [s for s in scenes if s.scene_id in test],
-                           [gk.theta_on])[0]
-                held.extend(hp.scenes)
-                per_fold.append({"fold": k, "gate": _gate_json(gk), "train_fp_per_min": round(
-                    f.train.false_triggers_per_min, 4), "train_gate_before_exit": round(f.train.gate_before_exit, 4),
-                    "within_bound": f.within_bound, "heldout_scenes": len(test)})
-            pooled = _pool(held, math.nan, math.nan)
-            rep = per_fold[0]["gate"]
-            p_json = _point_json(pooled, at_theta(dataclasses.replace(d.base, **{
-                k: v for k, v in rep.items() if k not in ("theta_on", "yellow_offset")}), rep["theta_on"]), dname,
-                model, "train_folds", True)
-            p_json["theta_on"] = [pf["gate"]["theta_on"] for pf in per_fold]
-            p_json["theta_off"] = [round(pf["gate"]["theta_on"] - pf["gate"]["yellow_offset"], 6) for pf in per_fold]
+            p_json, per_fold = heldout_point(curves, cases, scenes, scene_fold, d, model)
             out.append(p_json)
+            for ld in leads:
+                if ld != 1:
+                    out.append(heldout_point([(g, pl[ld]) for g, pl in by_lead], cases, scenes, scene_fold, d, model,
+                                             ld)[0])
         fitted[dname] = {"description": d.description, "folds": per_fold,
                          "all_scenes": _gate_json(fit_design(curves, all_scenes, dname).gate)}
     return {"points": out, "designs": fitted}
@@ -541,9 +581,10 @@ DESIGN_PARSIMONY = ("v2b", "veto_post", "geo_d", "excursion", "fused_lift")
 
 
 def fit_traces(blob: dict[str, Any], design: str, scenes: str = "train",
-               max_fp_per_min: float = MAX_FP_PER_MIN) -> tuple[Fitted, frozenset[str]]:
+               max_fp_per_min: float = MAX_FP_PER_MIN, min_lead: int = 1) -> tuple[Fitted, frozenset[str]]:
     """`fit_design` of ``design`` on a report's traces (`run.read_traces`), on its ``scenes`` ("train": the
-    corpus's train split; "all": every traced scene); returns the fit and the scenes it saw."""
+    corpus's train split; "all": every traced scene), detection counted ``min_lead`` cycles before the exit
+    (`sweep`); returns the fit and the scenes it saw."""
     from .config import SweepConfig
 
     if design not in DESIGNS:
@@ -556,7 +597,7 @@ def fit_traces(blob: dict[str, Any], design: str, scenes: str = "train",
     if not fit_on:
         raise ValueError(f"no traced {scenes} scenes to calibrate on")
     d = DESIGNS[design]
-    curves = [(g, sweep(g, cases, traced, SweepConfig().grid())) for g in d.candidates()]
+    curves = [(g, sweep(g, cases, traced, SweepConfig().grid(), min_lead=min_lead)) for g in d.candidates()]
     return fit_design(curves, fit_on, design, max_fp_per_min), fit_on
 
 

@@ -40,6 +40,19 @@ CRITERIA_ROUND3: dict[str, str] = {
 }
 
 
+#: Round 4 (round 3 with a repair lead, docs/spec.md §9): registered in its own file; ids C1–C4.
+CRITERIA_ROUND4: dict[str, str] = {
+    "C1": "held-out false triggers (design {b3_design}, thresholds fitted on training folds with a "
+          "{min_lead_cycles}-cycle lead) <= {b1_max_triggers_per_min}/min on >= {b1_min_minutes} nominal minutes "
+          "from >= {b1_min_sources} sources",
+    "C2": "held-out clean-case gate at least {min_lead_cycles} cycles before the exit (design {b3_design}) >= "
+          "{b2_min_gate_before_exit}",
+    "C3": "main case under {b3_design}: Baseline exits, Intent Only and Full 0/10 and repaired, with this model",
+    "C4": "Full vs Geometry Only detection at matched FP with a 95 % interval, on >= {b4_min_positive_tracks} "
+          "positive tracks (descriptive beyond the count)",
+}
+
+
 class PreregError(ValueError):
     """The preregistration file was edited after registration or disagrees with the code."""
 

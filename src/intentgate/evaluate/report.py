@@ -260,7 +260,9 @@ def _operating_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
         th = q["theta_on"]
         th_s = f"{th:g}" if not isinstance(th, list) else ", ".join(f"{t:g}" for t in th)
         (f0, f1), (d0, d1) = q["false_triggers_ci"], q["gate_before_exit_ci"]
-        rows.append([q["config"], q["calibrated_on"], th_s, f"{q['false_triggers_per_min']:.2f} ({f0:.2f}–{f1:.2f})",
+        lead = q.get("min_lead_cycles", 1)
+        rows.append([q["config"] + (f" (lead ≥ {lead} cycles)" if lead > 1 else ""), q["calibrated_on"], th_s,
+                     f"{q['false_triggers_per_min']:.2f} ({f0:.2f}–{f1:.2f})",
                      f"{q['nominal_minutes']:.1f}", len(q["nominal_sources"]),
                      f"{q['gate_before_exit']:.3f} ({d0:.3f}–{d1:.3f})", q["clean_positive"]])
     B.append(("table", ["design", "thresholds from", "θ_on (per fold)", "false triggers/min (95 %)", "nominal min",
@@ -271,10 +273,14 @@ def _operating_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
                        f"{m['detection_full']:.3f} and Geometry Only {m['detection_geometry']:.3f} of "
                        f"{m['positive_tracks']} positive tracks (difference {m['difference']:+.3f}, 95 % {lo} to {hi}, "
                        "each interpolated along its own θ sweep at the same FP)."))
-    r3 = ev.extra.get("prereg_round3", [])
-    if r3:
-        B.append(("table", ["id", "criterion", "value", "verdict"],
-                  [[v["id"], v["criterion"], v["value"], v["verdict"]] for v in r3]))
+    for key, what in (("prereg_round3", "Round 3 (preregistered before the held-out run)"),
+                      ("prereg_round4", "Round 4 (round 3 with a 2-cycle repair lead; registered after round 3's "
+                                        "figures on the shared corpus were read: confirmatory on other scenes only)")):
+        rv = ev.extra.get(key, [])
+        if rv:
+            B.append(("p", what + ":"))
+            B.append(("table", ["id", "criterion", "value", "verdict"],
+                      [[v["id"], v["criterion"], v["value"], v["verdict"]] for v in rv]))
     with (figdir.parent / "operating_points.csv").open("w", newline="") as fh:
         keys = [k for k in pts[0] if k != "nominal_sources"] if pts else []
         w = csv.writer(fh)

@@ -20,13 +20,13 @@ from ..config import config_names, content_hash, get_config
 from ..data.config import CorpusConfig
 from .anticipation import AnticipationRow, FusedFit, anticipation_table, fit_fused, track_set
 from .cases import Skipped
-from .config import PRIMARY_ARM, PRIMARY_CONFIG, EvalConfig, Prereg3Config, PreregConfig
+from .config import PRIMARY_ARM, PRIMARY_CONFIG, EvalConfig, Prereg3Config, Prereg4Config, PreregConfig
 from .corpus import check_config, interactions_by_scene, read_corpus, resolve_data_root, work_items
 from .engine import RUNNERS, EvalJob, ItemOutput
 from .faults import GATE_FREE, CaseResult, red_at_t0, run_specs
 from .metrics import SweepPoint, median_or_none, rate
 from .nominal import GateSpec, SceneNominal, Trigger
-from .prereg import CRITERIA, CRITERIA_ROUND3, keep_failures, register
+from .prereg import CRITERIA, CRITERIA_ROUND3, CRITERIA_ROUND4, keep_failures, register
 
 MODEL_KWARG: dict[str, str] = {"lm": "adapter", "classical": "path"}  # how --adapter reaches each model
 
@@ -67,7 +67,8 @@ class Evaluation:
                 **({"evaluation": self.extra["evaluation"]} if "evaluation" in self.extra else {}),
                 **({"operating_points": self.extra["operating"]["points"]} if "operating" in self.extra else {}),
                 **({"matched_fp": self.extra["matched_fp"]} if "matched_fp" in self.extra else {}),
-                **({"prereg_round3": self.extra["prereg_round3"]} if "prereg_round3" in self.extra else {})}
+                **({"prereg_round3": self.extra["prereg_round3"]} if "prereg_round3" in self.extra else {}),
+                **({"prereg_round4": self.extra["prereg_round4"]} if "prereg_round4" in self.extra else {})}
 
 
 def _gate_specs(ec: EvalConfig, fused: FusedFit) -> list[GateSpec]:
@@ -252,7 +253,7 @@ def read_traces(path: Path) -> dict[str, Any]:
 
 
 def operating_block(cases: Sequence[CaseResult], nominal: Sequence[SceneNominal], fold_set: Any, model_id: str,
-                    ec: EvalConfig) -> dict[str, Any]:
+                    ec: EvalConfig, leads: Sequence[int] = ()) -> dict[str, Any]:
     """`operating.operating_points` over the traced cases and scenes (scene folds from ``fold_set``; without one,
     `intent cv`'s folds over the traced scenes, so the thresholds are still fitted off the scenes they score)."""
     from ..intent.classical import group_folds
@@ -266,15 +267,20 @@ def operating_block(cases: Sequence[CaseResult], nominal: Sequence[SceneNominal]
         scenes = sorted({c.scene_id for c in ctr} | {s.scene_id for s in strc})
         scene_fold = {s: k for k, g in enumerate(group_folds(scenes, "scene")) for s in g} if len(scenes) > 1 else {}
     paper = {c: get_config(c).gate for c in ec.configs}
-    return operating_points(ctr, strc, scene_fold, model_id, ec.sweep.grid(), paper)
+    return operating_points(ctr, strc, scene_fold, model_id, ec.sweep.grid(), paper, leads=leads)
 
 
 def round3_verdicts(points: Sequence[dict[str, Any]], main: Any, mfp: dict[str, Any],
-                    crit: dict[str, Any]) -> list[dict[str, str]]:
-    """B1–B4 from the measured values (thresholds from the registered round-3 file)."""
+                    crit: dict[str, Any], criteria: dict[str, str] | None = None) -> list[dict[str, str]]:
+    """B1–B4 (round 3) or, with ``criteria`` `CRITERIA_ROUND4`, C1–C4 (round 4) from the measured values
+    (thresholds from the registered file; the held-out point is the registered design's, fitted with the round's
+    lead, ``crit["min_lead_cycles"]``, 1 for round 3)."""
     from ..config import PRESET_DESIGNS
     from ..config import get_config as _get
 
+    criteria = CRITERIA_ROUND3 if criteria is None else criteria
+    i1, i2, i3, i4 = criteria
+    lead = int(crit.get("min_lead_cycles", 1))
     design = crit["b3_design"]
     out: list[dict[str, str]] = []
     fam = None
@@ -282,39 +288,40 @@ def round3_verdicts(points: Sequence[dict[str, Any]], main: Any, mfp: dict[str, 
         fam = PRESET_DESIGNS.get(design, _get(design).gate.version)
     except KeyError:
         pass
-    held = next((p for p in points if p["calibrated_on"] == "train_folds" and p["config"] == fam), None)
+    held = next((p for p in points if p["calibrated_on"] == "train_folds" and p["config"] == fam
+                 and p.get("min_lead_cycles", 1) == lead), None)
     if held is None:
-        for bid in ("B1", "B2"):
-            out.append({"id": bid, "criterion": CRITERIA_ROUND3[bid].format(**crit),
+        for bid in (i1, i2):
+            out.append({"id": bid, "criterion": criteria[bid].format(**crit),
                         "value": f"design {design} not registered or not traced", "verdict": "fail"})
     else:
         n_src = sum(1 for v in held["nominal_sources"].values() if v > 0)
         ok1 = (held["false_triggers_per_min"] <= crit["b1_max_triggers_per_min"]
                and held["nominal_minutes"] >= crit["b1_min_minutes"] and n_src >= crit["b1_min_sources"])
         lo, hi = held["false_triggers_ci"]
-        out.append({"id": "B1", "criterion": CRITERIA_ROUND3["B1"].format(**crit),
+        out.append({"id": i1, "criterion": criteria[i1].format(**crit),
                     "value": f"{held['false_triggers_per_min']:.3f}/min (95 % {lo:.3f}–{hi:.3f}; {held['triggers']} "
                              f"triggers in {held['nominal_minutes']:.1f} min from {n_src} sources)",
                     "verdict": "pass" if ok1 else "fail"})
         lo, hi = held["gate_before_exit_ci"]
         ok2 = held["gate_before_exit"] >= crit["b2_min_gate_before_exit"]
-        out.append({"id": "B2", "criterion": CRITERIA_ROUND3["B2"].format(**crit),
+        out.append({"id": i2, "criterion": criteria[i2].format(**crit),
                     "value": f"{held['gate_before_exit']:.3f} (95 % {lo:.3f}–{hi:.3f}) of {held['clean_positive']} "
                              f"clean cases", "verdict": "pass" if ok2 else "fail"})
     rows = {(r.config, r.arm): r for r in main.rows}
     b, io, fu = rows.get((design, "baseline")), rows.get((design, "intent_only")), rows.get((design, "full"))
     if b is None or io is None or fu is None:
-        out.append({"id": "B3", "criterion": CRITERIA_ROUND3["B3"].format(**crit),
+        out.append({"id": i3, "criterion": criteria[i3].format(**crit),
                     "value": f"design {design} not in the main case", "verdict": "fail"})
     else:
         n = len(main.results[(design, "baseline")])
         ok3 = b.exits == n and io.exits == 0 and fu.exits == 0 and io.repaired and fu.repaired
-        out.append({"id": "B3", "criterion": CRITERIA_ROUND3["B3"].format(**crit),
+        out.append({"id": i3, "criterion": criteria[i3].format(**crit),
                     "value": f"Baseline {b.exits}/{n}, Intent Only {io.exits}/{n}, Full {fu.exits}/{n}",
                     "verdict": "pass" if ok3 else "fail"})
     lo, hi = mfp["difference_ci"]
     ok4 = mfp["positive_tracks"] >= crit["b4_min_positive_tracks"]
-    out.append({"id": "B4", "criterion": CRITERIA_ROUND3["B4"].format(**crit),
+    out.append({"id": i4, "criterion": criteria[i4].format(**crit),
                 "value": f"at FP {mfp['fp']:.3f}: Full {mfp['detection_full']:.3f} vs Geometry Only "
                          f"{mfp['detection_geometry']:.3f}, difference {mfp['difference']:+.3f} (95 % {lo} to {hi}) on "
                          f"{mfp['positive_tracks']} positive tracks", "verdict": "pass" if ok4 else "fail"})
@@ -471,6 +478,7 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     t_all = time.perf_counter()
     crit = register(out / "prereg.json", PreregConfig())  # written (or verified) before anything runs
     crit3 = register(out / "prereg_round3.json", Prereg3Config(), CRITERIA_ROUND3)
+    crit4 = register(out / "prereg_round4.json", Prereg4Config(), CRITERIA_ROUND4)
     tables = read_corpus(corpus)
     ccfg = CorpusConfig()
     check_config(tables, ccfg)
@@ -547,8 +555,10 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
             src = next((i.source for i in tables.interactions if i.scene_id == sid), "")
             skipped.append(Skipped(src, sid, aid, kind, t0, "scene not re-read (its file is unreadable or unlisted)"))
     t = time.perf_counter()
-    design = crit3["b3_design"]
-    main_cfgs = [*ec.configs, *([design] if design in config_names() and design not in ec.configs else [])]
+    main_cfgs = list(ec.configs)
+    for design in (crit3["b3_design"], crit4["b3_design"]):
+        if design in config_names() and design not in main_cfgs:
+            main_cfgs.append(design)
     main = _main_case(model.model, main_cfgs, main_replays)  # unwrapped: its latencies are real compute
     timings["main_case_s"] = time.perf_counter() - t
     ft = false_trigger_rows(nominal)
@@ -578,7 +588,7 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     ev.extra["evaluation"] = {"intent": intent_eval, "folds": 0 if fold_set is None else len(fold_set.paths),
                               "scenes": len({c.scene_id for c in cases} | {n.scene_id for n in nominal})}
     ev.extra["operating"] = operating_block(cases, nominal, fold_set, ev.model_id if fold_set is None
-                                            else fold_set.model_id, ec)
+                                            else fold_set.model_id, ec, leads=(int(crit4["min_lead_cycles"]),))
     write_traces(out / TRACES_FILE, cases, nominal, tables, corpus, model.model_id,
                  ev.model_id if fold_set is None else fold_set.model_id, intent_eval,
                  {} if fold_set is None else fold_set.scene_fold)
@@ -590,6 +600,8 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
                                          else fold_set.model_id)]
     ev.extra["prereg_round3"] = keep_failures(out / "prereg_ledger.json", key + ":round3", round3_verdicts(
         ev.extra["operating"]["points"], main, ev.extra["matched_fp"][0], crit3))
+    ev.extra["prereg_round4"] = keep_failures(out / "prereg_ledger.json", key + ":round4", round3_verdicts(
+        ev.extra["operating"]["points"], main, ev.extra["matched_fp"][0], crit4, CRITERIA_ROUND4))
     timings["operating_s"] = time.perf_counter() - t
     full_runs = main.results.get((PRIMARY_CONFIG, "full"), ())
     ev.extra["stats_median_compute_ms"] = statistics.median(

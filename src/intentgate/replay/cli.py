@@ -26,8 +26,8 @@ from .harness import ARMS, Experiment, format_table, run_experiment, write_json_
 
 #: Most replays per (config, arm): decisions are deterministic, so more only repeats them.
 MAX_REPLAYS = 1000
-#: Configurations a case replays by default: the paper's three and ours (docs/spec.md §9, round 3).
-MAIN_CONFIGS: tuple[str, ...] = ("v1", "v2a", "v2b", "xg1")
+#: Configurations a case replays by default: the paper's three and ours (docs/spec.md §9, rounds 3 and 4).
+MAIN_CONFIGS: tuple[str, ...] = ("v1", "v2a", "v2b", "xg1", "xg2")
 #: Default ceiling of the share of intent calls per (config, arm) that may fall back (model failures).
 DEFAULT_MAX_FALLBACK_RATE = 0.05
 
@@ -329,7 +329,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="descriptors.jsonl from `intentgate perceive` (video replay; default: none, replay CASE)")
     p.add_argument("--config", action="append", help=f"config preset (repeatable): {', '.join(config_names())}, "
                                                      "or a config file from `intentgate gate calibrate` "
-                                                     "(default: v1, v2a, v2b, xg1; v2b with --descriptors)")
+                                                     "(default: v1, v2a, v2b, xg1, xg2; v2b with --descriptors)")
     p.add_argument("--arm", action="append", help=f"arm (repeatable): {', '.join(ARMS)} (default: all four)")
     p.add_argument("--replays", type=int, default=10, help="replays per (config, arm) (default: %(default)s)")
     p.add_argument("--model", help="intent model name (default: lm if its adapter exists, else heuristic)")
