@@ -163,7 +163,7 @@ def test_bench_perception_ultralytics_or_reason(shared_data: Path) -> None:
 
 
 def test_intent_eval_prints_a_labelled_confusion_matrix() -> None:
-    from intentgate.intent.cli import format_metrics
+    from intentgate.training.cli import format_metrics
     from intentgate.types import LABELS
 
     conf = [[5 if i == j else 1 for j in range(5)] for i in range(5)]

@@ -193,7 +193,7 @@ def test_label_windows_writes_v5_record_and_rates():
 
 
 def test_old_corpus_refuses_record_v5_but_still_derives_v3(tmp_path: Path):
-    from intentgate.intent.train import load_split
+    from intentgate.intent.splits import load_split
     from test_intent_synth import make_corpus
 
     old = make_corpus(tmp_path / "old")  # the pre-v5 schema: no record_v5 column

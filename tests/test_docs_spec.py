@@ -58,7 +58,7 @@ def test_spec_has_rows_and_stable_sections() -> None:
 @pytest.mark.parametrize(("code", "text"), _rows(), ids=[r[0] for r in _rows()])
 def test_spec_value_matches_code(code: str, text: str) -> None:
     pytest.importorskip("pyarrow")
-    if code.startswith("intentgate.intent.train"):
+    if code.startswith("intentgate.training"):
         pytest.importorskip("torch")
     value = _class_default(code)
     expected = ast.literal_eval(text)

@@ -14,7 +14,7 @@ from intentgate.cli import main
 from intentgate.intent import create_model, model_names
 from intentgate.intent.calibration import evaluate_logits
 from intentgate.intent.classical import FEATURE_NAMES, ClassicalConfig, ClassicalIntentModel, features
-from intentgate.intent.train import load_split
+from intentgate.intent.splits import load_split
 from test_intent_synth import make_corpus
 
 

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from intentgate.intent.calibration import fit_temperature
-from intentgate.intent.classical import ClassicalConfig, group_folds, grouped_cv
-from intentgate.intent.cv import HELDOUT, HeldOut, paired_accuracy, summarize_folds
+from intentgate.intent.classical import ClassicalConfig
+from intentgate.intent.splits import group_folds
+from intentgate.training.cv import HeldOut, grouped_cv, paired_accuracy, summarize_folds
+from intentgate.training.lm_cv import HELDOUT
 from intentgate.types import LABELS
 from test_intent_synth import make_corpus
 
@@ -98,7 +100,8 @@ def test_blend_cv_averages_its_members_folds(tmp_path, capsys) -> None:
     """``intent cv --model gbm+logreg``: per fold, the mean of gbm's and logistic regression's held-out
     log-probabilities on the same windows; members scored on other folds are refused."""
     from intentgate.cli import main
-    from intentgate.intent.classical import BLEND_CONFIGS, blend_heldout, grouped_cv_heldout, log_softmax
+    from intentgate.intent.classical import BLEND_CONFIGS, log_softmax
+    from intentgate.training.cv import blend_heldout, grouped_cv_heldout
 
     corpus = make_corpus(tmp_path / "c")
     parts = [grouped_cv_heldout(corpus, c, folds=3) for c in BLEND_CONFIGS]
@@ -130,7 +133,7 @@ def test_blend_cv_averages_its_members_folds(tmp_path, capsys) -> None:
 def tiny_setup(tmp_path_factory):
     for mod in ("torch", "transformers", "peft"):
         pytest.importorskip(mod)
-    from intentgate.intent.train import train
+    from intentgate.training.train import train
     from test_intent_lm import TINY_CFG, _tiny, real_tokenizer
 
     tok = real_tokenizer()
@@ -146,8 +149,8 @@ def tiny_setup(tmp_path_factory):
 
 def test_lm_cv_trains_one_adapter_per_fold_and_resumes(tmp_path, tiny_setup, monkeypatch, capsys) -> None:
     from intentgate.cli import main
-    from intentgate.intent.cv import lm_grouped_cv
     from intentgate.intent.lm import read_adapter_meta
+    from intentgate.training.lm_cv import lm_grouped_cv
 
     base, corpus, adapter = tiny_setup
     monkeypatch.setenv("INTENTGATE_CACHE", str(tmp_path / "cache"))
@@ -189,8 +192,9 @@ def test_lm_cv_trains_one_adapter_per_fold_and_resumes(tmp_path, tiny_setup, mon
     printed = capsys.readouterr().out
     assert "lm − classical: accuracy" in printed and "lm&classical − classical: accuracy" in printed
     # the combined rows are the mean of the two models' held-out log-probabilities, fold by fold
-    from intentgate.intent.classical import ClassicalConfig, blend_logits, grouped_cv_heldout
-    from intentgate.intent.cv import lm_heldout
+    from intentgate.intent.classical import ClassicalConfig, blend_logits
+    from intentgate.training.cv import grouped_cv_heldout
+    from intentgate.training.lm_cv import lm_heldout
 
     lm_scores, _ = lm_heldout(corpus, adapter, out, folds=2, workers=1, base=str(base), runtime="torch",
                               max_steps=2, quiet=True)
@@ -230,8 +234,8 @@ def test_lm_cv_trains_one_adapter_per_fold_and_resumes(tmp_path, tiny_setup, mon
 
 def test_lm_cv_reuses_folds_on_a_rebuild_with_the_same_data(tmp_path, tiny_setup, monkeypatch, capsys) -> None:
     from intentgate.cli import main
-    from intentgate.intent.cv import FOLD_JSON, lm_grouped_cv
-    from intentgate.intent.train import corpus_hash, data_hash
+    from intentgate.intent.splits import corpus_hash, data_hash
+    from intentgate.training.lm_cv import FOLD_JSON, lm_grouped_cv
     from test_intent_synth import rebuilt_corpus
 
     base, corpus, adapter = tiny_setup

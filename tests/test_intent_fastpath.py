@@ -177,7 +177,7 @@ def test_export_failure_falls_back_to_torch_with_a_reason(cache, adapter_v3, tin
 def test_truncated_base_trains_loads_and_exports(cache, tmp_path, tiny_dir, corpus) -> None:  # noqa: F811
     """An adapter trained on the bottom N layers runs on those only, in torch and in the ONNX export."""
     from intentgate.intent.lm import read_adapter_meta
-    from intentgate.intent.train import train
+    from intentgate.training.train import train
     from test_intent_v3 import TINY_V3
 
     cfg = dataclasses.replace(TINY_V3, base_layers=1, max_steps=3)

@@ -24,13 +24,12 @@ from intentgate.intent.lm import (  # noqa: E402
     cache_dir,
     label_token_ids,
 )
-from intentgate.intent.lmconfig import TRAIN_V4  # noqa: E402
-from intentgate.intent.train import (  # noqa: E402
+from intentgate.intent.lmconfig import TRAIN_V4, TrainConfig  # noqa: E402
+from intentgate.intent.splits import load_split  # noqa: E402
+from intentgate.training.train import (  # noqa: E402
     CheckpointError,
-    TrainConfig,
     build_lora_model,
     latest_checkpoint,
-    load_split,
     train,
 )
 from intentgate.types import LABELS  # noqa: E402
@@ -344,7 +343,7 @@ def test_a_v5_adapter_trains_scores_v5_records_and_benches_on_them(tmp_path, tin
                  "--naive-calls", "2", "--dtype", "float32", "--runtime", "torch", "--json", str(bench)]) == 0
     b = json.loads(bench.read_text())
     assert b["tokens_per_record"] > 0 and b["naive_tokens_per_record"] > b["tokens_per_record"]
-    from intentgate.intent.cli import _bench_records
+    from intentgate.training.cli import _bench_records
 
     v1c, v5c = _bench_records(None, 2, 3), _bench_records(None, 2, 3, "record_v5")
     assert {record_layout(r) for c in v5c for r in c} == {5} and {record_layout(r) for c in v1c for r in c} == {1}
@@ -437,7 +436,7 @@ def test_writers_finishing_together_publish_one_cache(tmp_path) -> None:
 
 
 def test_export_intermediate_checkpoint(tmp_path, tiny_dir, corpus) -> None:
-    from intentgate.intent.train import export_checkpoint
+    from intentgate.training.train import export_checkpoint
 
     run = tmp_path / "run"
     train(TINY_CFG, corpus, run, base=tiny_dir, progress=False, stop_after=3)
@@ -490,7 +489,7 @@ def test_augmented_training_resumes_exactly_and_changes_the_updates(tmp_path, ti
         card = json.loads((whole / "model_card.json").read_text())
         assert card["teacher"] == meta["teacher"]
         assert "0.5 × CE to a gbm teacher scored out of fold" in (whole / "README.md").read_text()
-        from intentgate.intent.train import export_checkpoint
+        from intentgate.training.train import export_checkpoint
 
         ex = export_checkpoint(parts / "checkpoints" / "step-000006", tmp_path / "ex", corpus, base=tiny_dir)
         ex_meta = json.loads((ex / "intentgate_adapter.json").read_text())
@@ -504,7 +503,7 @@ def test_ema_adapter_is_the_average_and_resumes_exactly(tmp_path, tiny_dir, corp
     the EMA too; a checkpoint whose EMA file is lost is a clear error."""
     from safetensors.torch import load_file
 
-    from intentgate.intent.train import EMA_FILE, CheckpointError, export_checkpoint
+    from intentgate.training.train import EMA_FILE, CheckpointError, export_checkpoint
 
     cfg = dataclasses.replace(TINY_CFG, ema=0.6, max_steps=6, checkpoint_every=1)
     assert cfg.content_hash() != TINY_CFG.content_hash()
@@ -546,8 +545,9 @@ def test_distillation_teacher_is_out_of_fold(corpus) -> None:
     """`teacher_targets` scores every window by a gbm that never saw its scene: relabelling one scene
     leaves that scene's own targets unchanged and moves other scenes'; the targets are a temperature-scaled
     distribution, reproducible from the seed; a split without scenes is refused."""
-    from intentgate.intent.classical import GBM_CONFIG, ClassicalIntentModel, group_folds
-    from intentgate.intent.train import Split, load_split, teacher_targets
+    from intentgate.intent.classical import GBM_CONFIG, ClassicalIntentModel
+    from intentgate.intent.splits import Split, group_folds, load_split
+    from intentgate.training.distill import teacher_targets
 
     sp = load_split(corpus, "train", "record_v4")
     t = teacher_targets(sp, seed=3)
@@ -586,8 +586,9 @@ def test_ensemble_teacher_is_the_geometric_mean_of_its_out_of_fold_members(corpu
     each member's own out-of-fold accuracy; the field counts in the config hash only off its default and
     is refused where it would do nothing."""
     from intentgate.intent.calibration import softmax
-    from intentgate.intent.classical import GBM_CONFIG, ClassicalConfig, ClassicalIntentModel, group_folds, log_softmax
-    from intentgate.intent.train import load_split, teacher_targets
+    from intentgate.intent.classical import GBM_CONFIG, ClassicalConfig, ClassicalIntentModel, log_softmax
+    from intentgate.intent.splits import group_folds, load_split
+    from intentgate.training.distill import teacher_targets
 
     sp = load_split(corpus, "train", "record_v4")
     t = teacher_targets(sp, seed=3, kind="gbm+logreg")
@@ -625,11 +626,11 @@ def test_relabel_scores_augmented_records_with_the_fold_models_that_never_saw_th
     where it would do nothing and counts in the hash only when on."""
     from safetensors.torch import load_file
 
-    from intentgate.intent import train as train_mod
     from intentgate.intent.calibration import softmax
-    from intentgate.intent.classical import GBM_CONFIG, ClassicalConfig, ClassicalIntentModel, group_folds, log_softmax
-    from intentgate.intent.train import Teacher, load_split, teacher_targets
+    from intentgate.intent.classical import GBM_CONFIG, ClassicalConfig, ClassicalIntentModel, log_softmax
+    from intentgate.intent.splits import group_folds, load_split
     from intentgate.serialize import jitter_record
+    from intentgate.training.distill import Teacher, teacher_targets
 
     sp = load_split(corpus, "train", "record_v4")
     t = teacher_targets(sp, seed=3, kind="gbm+logreg")
@@ -664,7 +665,7 @@ def test_relabel_scores_augmented_records_with_the_fold_models_that_never_saw_th
                               teacher="gbm+logreg")
     train(dataclasses.replace(cfg, relabel=True), corpus, tmp_path / "rl", base=tiny_dir, progress=False)
     assert len(seen) == 3
-    full = train_mod.load_split(corpus, "train", "record_v4")
+    full = load_split(corpus, "train", "record_v4")
     for records, ix in seen:
         assert len(records) == len(ix) == cfg.batch_size
         assert records != [full.records[i] for i in ix]  # jittered, not the stored records

@@ -102,7 +102,7 @@ def rebuilt_corpus(src: Path, root: Path, relabel: int | None = None) -> Path:
 
 
 def test_data_hash_names_the_windows_a_run_reads_not_the_corpus_bytes(tmp_path: Path) -> None:
-    from intentgate.intent.train import corpus_hash, data_hash
+    from intentgate.intent.splits import corpus_hash, data_hash
 
     a = make_corpus(tmp_path / "a")
     b = rebuilt_corpus(a, tmp_path / "b")

@@ -17,15 +17,15 @@ pytest.importorskip("peft")
 from intentgate.config import SerializerConfig  # noqa: E402
 from intentgate.intent.lm import AdapterError, ContextLengthError, LMIntentModel  # noqa: E402
 from intentgate.intent.lmconfig import TRAIN_V3, PromptConfig  # noqa: E402
-from intentgate.intent.train import (  # noqa: E402
+from intentgate.intent.splits import load_split  # noqa: E402
+from intentgate.serialize import reencode, serialize  # noqa: E402
+from intentgate.training.train import (  # noqa: E402
     CheckpointError,
     best_checkpoint,
     export_checkpoint,
     latest_checkpoint,
-    load_split,
     train,
 )
-from intentgate.serialize import reencode, serialize  # noqa: E402
 from intentgate.types import AgentDescriptor, EgoState  # noqa: E402
 from test_intent_lm import FP32, corpus, tiny_dir, tokenizer  # noqa: E402, F401
 from test_intent_synth import make_corpus  # noqa: E402
@@ -122,7 +122,7 @@ def test_record_longer_than_context_is_refused(adapter_v3, tiny_dir) -> None:  #
 
 
 def test_checkpoint_from_another_corpus_is_refused(tmp_path, tiny_dir, corpus) -> None:  # noqa: F811
-    from intentgate.intent.train import corpus_hash
+    from intentgate.intent.splits import corpus_hash
 
     run = tmp_path / "run"
     train(TINY_V3, corpus, run, base=tiny_dir, progress=False, stop_after=3)
@@ -137,7 +137,7 @@ def test_checkpoint_from_another_corpus_is_refused(tmp_path, tiny_dir, corpus) -
 
 
 def test_checkpoint_resumes_and_exports_on_a_rebuild_with_the_same_data(tmp_path, tiny_dir, corpus) -> None:  # noqa: F811
-    from intentgate.intent.train import corpus_hash, data_hash
+    from intentgate.intent.splits import corpus_hash, data_hash
     from test_intent_synth import rebuilt_corpus
 
     run = tmp_path / "run"
@@ -158,7 +158,7 @@ def test_checkpoint_resumes_and_exports_on_a_rebuild_with_the_same_data(tmp_path
 
 def test_training_prefix_sharing_gives_the_same_loss_and_gradients(tokenizer) -> None:  # noqa: F811
     from intentgate.intent.lm import encode_prefix, encode_records, label_token_ids
-    from intentgate.intent.train import answer_logits, build_lora_model
+    from intentgate.training.train import answer_logits, build_lora_model
     from test_intent_lm import _tiny
 
     pm, tok, _, _ = build_lora_model(TINY_V3, model=_tiny(tokenizer), tokenizer=tokenizer)

@@ -22,7 +22,7 @@ from intentgate.data import corpus as corpus_mod
 from intentgate.data.config import CorpusConfig
 from intentgate.data.corpus import build_corpus, corpus_stats
 from intentgate.data.store import CorpusIntegrityError, OutDirError, check_out, verify_corpus
-from intentgate.intent.train import corpus_hash, load_split
+from intentgate.intent.splits import corpus_hash, load_split
 from test_data_helpers import need_data
 
 OTHER = dataclasses.replace(CorpusConfig(), label=dataclasses.replace(CorpusConfig().label, window_step_s=0.3))

@@ -1,4 +1,5 @@
-"""Benchmarks: gate arithmetic (per-cycle vs vectorized) and per-cycle compute of the whole layer.
+"""Benchmarks: gate arithmetic (per-cycle vs vectorized); the per-cycle compute of the whole layer is
+`intentgate.replay.harness.cycle_compute_ms`.
 
 Speed is measured here, never asserted in timed tests. Each benchmark prints medians and the ratio
 against a baseline measured in the same run.
@@ -97,14 +98,3 @@ def bench_gate(cycles: int = 200_000, repeats: int = 5, cfg: GateConfig | None =
     lm, bm = statistics.median(lt), statistics.median(bt)
     return GateBench(cycles, repeats, cfg.content_hash(), lm, bm, cycles / lm, cycles / bm, lm / bm, same)
 
-
-def cycle_compute_ms(model: Any, config: str = "v2b", cycles: int = 80, case: str = "main-case") -> np.ndarray:
-    """Wall-clock ms of intent + gate + repair per cycle, replaying a built-in case with ``model``.
-
-    Returns a (cycles,) float array (the first ``cycles`` cycles of the Full arm).
-    """
-    from .replay.harness import run_replay
-    from .scenarios import build_case
-
-    r = run_replay(build_case(case), get_config(config), "full", model)
-    return np.asarray(r.compute_ms[:cycles], dtype=np.float64)

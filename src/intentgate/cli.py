@@ -16,7 +16,7 @@ from collections.abc import Sequence
 COMMAND_MODULES: tuple[str, ...] = (
     "intentgate.replay.cli",
     "intentgate.data.cli",
-    "intentgate.intent.cli",
+    "intentgate.training.cli",
     "intentgate.perception.cli",
     "intentgate.evaluate.cli",
 )

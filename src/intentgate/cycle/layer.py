@@ -27,7 +27,7 @@ import numpy as np
 from ..config import ExperimentConfig, SerializerConfig
 from ..forecast import ego_forecast, forecast
 from ..gate import GateInput, gate_step, score
-from ..intent import IntentModel
+from ..intent.protocol import IntentModel
 from ..serialize import serialize
 from ..types import (
     AgentDescriptor,

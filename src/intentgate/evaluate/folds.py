@@ -1,6 +1,6 @@
 """Out-of-fold intent models for the evidence (docs/spec.md §9): every scene scored by a model that never saw it.
 
-The scene folds are `intent cv`'s (`classical.group_folds`, 5 folds, seed 0, over every window of the corpus);
+The scene folds are `intent cv`'s (`intent.splits.group_folds`, 5 folds, seed 0, over every window of the corpus);
 fold k's model is a cheap model (``classical``, ``gbm``, ``gbm+logreg``) fitted on the windows of every other
 fold, with a cross-fitted τ: fitted on the held-out logits of the *other* folds' models (as `intent cv` does),
 so no label of fold k's scenes enters fold k's model or its τ. Each fold is written to
@@ -95,8 +95,8 @@ def fit_fold_models(corpus: str | os.PathLike[str], spec: str, out: str | os.Pat
                     folds: int = FOLDS, seed: int = SEED) -> FoldSet:
     """Fit (or reuse, when ``out`` holds them for the same data) the fold models of ``spec`` on ``corpus``."""
     from ..intent.calibration import fit_temperature
-    from ..intent.classical import ClassicalIntentModel, blend_logits, cheap_configs, group_folds
-    from ..intent.train import data_hash, load_split
+    from ..intent.classical import ClassicalIntentModel, blend_logits, cheap_configs
+    from ..intent.splits import data_hash, group_folds, load_split
 
     configs = cheap_configs(spec)
     col = configs[0].record_column

@@ -222,7 +222,7 @@ def write_traces(path: Path, cases: Sequence[CaseResult], nominal: Sequence[Scen
     import json
     import os
 
-    from ..intent.train import corpus_hash
+    from ..intent.splits import corpus_hash
 
     split = dict(zip(tables.windows["scene_id"].tolist(), tables.windows["split"].tolist(), strict=True))
     body = {"model": model_id, "scored_by": scored_by, "intent_eval": intent_eval, "corpus_hash": corpus_hash(corpus),
@@ -255,7 +255,7 @@ def operating_block(cases: Sequence[CaseResult], nominal: Sequence[SceneNominal]
                     ec: EvalConfig) -> dict[str, Any]:
     """`operating.operating_points` over the traced cases and scenes (scene folds from ``fold_set``; without one,
     `intent cv`'s folds over the traced scenes, so the thresholds are still fitted off the scenes they score)."""
-    from ..intent.classical import group_folds
+    from ..intent.splits import group_folds
     from .operating import operating_points
 
     ctr = [c.case_trace() for c in cases if c.trace is not None]

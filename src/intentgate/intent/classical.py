@@ -23,7 +23,8 @@ import dataclasses
 import json
 import os
 import pickle
-from collections.abc import Iterator, Sequence
+import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -33,8 +34,10 @@ import numpy as np
 from ..config import content_hash
 from ..serialize import parse_record
 from ..types import LABELS, LANES, MODES, PHASES
-from . import register_model
-from .calibration import check_tau
+from .calibration import check_tau, evaluate_logits, fit_temperature
+from .lmconfig import RECORD_COLUMNS
+from .protocol import register_model
+from .splits import corpus_hash, load_split
 
 _NUM = ("ego_speed", "ego_offset", "ego_lat_rate", "lon", "lat", "closing", "heading_sin", "heading_cos",
         "abs_lat", "ttc_inv", "lon_noise", "lat_noise", "closing_noise", "occluded")
@@ -278,11 +281,6 @@ def fit_on_corpus(corpus: str | os.PathLike[str], config: ClassicalConfig,
 
     A degenerate τ (on its bound) raises `DegenerateFitError`; the metrics carry accuracy, NLL and ECE.
     """
-    import time
-
-    from .calibration import evaluate_logits, fit_temperature
-    from .train import corpus_hash, load_split
-
     tr = load_split(corpus, "train", config.record_column)
     val = load_split(corpus, "val", config.record_column)
     if len(tr.records) == 0 or len(val.records) == 0:
@@ -299,71 +297,6 @@ def fit_on_corpus(corpus: str | os.PathLike[str], config: ClassicalConfig,
         "split": "val", "nll_at_tau1": fit.nll_at_1, "fit_s": round(fit_s, 2),
         "corpus_hash": corpus_hash(corpus), "train_windows": len(tr.records)}
     return m, metrics
-
-
-def group_folds(keys: Sequence[str], by: str, folds: int = 5, seed: int = 0) -> list[list[str]]:
-    """The held-out groups of each fold: ``folds`` seeded groups of scenes (``by="scene"``; each
-    window's scene in ``keys``) or one dataset per fold (``by="source"``). The LM's CV uses the same.
-
-    >>> group_folds(["a", "a", "b", "c"], "source")
-    [['a'], ['b'], ['c']]
-    >>> sorted(sum(group_folds(["s1", "s2", "s3", "s4", "s5"], "scene", folds=2), []))
-    ['s1', 's2', 's3', 's4', 's5']
-    """
-    if by not in ("scene", "source"):
-        raise ValueError(f"by must be 'scene' or 'source', got {by!r}")
-    if folds < 2 and by == "scene":
-        raise ValueError(f"folds must be >= 2, got {folds}")
-    uniq = sorted(set(keys))
-    if by == "source":
-        return [[u] for u in uniq]
-    perm = np.random.default_rng(seed).permutation(len(uniq))
-    return [[uniq[i] for i in perm[f::folds]] for f in range(min(folds, len(uniq)))]
-
-
-def grouped_cv(corpus: str | os.PathLike[str], config: ClassicalConfig, by: str = "scene",
-               folds: int = 5, seed: int = 0) -> list[dict[str, Any]]:
-    """Cross-validation over all windows with groups kept whole: ``by="scene"`` (``folds`` folds of
-    scenes, `group_folds`) or ``by="source"`` (leave one dataset out).
-
-    τ of each fold is fitted on the other folds' held-out logits (`cv.summarize_folds`), as in the LM's
-    CV: fitted on the training fold itself it would be the in-sample τ of a model that fits its training
-    windows far better than new ones (gbm's NLL came out 1.7 that way). Accuracy does not depend on τ.
-    Returns one row per fold: held-out group(s), n, accuracy, NLL, ECE, τ, per-label accuracy.
-    """
-    from .cv import cv_rows
-
-    return cv_rows(grouped_cv_heldout(corpus, config, by, folds, seed), by)
-
-
-def grouped_cv_heldout(corpus: str | os.PathLike[str], config: ClassicalConfig, by: str = "scene",
-                       folds: int = 5, seed: int = 0) -> list[Any]:
-    """Each fold's held-out `cv.HeldOut` scores (a model fitted on the other folds); see `grouped_cv`."""
-    from .cv import HeldOut
-    from .train import load_split
-
-    sp = load_split(corpus, "all", config.record_column)
-    keys = sp.scenes if by == "scene" else sp.sources
-    out = []
-    for g, test, m in out_of_fold(sp, keys, config, by, folds, seed):
-        te = sp.subset(np.flatnonzero(test))
-        out.append(HeldOut(tuple(g), m.logits(te.records), te.labels, te.scenes))
-    return out
-
-
-def out_of_fold(sp: Any, keys: Sequence[str], config: ClassicalConfig, by: str = "scene", folds: int = 5,
-                seed: int = 0) -> Iterator[tuple[list[str], np.ndarray, ClassicalIntentModel]]:
-    """``(held-out groups, held-out mask (n,), model fitted on the rest)`` for each `group_folds` fold of
-    the split ``sp`` (a `train.Split`; ``keys`` its windows' scenes or sources). A fold is skipped where
-    the rest holds fewer than two labels or the held-out part is empty."""
-    arr = np.array(keys, dtype=object)
-    for g in group_folds(list(keys), by, folds, seed):
-        test = np.isin(arr, g)
-        rest = np.flatnonzero(~test)
-        if len(set(sp.labels[rest].tolist())) < 2 or not test.any():
-            continue
-        tr = sp.subset(rest)
-        yield g, test, ClassicalIntentModel.fit(tr.records, tr.labels, config)
 
 
 #: The gradient-boosting comparison model (``--model gbm``): HistGradientBoosting on the same features.
@@ -387,8 +320,6 @@ def cheap_spec(spec: str) -> tuple[str, str | None]:
     >>> cheap_spec("gbm+logreg@record_v5"), cheap_spec("classical")
     (('gbm+logreg', 'record_v5'), ('classical', None))
     """
-    from .lmconfig import RECORD_COLUMNS
-
     name, at, col = spec.partition("@")
     if name not in CHEAP_MODELS or (at and col not in RECORD_COLUMNS):
         raise ValueError(f"{spec!r}: expected one of {CHEAP_MODELS}, optionally @ one of {tuple(RECORD_COLUMNS)}")
@@ -421,8 +352,9 @@ def log_softmax(z: np.ndarray) -> np.ndarray:
 
 def blend_logits(zs: Sequence[np.ndarray]) -> np.ndarray:
     """The blend of members' logits ``zs`` (each (n, k)): the mean of their log-probabilities, i.e. a
-    geometric mean of their probabilities with equal weights. `BlendIntentModel`, `blend_heldout` and the
-    ``gbm+logreg`` distillation teacher (`train.teacher_targets`) all blend this way."""
+    geometric mean of their probabilities with equal weights. `BlendIntentModel`, the blend's
+    cross-validation (`intentgate.training.cv.blend_heldout`) and the ``gbm+logreg`` distillation teacher
+    (`intentgate.training.distill.teacher_targets`) all blend this way."""
     return np.mean([log_softmax(z) for z in zs], axis=0)
 
 
@@ -459,20 +391,6 @@ class BlendIntentModel:
         return self.members[0].record_column
 
 
-def blend_heldout(parts: Sequence[Sequence[Any]]) -> list[Any]:
-    """The blend's `cv.HeldOut` scores from its members' (`grouped_cv_heldout` of each of
-    `BLEND_CONFIGS`, same corpus, grouping and folds): per fold, the mean of the log-probabilities."""
-    from .cv import HeldOut
-
-    out = []
-    for folds in zip(*parts, strict=True):
-        f0 = folds[0]
-        if any(f.held != f0.held or not np.array_equal(f.y, f0.y) for f in folds):
-            raise ValueError("blend members were cross-validated on different folds")
-        out.append(HeldOut(f0.held, blend_logits([f.z for f in folds]), f0.y, f0.scenes))
-    return out
-
-
 def cheap_configs(spec: str) -> tuple[ClassicalConfig, ...]:
     """The configs a cheap model's CLI name (`cheap_spec`) fits: one, or the blend's members, each reading the
     name's record column (default: their own).
@@ -498,9 +416,6 @@ def _blend_factory(corpus: str | os.PathLike[str] | None = None,
                    record_column: str | None = None) -> BlendIntentModel:
     """``gbm+logreg``: `BLEND_CONFIGS` fitted now on ``corpus``'s train split, τ on its val split, reading
     ``record_column`` (default: theirs)."""
-    from .calibration import fit_temperature
-    from .train import load_split
-
     if corpus is None:
         raise ValueError("gbm+logreg is fitted on a corpus: pass corpus=")
     configs = blend_configs(record_column)

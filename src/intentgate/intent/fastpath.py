@@ -36,7 +36,7 @@ EXPORT_VERSION = 2
 #: How the int8 graph scales activations: ``per_token`` (`quantize_per_token`) or ``per_call``
 #: (``quantize_dynamic``: one scale per MatMul call, shared by every record of a batch).
 INT8_ACTIVATIONS: tuple[str, ...] = ("per_token", "per_call")
-#: The mode of adapters written from now on (`intentgate.intent.train.write_adapter`).
+#: The mode of adapters written from now on (`intentgate.training.train.write_adapter`).
 DEFAULT_INT8_ACTIVATIONS = "per_token"
 #: The mode of an adapter whose metadata names none: it was calibrated (τ of ``ort-int8``) under it.
 LEGACY_INT8_ACTIVATIONS = "per_call"

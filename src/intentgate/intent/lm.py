@@ -32,9 +32,9 @@ import numpy as np
 
 from ..config import content_hash
 from ..types import LABELS
-from . import register_model
 from .calibration import check_tau
 from .lmconfig import DEFAULT_BASE, PromptConfig, TrainConfig, prompt_from_dict
+from .protocol import register_model
 
 __all__ = ["DEFAULT_BASE", "AdapterError", "ContextLengthError", "LMIntentModel", "LMOptions", "PromptConfig",
            "TrainConfig", "prompt_from_dict"]
@@ -390,7 +390,7 @@ class LMIntentModel:
     """`IntentModel` backed by a causal LM (+ optional LoRA adapter); logits = label-token logits.
 
     Args:
-        adapter: adapter directory written by `intentgate.intent.train` (None: the base model alone).
+        adapter: adapter directory written by `intentgate.training.train` (None: the base model alone).
         base: base model: None (the adapter's base, else the default SmolLM2) or a local directory.
         options: inference options (dtype, int8, threads, device).
         prompt: prompt configuration when no adapter is given.

@@ -1,8 +1,8 @@
 """Frozen configurations shared by the LM intent module, its training and its export (no torch needed).
 
 `PromptConfig` (the text around a record) and `TrainConfig` (everything that determines an adapter)
-live here so that `intentgate.intent.lm` and `intentgate.intent.train` both import them without
-importing each other. `RECORD_COLUMNS` maps a corpus record column to the serializer that wrote it.
+live here so that `intentgate.intent.lm` and `intentgate.training.train` both import them without
+the model importing its training. `RECORD_COLUMNS` maps a corpus record column to the serializer that wrote it.
 
 >>> column_serializer("record_v3").version
 3

@@ -4,7 +4,6 @@ The cycle itself is `intentgate.cycle`; this package is the closed loop around i
 per-cycle logs (`log`), the outcome table (`summary`) and descriptor-file cases (`descriptors`).
 """
 
-from ..bench import cycle_compute_ms
 from ..cycle import DeadlineIntent, LayerOutput, LayerState, layer_step
 from .harness import (
     ARMS,
@@ -16,6 +15,7 @@ from .harness import (
     check_replay_determinism,
     closed_loop,
     compute_anchors,
+    cycle_compute_ms,
     format_table,
     run_experiment,
     run_replay,

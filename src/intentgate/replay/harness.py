@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..anchors import drift_onset
-from ..config import ExperimentConfig
+from ..config import ExperimentConfig, get_config
 from ..cycle import (
     ArmSpec,
     CycleInput,
@@ -41,8 +41,8 @@ from ..cycle import (
     get_arm,
 )
 from ..cycle.memo import StepMemo
-from ..intent import IntentModel
-from ..scenarios import Case
+from ..intent.protocol import IntentModel
+from ..scenarios import Case, build_case
 from ..types import PerceptionFrame
 from .log import JsonlLog, cycle_log_row, write_json_atomic
 from .summary import ArmRow, check_replay_determinism, format_table, rising_edges, summarize
@@ -51,8 +51,8 @@ from .summary import ArmRow, check_replay_determinism, format_table, rising_edge
 ARMS: tuple[str, ...] = arm_names()
 
 __all__ = ["ARMS", "Anchors", "ArmRow", "Experiment", "ReplayResult", "SimCycle", "check_replay_determinism",
-           "closed_loop", "compute_anchors", "format_table", "rising_edges", "run_experiment", "run_replay",
-           "summarize", "write_json_atomic"]
+           "closed_loop", "compute_anchors", "cycle_compute_ms", "format_table", "rising_edges", "run_experiment",
+           "run_replay", "summarize", "write_json_atomic"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,3 +269,12 @@ def run_experiment(case: Case, configs: Sequence[ExperimentConfig], model: Inten
             if progress:
                 progress(f"{cfg.name}/{arm}")
     return Experiment(case.name, model.model_id, anchors, tuple(rows), results)
+
+
+def cycle_compute_ms(model: IntentModel, config: str = "v2b", cycles: int = 80, case: str = "main-case") -> np.ndarray:
+    """Wall-clock ms of intent + gate + repair per cycle, replaying a built-in case with ``model``.
+
+    Returns a (cycles,) float array (the first ``cycles`` cycles of the Full arm).
+    """
+    r = run_replay(build_case(case), get_config(config), "full", model)
+    return np.asarray(r.compute_ms[:cycles], dtype=np.float64)

@@ -15,8 +15,6 @@ True
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -24,19 +22,20 @@ import shutil
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager, nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..serialize import jitter_record, mirror_record
-from ..types import LABELS
-from .fastpath import DEFAULT_INT8_ACTIVATIONS, LEGACY_INT8_ACTIVATIONS
-from .lm import (
+from ..intent.fastpath import DEFAULT_INT8_ACTIVATIONS, LEGACY_INT8_ACTIVATIONS
+from ..intent.lm import (
     ADAPTER_META,
+    _out_cache,
     backbone,
     base_fingerprint,
+    bf16_supported,
+    cache_kwarg,
     encode_prefix,
     encode_records,
     label_token_ids,
@@ -45,10 +44,14 @@ from .lm import (
     set_threads,
     truncate_layers,
 )
-from .lmconfig import DEFAULT_BASE, TRAIN_PRESETS, TRAIN_V3, TRAIN_V4, PromptConfig, TrainConfig, column_serializer
+from ..intent.lmconfig import DEFAULT_BASE, TRAIN_PRESETS, TRAIN_V3, TRAIN_V4, PromptConfig, TrainConfig
+from ..intent.splits import Split, corpus_hash, data_hash, load_split
+from ..serialize import jitter_record, mirror_record
+from ..types import LABELS
+from .distill import teacher_targets
 
-__all__ = ["TRAIN_PRESETS", "TRAIN_V3", "TRAIN_V4", "CheckpointError", "PromptConfig", "Split", "TrainConfig",
-           "TrainResult", "export_checkpoint", "load_split", "train"]
+__all__ = ["TRAIN_PRESETS", "TRAIN_V3", "TRAIN_V4", "CheckpointError", "PromptConfig", "TrainConfig", "TrainResult",
+           "export_checkpoint", "train"]
 
 #: Data sources of the corpus and their licences (SPEC §10.1; ``shared/data/README.md``).
 #: Matched by substring of the source name, first match wins.
@@ -81,22 +84,6 @@ class CheckpointError(ValueError, RuntimeError):
     """A training checkpoint is unreadable or belongs to a different configuration."""
 
 
-# -- corpus -------------------------------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class Split:
-    """Records and integer labels of one corpus split."""
-
-    records: tuple[str, ...]  # (n,) serialized records
-    labels: np.ndarray  # (n,) int64 indices into LABELS
-    sources: tuple[str, ...]  # (n,) data source of each window
-    scenes: tuple[str, ...] = ()  # (n,) scene id of each window (empty where unknown)
-
-    def subset(self, idx: np.ndarray) -> Split:
-        """The windows at integer indices ``idx`` (k,)."""
-        return Split(tuple(self.records[i] for i in idx), self.labels[idx], tuple(self.sources[i] for i in idx),
-                     tuple(self.scenes[i] for i in idx) if self.scenes else ())
-
-
 def source_licence(source: str) -> str:
     """Licence of a corpus source name (e.g. ``scenarionet-nuscenes``).
 
@@ -105,93 +92,6 @@ def source_licence(source: str) -> str:
     """
     low = source.lower()
     return next((lic for key, lic in SOURCE_LICENCES if key in low), "see the corpus manifest")
-
-
-def corpus_file(corpus: str | os.PathLike[str]) -> Path:
-    """``corpus/windows.parquet`` (or a parquet file given directly) once its folder matches its manifest."""
-    from ..data.store import verified_file  # refuses a corpus without a manifest or with changed files
-
-    return verified_file(corpus, "windows.parquet")
-
-
-def corpus_hash(corpus: str | os.PathLike[str]) -> str:
-    """12-hex SHA-256 of the corpus parquet bytes."""
-    h = hashlib.sha256()
-    with corpus_file(corpus).open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:12]
-
-
-#: The corpus columns besides the record column whose content a run reads (`data_hash`).
-DATA_COLUMNS: tuple[str, ...] = ("source", "scene_id", "split", "label")
-
-
-def data_hash(corpus: str | os.PathLike[str], column: str) -> str:
-    """12-hex SHA-256 of what a run on ``column`` reads from the corpus: every window's source, scene, split,
-    label and ``column`` record, in corpus order.
-
-    `corpus_hash` is over the parquet bytes, so a rebuild that only appends columns (schema 1.1 added
-    ``record_v5``) changes it although a v4 run reads the same windows; this hash does not change then, and a
-    checkpoint or a cross-validation fold of such a run is reused on the rebuilt corpus
-    (`check_checkpoint_corpus`, `cv.run_fold`). A derived column (``record_v4`` from ``record_v2``) hashes as
-    its derived text, so a corpus that stores it and one that derives it agree.
-    """
-    cols = read_records(corpus, column, extra=DATA_COLUMNS)
-    h = hashlib.sha256()
-    for name in (*DATA_COLUMNS, column):
-        h.update(json.dumps([str(v) for v in cols[name]], ensure_ascii=False, separators=(",", ":")).encode())
-        h.update(b"\0")
-    return h.hexdigest()[:12]
-
-
-def read_records(corpus: str | os.PathLike[str], column: str, extra: Sequence[str] = ()) -> dict[str, list[Any]]:
-    """Columns ``extra`` + ``column`` of the corpus as lists; ``record_v3``/``record_v4`` are derived from
-    ``record_v2``.
-
-    A corpus without a ``record_v3`` (``record_v4``) column gets it from `intentgate.serialize.reencode`
-    of its ``record_v2`` column (the same content, compact layout, v4 with the derived ``tx``; identical
-    to serializing v3 or v4 directly).
-    """
-    import pyarrow.parquet as pq
-
-    from ..serialize import reencode
-
-    column_serializer(column)
-    f = corpus_file(corpus)
-    names = set(pq.read_schema(f).names)
-    derived = {"record_v3": 3, "record_v4": 4}
-    src = column if column in names or column not in derived else "record_v2"
-    if src not in names:
-        raise ValueError(f"corpus {f} has no {src!r} column (columns: {sorted(names)})")
-    cols = pq.read_table(f, columns=[*extra, src]).to_pydict()
-    if src != column:
-        cols[column] = [reencode(r, derived[column]) for r in cols.pop(src)]
-    return cols
-
-
-def load_split(corpus: str | os.PathLike[str], split: str = "train", column: str = "record_v1") -> Split:
-    """Read one split (``train``, ``val`` or ``all``) of the corpus; unknown labels raise, and so does ``record_v5``
-    on a corpus built before v5."""
-    if split not in ("train", "val", "all"):
-        raise ValueError(f"split must be train, val or all, got {split!r}")
-    if column == "record_v5":  # v5's rate cues are not in the older columns: it cannot be derived like v3 / v4
-        import pyarrow.parquet as pq
-
-        f = corpus_file(corpus)
-        if column not in pq.read_schema(f).names:
-            raise ValueError(f"corpus {f} predates record_v5 (it has no record_v5 column, and v5 cannot be "
-                             "derived from the older records); rebuild it with `intentgate corpus build`")
-    cols = read_records(corpus, column, extra=("source", "scene_id", "split", "label"))
-    f = corpus_file(corpus)
-    keep = [i for i, s in enumerate(cols["split"]) if split == "all" or s == split]
-    index = {lab: i for i, lab in enumerate(LABELS)}
-    bad = {cols["label"][i] for i in keep} - set(index)
-    if bad:
-        raise ValueError(f"corpus {f} has unknown labels {sorted(bad)}")
-    return Split(tuple(cols[column][i] for i in keep),
-                 np.array([index[cols["label"][i]] for i in keep], dtype=np.int64),
-                 tuple(cols["source"][i] for i in keep), tuple(str(cols["scene_id"][i]) for i in keep))
 
 
 # -- model -------------------------------------------------------------------------------------
@@ -235,8 +135,6 @@ def answer_logits(peft_model: Any, prefix_ids: Sequence[int], enc: Sequence[Sequ
     import torch
     from transformers import DynamicCache
 
-    from .lm import _out_cache, cache_kwarg
-
     dev = next(peft_model.parameters()).device
     bb = backbone(peft_model)
     n = len(enc)
@@ -274,102 +172,6 @@ def class_weights(labels: np.ndarray, mode: str) -> np.ndarray:
         mean = float((w[labels]).mean()) if len(labels) else 1.0
         w = w / mean if mean > 0 else np.ones(len(LABELS))
     return w
-
-
-#: Scene folds of the distillation teacher's out-of-fold fit (`teacher_targets`).
-TEACHER_FOLDS = 5
-
-
-@dataclass(frozen=True)
-class Teacher:
-    """Soft targets of the distillation teacher for the windows of one train split."""
-
-    probs: np.ndarray  # (n, 5) out-of-fold class probabilities at ``tau``, LABELS order
-    tau: float  # temperature fitted on the out-of-fold logits against the split's labels
-    accuracy: float  # out-of-fold accuracy on the split
-    nll: float  # out-of-fold NLL at ``tau``
-    folds: int  # scene folds actually fitted
-    seconds: float
-    kind: str = "gbm"  # TEACHER_KINDS
-    members: dict[str, float] = field(default_factory=dict)  # an ensemble member's own out-of-fold accuracy
-    fold_of: np.ndarray | None = None  # (n,) the fold that scored each window, -1 where none did (uniform)
-    fold_models: tuple[tuple[Any, ...], ...] = ()  # per fold, its members fitted without that fold's scenes
-
-    def targets_for(self, records: Sequence[str], idx: np.ndarray) -> np.ndarray:
-        """(len(records), 5) teacher probabilities at ``tau`` for ``records``, each an augmented copy of
-        window ``idx[i]``, scored by the fold models that did not see that window's scene — so an
-        augmented record is as far out of sample for the teacher as its window. A window no fold scored
-        keeps the uniform target. Raises ValueError on a teacher without its fold models."""
-        from .calibration import softmax
-        from .classical import blend_logits
-
-        if self.fold_of is None or not self.fold_models:
-            raise ValueError("this teacher kept no fold models to relabel augmented records with")
-        idx = np.asarray(idx)
-        if len(idx) != len(records):
-            raise ValueError(f"{len(records)} records for {len(idx)} window indices")
-        out = np.full((len(records), len(LABELS)), 1.0 / len(LABELS))
-        folds = self.fold_of[idx]
-        for f in np.unique(folds[folds >= 0]):
-            rows = np.flatnonzero(folds == f)
-            recs = [records[int(i)] for i in rows]
-            out[rows] = softmax(blend_logits([m.logits(recs) for m in self.fold_models[f]]), self.tau)
-        return out
-
-    def summary(self) -> dict[str, Any]:
-        d = {"kind": self.kind, "folds": self.folds, "tau": round(self.tau, 4),
-             "oof_accuracy": round(self.accuracy, 4), "oof_nll": round(self.nll, 4), "fit_s": round(self.seconds, 1)}
-        if self.members:
-            d["member_oof_accuracy"] = {k: round(v, 4) for k, v in self.members.items()}
-        return d
-
-
-def teacher_targets(split: Split, seed: int, folds: int = TEACHER_FOLDS, kind: str = "gbm") -> Teacher:
-    """Out-of-fold teacher probabilities for every window of ``split`` (the LM's distillation targets):
-    the split's scenes are cut into ``folds`` seeded groups (`classical.group_folds`), each group is
-    scored by models fitted on the others, and one temperature is fitted on the pooled out-of-fold
-    logits. ``kind="gbm"``: `GBM_CONFIG`; ``kind="gbm+logreg"``: the mean of the log-probabilities of
-    `GBM_CONFIG` and the default logistic regression (a geometric mean with equal weights, not tuned),
-    both fitted on the same folds. Fitted in-sample the teacher would be useless (gbm scores its own
-    train windows at accuracy 1.0); out of fold it says how sure a cheap model can be about a window it
-    has not seen.
-
-    Raises ValueError without scenes, with fewer than two scenes, with fewer than two labels or for an
-    unknown ``kind``.
-    """
-    from .calibration import fit_temperature, nll, softmax
-    from .classical import BLEND_CONFIGS, GBM_CONFIG, blend_logits, out_of_fold
-    from .lmconfig import TEACHER_KINDS
-
-    if kind not in TEACHER_KINDS:
-        raise ValueError(f"teacher must be one of {TEACHER_KINDS}, got {kind!r}")
-    if not split.scenes or len(set(split.scenes)) < 2:
-        raise ValueError("distillation needs the train split's scenes (at least two) for its out-of-fold teacher")
-    if len(set(split.labels.tolist())) < 2:
-        raise ValueError("distillation needs at least two labels in the train split")
-    t0 = time.perf_counter()
-    members = dict(zip(("gbm", "logreg"), BLEND_CONFIGS, strict=True)) if kind == "gbm+logreg" else {"gbm": GBM_CONFIG}
-    zs = {}
-    fold_of = np.full(len(split.records), -1, dtype=np.int64)
-    fitted: list[list[Any]] = []  # per member, its fold models in fold order
-    for name, ccfg in members.items():
-        z = np.zeros((len(split.records), len(LABELS)))  # a skipped (degenerate) fold keeps a uniform target
-        done = 0  # the skip rule depends on the labels only: every member fits the same folds
-        models = []
-        for _, test, m in out_of_fold(split, split.scenes, dataclasses.replace(ccfg, seed=seed), "scene", folds,
-                                      seed):
-            z[test] = m.logits(split.subset(np.flatnonzero(test)).records)
-            fold_of[test] = done
-            models.append(m)
-            done += 1
-        zs[name] = z
-        fitted.append(models)
-    z = blend_logits(list(zs.values()))
-    fit = fit_temperature(z, split.labels, refuse_bound=False)
-    acc = float((z.argmax(axis=1) == split.labels).mean())
-    own = {n: float((v.argmax(axis=1) == split.labels).mean()) for n, v in zs.items()} if len(zs) > 1 else {}
-    return Teacher(softmax(z, fit.tau), fit.tau, acc, nll(z, split.labels, fit.tau), done,
-                   time.perf_counter() - t0, kind, own, fold_of, tuple(zip(*fitted, strict=True)))
 
 
 def batch_indices(n: int, batch_size: int, step: int, seed: int) -> np.ndarray:
@@ -802,8 +604,6 @@ def export_checkpoint(ckpt: str | os.PathLike[str], out: str | os.PathLike[str],
 
 
 def _bf16_ok(device: str) -> bool:
-    from .lm import bf16_supported
-
     return device == "cuda" or bf16_supported()
 
 

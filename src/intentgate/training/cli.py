@@ -1,4 +1,9 @@
-"""``intentgate intent {train,calibrate,eval,classical}`` and ``intentgate bench intent``."""
+"""``intentgate intent {train,export,calibrate,eval,cv,classical}`` and ``intentgate bench intent``.
+
+The intent command group fits, calibrates and evaluates the models of `intentgate.intent` with this
+package's training and cross-validation; ``bench intent`` times the LM's forward pass and, for one cycle,
+the whole decision layer (`intentgate.replay.harness.cycle_compute_ms`).
+"""
 
 from __future__ import annotations
 
@@ -13,8 +18,33 @@ from typing import Any
 
 import numpy as np
 
-from ..types import LABELS
-from .fastpath import INT8_ACTIVATIONS
+from ..config import SerializerConfig
+from ..intent import create_model
+from ..intent.calibration import (
+    DegenerateFitError,
+    calibration_checks,
+    evaluate_logits,
+    fit_temperature,
+    reliability_diagram,
+)
+from ..intent.classical import (
+    ClassicalConfig,
+    ClassicalIntentModel,
+    cheap_configs,
+    cheap_spec,
+    default_classical_path,
+    fit_on_corpus,
+)
+from ..intent.fastpath import INT8_ACTIVATIONS
+from ..intent.lm import LMIntentModel, LMOptions, default_adapter_path, encode_records, read_adapter_meta
+from ..intent.lmconfig import TEACHER_KINDS, TRAIN_PRESETS, TrainConfig
+from ..intent.splits import corpus_file, corpus_hash, load_split
+from ..replay.harness import cycle_compute_ms
+from ..serialize import serialize
+from ..types import LABELS, AgentDescriptor, EgoState
+from .cv import HeldOut, blend_heldout, cv_rows, grouped_cv_heldout, paired_accuracy, scene_composition, score
+from .lm_cv import lm_cv_rows, lm_heldout
+from .train import best_checkpoint, export_checkpoint, train, update_adapter_meta
 
 #: Seconds per optimizer step of `intent train` (batch 16, SmolLM2-135M) measured on the project's
 #: 2-core CPU: 300 steps took about 27 min.
@@ -22,9 +52,6 @@ TRAIN_S_PER_STEP_2CORE = 5.4
 
 
 def register(subparsers: Any) -> None:
-    from .lmconfig import TEACHER_KINDS
-    from .train import TrainConfig
-
     tc = TrainConfig()
     p = subparsers.add_parser("intent", help="train, calibrate and evaluate the intent model",
                               description="Intent model: LoRA training, temperature calibration, evaluation "
@@ -76,7 +103,7 @@ def register(subparsers: Any) -> None:
                         f"evaluations and the best checkpoint use the average, 0 = off (default: {tc.ema})")
     t.add_argument("--distill", type=float, default=None,
                    help="weight of the teacher's soft targets (--teacher) in the loss, in [0, 1] (out-of-fold "
-                        "over the train split's scenes, temperature-scaled; train.teacher_targets), 0 = hard labels "
+                        "over the train split's scenes, temperature-scaled; distill.teacher_targets), 0 = hard labels "
                         f"only (default: {tc.distill})")
     t.add_argument("--teacher", choices=TEACHER_KINDS, default=None,
                    help="the distillation teacher: gradient boosting, or the geometric mean of gradient boosting's "
@@ -203,16 +230,6 @@ def register_bench(bench_subparsers: Any) -> None:
 
 
 # -- helpers -----------------------------------------------------------------------------------
-def score(model: Any, records: Sequence[str], batch_size: int = 32, progress: bool = True) -> np.ndarray:
-    """(n, 5) logits of ``records`` in batches (tqdm progress)."""
-    from tqdm.auto import tqdm
-
-    out = np.zeros((len(records), len(LABELS)))
-    for i in tqdm(range(0, len(records), batch_size), disable=not progress, desc="score", unit="batch"):
-        out[i:i + batch_size] = model.logits(records[i:i + batch_size])
-    return out
-
-
 def _subsample(split: Any, n: int, seed: int = 0) -> Any:
     if n < 0:
         raise ValueError(f"--max-windows must be >= 0 (0: all), got {n}")
@@ -281,9 +298,6 @@ def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows
     """
     import sys
 
-    from .calibration import evaluate_logits, fit_temperature, reliability_diagram
-    from .lm import LMIntentModel, LMOptions, read_adapter_meta
-    from .train import corpus_hash, load_split, update_adapter_meta
 
     meta = read_adapter_meta(adapter)
     col = meta["config"]["record_column"]
@@ -322,8 +336,6 @@ def _calibrate_adapter(adapter: Path, corpus: str, base: str | None, max_windows
 
 # -- commands ----------------------------------------------------------------------------------
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import TRAIN_PRESETS, train
-
     changes: dict[str, Any] = {}
     for arg, name in (("max_steps", "max_steps"), ("batch_size", "batch_size"), ("lr", "learning_rate"),
                       ("max_train_windows", "max_train_windows"), ("record_column", "record_column"),
@@ -348,8 +360,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"intentgate: trained {res.steps} steps ({res.s_per_step:.2f} s/step, resumed from {res.resumed_from})"
           f", final loss {res.final_loss:.4f} → {res.out}")
     if res.steps >= cfg.max_steps and not args.no_calibrate:
-        from .calibration import DegenerateFitError
-
         try:
             _dump(_calibrate_adapter(Path(args.out), args.corpus, args.base, 0, ("torch",)), None)
         except DegenerateFitError as exc:  # the adapter is trained; its τ fit is refused, not reported
@@ -360,8 +370,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .train import best_checkpoint, export_checkpoint
-
     ck = Path(args.checkpoint)
     if not (ck / "state.json").is_file():
         found = best_checkpoint(ck)
@@ -375,8 +383,6 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.int8_activations:
-        from .train import update_adapter_meta
-
         update_adapter_meta(Path(args.adapter), int8_activations=args.int8_activations)
     _dump(_calibrate_adapter(Path(args.adapter), args.corpus, args.base, args.max_windows,
                              args.runtime or ("torch", "ort-int8")), None)
@@ -385,11 +391,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _make_model(name: str, args: argparse.Namespace, adapter: str | None = None) -> tuple[Any, str, str]:
     """``(model, where it came from, record column it reads)`` for one ``--model`` of `cmd_eval`."""
-    from . import create_model
-
     if name == "lm":
-        from .lm import default_adapter_path, read_adapter_meta
-
         path = Path(adapter) if adapter else (default_adapter_path() if args.base is None else None)
         if path is None and args.base is None:
             raise FileNotFoundError("no adapter given and no default adapter shipped; pass --adapter")
@@ -397,7 +399,6 @@ def _make_model(name: str, args: argparse.Namespace, adapter: str | None = None)
         model = create_model("lm", adapter=path, base=args.base, runtime=getattr(args, "runtime", "auto"))
         return model, str(path) if path else "none", col
     if "@" in name:  # a cheap model on another record column, fitted now on the corpus train split
-        from .classical import cheap_configs, cheap_spec, fit_on_corpus
 
         kind, _ = cheap_spec(name)
         members = cheap_configs(name)
@@ -406,8 +407,6 @@ def _make_model(name: str, args: argparse.Namespace, adapter: str | None = None)
             fit_on_corpus(args.corpus, members[0], name="classical")[0]
         return m, f"fitted on the train split of {args.corpus}", col
     if name in ("classical", "gbm"):
-        from .classical import ClassicalIntentModel, default_classical_path
-
         given = args.classical if name == "classical" else args.gbm
         if name == "gbm":
             m = create_model("gbm", path=given) if given else create_model("gbm", corpus=args.corpus)
@@ -431,9 +430,6 @@ PAPER_PER_LABEL = {"yield": 0.05, "merge": 0.23}
 def cmd_eval(args: argparse.Namespace) -> int:
     import sys
 
-    from .calibration import calibration_checks, evaluate_logits, reliability_diagram
-    from .cv import HeldOut, paired_accuracy, scene_composition
-    from .train import load_split
 
     kinds = args.model or ["lm"]
     given = list(args.adapter or [])
@@ -507,8 +503,6 @@ def _fmt3(v: float | None) -> str:
 
 def _cv_model(spec: str) -> str:
     """argparse type of `intent cv --model`: lm, or a cheap model (`classical.cheap_spec`)."""
-    from .classical import cheap_spec
-
     if spec != "lm":
         try:
             cheap_spec(spec)
@@ -518,9 +512,6 @@ def _cv_model(spec: str) -> str:
 
 
 def cmd_cv(args: argparse.Namespace) -> int:
-    from .classical import ClassicalConfig, blend_heldout, cheap_configs, grouped_cv_heldout
-    from .cv import cv_rows, paired_accuracy
-
     names = args.model or ["gbm", "classical"]
     if args.combined and ("lm" not in names or names.count("lm") == len(names)):
         raise ValueError("--combined blends each LM recipe with each cheap model: give --model lm and a cheap --model")
@@ -528,9 +519,6 @@ def cmd_cv(args: argparse.Namespace) -> int:
     res: dict[str, list[dict[str, Any]]] = {}
     lms = _cv_recipes(names, args.adapter, args.out)
     if lms:
-        from .cv import lm_cv_rows, lm_heldout
-        from .train import corpus_hash
-
         now = corpus_hash(args.corpus)
         for name, adapter, out in lms:
             scores[name], idents = lm_heldout(args.corpus, adapter, out, by=args.by, folds=args.folds,
@@ -598,7 +586,6 @@ def _cv_recipes(names: Sequence[str], adapters: Sequence[str] | None,
     """``(name, adapter, run dir)`` of each LM recipe an ``intent cv`` cross-validates: none without
     ``--model lm``; one named ``lm`` (the given or shipped adapter); several, one per ``--adapter`` with
     its own ``--out`` in the same order, named ``lm:<adapter directory name>`` like `cmd_eval`'s rows."""
-    from .lm import default_adapter_path
 
     if "lm" not in names:
         if adapters or outs:
@@ -683,7 +670,6 @@ def _cv_figure(res: dict[str, list[dict[str, Any]]], by: str, path: str) -> None
 def cmd_classical(args: argparse.Namespace) -> int:
     import time
 
-    from .classical import ClassicalConfig, ClassicalIntentModel, fit_on_corpus
 
     cfg = ClassicalConfig(kind=args.kind, class_weight=args.class_weight, record_column=args.record_column)
     t0 = time.perf_counter()
@@ -706,7 +692,6 @@ def _bench_records(corpus: str | None, agents: int, calls: int, column: str = "r
     if corpus:
         import pyarrow.parquet as pq
 
-        from .train import corpus_file
 
         t = pq.read_table(corpus_file(corpus), columns=["scene_id", "t", column]).to_pydict()
         groups: dict[tuple[str, float], list[str]] = {}
@@ -715,9 +700,6 @@ def _bench_records(corpus: str | None, agents: int, calls: int, column: str = "r
         full = [g[:agents] for g in groups.values() if len(g) >= agents]
         if full:
             return [full[i % len(full)] for i in range(calls)]
-    from ..config import SerializerConfig
-    from ..serialize import serialize
-    from ..types import AgentDescriptor, EgoState
 
     rng, rates = np.random.default_rng(0), np.random.default_rng(1)  # v1 records as before the rates existed
     ser = SerializerConfig(version=5 if column == "record_v5" else 1)
@@ -737,8 +719,6 @@ def _bench_records(corpus: str | None, agents: int, calls: int, column: str = "r
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .lm import LMIntentModel, LMOptions, default_adapter_path
-
     adapter = Path(args.adapter) if args.adapter else (default_adapter_path() if args.base is None else None)
     t0 = time.perf_counter()
     model = LMIntentModel(adapter=adapter, base=args.base,
@@ -750,7 +730,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
     cycles = _bench_records(args.corpus, args.agents, args.calls, "record_v5") if model.record_layout == 5 \
         else naive_cycles
     per_rec, per_cycle = zip(*(model.tokens_per_record(c) for c in cycles), strict=True)
-    from .lm import encode_records
 
     naive_tokens = float(np.mean([len(e) + len(model._prefix_ids) for e in
                                   encode_records(model.tokenizer, naive_cycles[0], model.prompt, check=False)]))
@@ -798,12 +777,10 @@ def _threads() -> int:
 
 
 def _cycle_ms(model: Any, calls: int, intent_median: float) -> tuple[float, str]:
-    from ..bench import cycle_compute_ms
-
     try:
         arr = np.asarray(cycle_compute_ms(model, config="v2b", cycles=min(calls, 200)))
     except Exception as exc:  # the replay is another module's; report, do not fail the bench
         return intent_median, f"replay cycle timing failed ({type(exc).__name__}: {exc}); intent forward only"
-    return float(np.median(arr)), "intent + gate + repair (intentgate.bench.cycle_compute_ms, v2b)"
+    return float(np.median(arr)), "intent + gate + repair (intentgate.replay.harness.cycle_compute_ms, v2b)"
 
 

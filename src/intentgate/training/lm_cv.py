@@ -1,9 +1,9 @@
 """Grouped cross-validation of the LM *recipe*: one adapter trained per fold, scored on the held-out groups.
 
-`grouped_cv` in :mod:`.classical` cross-validates the cheap models in seconds; this is its LM twin and
+`cv.grouped_cv` cross-validates the cheap models in seconds; this is its LM twin and
 takes hours on a CPU, so it is built to be run in the background and resumed:
 
-- the folds are the cheap models' folds (`group_folds`, same seed), so ``intent cv --model lm --model gbm``
+- the folds are the cheap models' folds (`splits.group_folds`, same seed), so ``intent cv --model lm --model gbm``
   compares the models window for window;
 - each fold trains the recipe of a given adapter (its stored `TrainConfig`, unchanged: same config hash) on
   the other folds' windows into ``out/fold{k}`` with resumable checkpoints, then scores its held-out windows
@@ -19,34 +19,30 @@ workers give this project's 2-core CPU the most throughput.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..types import LABELS
+from ..intent import create_model
+from ..intent.fastpath import EXPORT_VERSION
+from ..intent.lm import read_adapter_meta
+from ..intent.lmconfig import TrainConfig
+from ..intent.splits import corpus_hash, data_hash, group_folds, load_split
+from ..parallel import pool_map
+from .cv import HeldOut, cv_rows, score
+from .train import train, update_adapter_meta
 
-__all__ = ["HELDOUT", "HeldOut", "LmFoldJob", "cv_rows", "lm_cv_rows", "lm_grouped_cv", "lm_heldout", "paired_accuracy",
-           "scene_composition", "summarize_folds"]
+__all__ = ["FOLD_JSON", "HELDOUT", "LmFoldJob", "lm_cv_rows", "lm_grouped_cv", "lm_heldout", "run_fold"]
 
 #: Held-out logits of one finished fold (``z`` (n, 5), ``y`` (n,), ``scenes`` (n,)).
 HELDOUT = "heldout.npz"
 #: What the fold was (config hash, corpus and data hash, held-out groups); a mismatch on rerun is refused.
 FOLD_JSON = "fold.json"
-
-
-@dataclass(frozen=True)
-class HeldOut:
-    """One fold's held-out windows as scored by one model."""
-
-    held: tuple[str, ...]  # held-out scene ids or source names
-    z: np.ndarray  # (n, 5) logits
-    y: np.ndarray  # (n,) labels
-    scenes: tuple[str, ...]  # (n,) scene of each window
 
 
 @dataclass(frozen=True)
@@ -70,9 +66,6 @@ SCORING_FIELDS = ("runtime", "export_version")
 
 
 def _fold_identity(job: LmFoldJob, c_hash: str, d_hash: str) -> dict[str, Any]:
-    from .fastpath import EXPORT_VERSION
-    from .lmconfig import TrainConfig
-
     return {"fold": job.fold, "by": job.by, "held_out": sorted(job.held), "corpus_hash": c_hash,
             "data_hash": d_hash, "config_hash": TrainConfig.from_dict(job.config).content_hash(),
             "runtime": job.runtime, "export_version": EXPORT_VERSION}
@@ -80,7 +73,7 @@ def _fold_identity(job: LmFoldJob, c_hash: str, d_hash: str) -> dict[str, Any]:
 
 def same_data(old: dict[str, Any], ident: dict[str, Any]) -> bool:
     """Whether a fold recorded as ``old`` read the data of ``ident`` from another corpus file: the corpus
-    hashes differ and both record the same `train.data_hash` (e.g. a schema-1.1 rebuild of a v4 run's
+    hashes differ and both record the same `splits.data_hash` (e.g. a schema-1.1 rebuild of a v4 run's
     corpus). Such a fold is reused as it is, named by the corpus it was trained on."""
     return (old.get("corpus_hash") != ident["corpus_hash"] and old.get("data_hash") is not None
             and old.get("data_hash") == ident["data_hash"])
@@ -103,11 +96,6 @@ def run_fold(job: LmFoldJob) -> dict[str, Any]:
 
 
 def _run_fold(job: LmFoldJob) -> dict[str, Any]:
-    from . import create_model
-    from .cli import score
-    from .lmconfig import TrainConfig
-    from .train import corpus_hash, data_hash, load_split, train, update_adapter_meta
-
     cfg = TrainConfig.from_dict(job.config)
     out = Path(job.out)
     c_hash = corpus_hash(job.corpus)
@@ -161,16 +149,8 @@ def lm_heldout(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str], 
     ``max_steps`` overrides the recipe's step count (a changed config: a different config hash, recorded
     per fold).
     """
-    from ..parallel import pool_map
-    from .classical import group_folds
-    from .lm import read_adapter_meta
-    from .lmconfig import TrainConfig
-    from .train import load_split
-
     cfg = TrainConfig.from_dict(read_adapter_meta(Path(adapter))["config"])
     if max_steps is not None:
-        import dataclasses
-
         cfg = dataclasses.replace(cfg, max_steps=max_steps)
     sp = load_split(corpus, "all", cfg.record_column)
     groups = group_folds(sp.scenes if by == "scene" else sp.sources, by, folds, seed)
@@ -188,7 +168,7 @@ def lm_heldout(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str], 
 
 def lm_grouped_cv(corpus: str | os.PathLike[str], adapter: str | os.PathLike[str], out: str | os.PathLike[str],
                   by: str = "scene", **kw: Any) -> list[dict[str, Any]]:
-    """`lm_heldout` summarised: one row per fold as `grouped_cv` (plus config and corpus hash, runtime)."""
+    """`lm_heldout` summarised: one row per fold as `cv.grouped_cv` (plus config and corpus hash, runtime)."""
     return lm_cv_rows(*lm_heldout(corpus, adapter, out, by=by, **kw), by)
 
 
@@ -200,88 +180,3 @@ def lm_cv_rows(scores: list[HeldOut], idents: list[dict[str, Any]], by: str) -> 
     return rows
 
 
-def cv_rows(scores: list[HeldOut], by: str) -> list[dict[str, Any]]:
-    """`summarize_folds` of held-out scores, each row naming its held-out group(s)."""
-    rows = summarize_folds([h.z for h in scores], [h.y for h in scores])
-    for row, h in zip(rows, scores, strict=True):
-        row["held_out"] = list(h.held) if by == "source" else f"{len(h.held)} scenes"
-    return rows
-
-
-def scene_composition(scenes: Sequence[str]) -> dict[str, Any]:
-    """How many scenes a split's windows come from and how much of it the largest one is.
-
-    The val split's figures are means over windows, so a scene holding half the windows is half of
-    every figure (the shared corpus's val split: 546 of 1,178 windows from one nuScenes scene).
-
-    >>> scene_composition(["a", "a", "a", "b"])
-    {'scenes': 2, 'largest_scene': 'a', 'largest_windows': 3, 'largest_share': 0.75}
-    >>> scene_composition([])["scenes"]
-    0
-    """
-    if len(scenes) == 0:
-        return {"scenes": 0, "largest_scene": None, "largest_windows": 0, "largest_share": 0.0}
-    names, counts = np.unique(np.asarray(scenes, dtype=object).astype(str), return_counts=True)
-    i = int(np.argmax(counts))
-    return {"scenes": len(names), "largest_scene": str(names[i]), "largest_windows": int(counts[i]),
-            "largest_share": round(float(counts[i]) / len(scenes), 4)}
-
-
-def paired_accuracy(a: list[HeldOut], b: list[HeldOut], draws: int = 2000, seed: int = 0) -> dict[str, Any]:
-    """Accuracy of ``a`` minus ``b`` on the same held-out windows, with a scene-cluster bootstrap 95 % CI.
-
-    Windows of one scene are correlated, so scenes (not windows) are resampled; ``a`` and ``b`` must hold
-    the same folds, windows and labels in the same order (both from `group_folds` with the same seed).
-    """
-    if len(a) != len(b):
-        raise ValueError(f"{len(a)} folds against {len(b)}")
-    if draws < 1:
-        raise ValueError(f"draws must be >= 1, got {draws}")
-    diff: list[np.ndarray] = []
-    scenes: list[str] = []
-    for k, (fa, fb) in enumerate(zip(a, b, strict=True)):
-        if fa.scenes != fb.scenes or not np.array_equal(fa.y, fb.y):
-            raise ValueError(f"fold {k}: the two models were scored on different windows or labels")
-        diff.append((fa.z.argmax(1) == fa.y).astype(float) - (fb.z.argmax(1) == fb.y).astype(float))
-        scenes += [str(sc) for sc in fa.scenes]
-    d = np.concatenate(diff) if diff else np.zeros(0)
-    if not len(d):
-        raise ValueError("no held-out windows to compare")
-    keys = sorted(set(scenes))
-    index = {sc: i for i, sc in enumerate(keys)}
-    inv = np.array([index[sc] for sc in scenes], dtype=np.int64)
-    per_sum, per_n = np.bincount(inv, weights=d), np.bincount(inv).astype(float)
-    rng = np.random.default_rng(seed)
-    pick = rng.integers(0, len(keys), size=(draws, len(keys)))
-    boot = per_sum[pick].sum(1) / per_n[pick].sum(1)
-    lo, hi = np.quantile(boot, [0.025, 0.975])
-    return {"diff": float(d.mean()), "ci95": [float(lo), float(hi)], "n": int(len(d)), "scenes": int(len(keys)),
-            "a_only_right": int((d > 0).sum()), "b_only_right": int((d < 0).sum()), "draws": draws}
-
-
-def summarize_folds(zs: list[np.ndarray], ys: list[np.ndarray]) -> list[dict[str, Any]]:
-    """Per-fold metrics with τ of each fold fitted on the other folds' held-out logits (cross-fitted).
-
-    With one fold there is nothing to cross-fit from: τ = 1. A degenerate fit (`DegenerateFitError`) keeps
-    τ = 1 and sets ``tau_degenerate``.
-    """
-    from .calibration import DegenerateFitError, evaluate_logits, fit_temperature
-
-    if len(zs) != len(ys):
-        raise ValueError(f"{len(zs)} logit arrays but {len(ys)} label arrays")
-    rows = []
-    for k, (z, y) in enumerate(zip(zs, ys, strict=True)):
-        if len(z) != len(y) or (len(z) and np.shape(z)[1] != len(LABELS)):
-            raise ValueError(f"fold {k}: logits {np.shape(z)} do not match {len(y)} labels × {len(LABELS)}")
-        others = [i for i in range(len(zs)) if i != k and len(zs[i])]
-        tau, degenerate = 1.0, False
-        if others:
-            try:
-                tau = fit_temperature(np.concatenate([zs[i] for i in others]),
-                                      np.concatenate([ys[i] for i in others])).tau
-            except DegenerateFitError:  # kept at τ = 1 and flagged: its NLL/ECE are not calibrated figures
-                degenerate = True
-        met = evaluate_logits(z, y, tau)
-        rows.append({"fold": k, "n": met.n, "accuracy": met.accuracy, "nll": met.nll, "ece": met.ece, "tau": tau,
-                     "tau_degenerate": degenerate, "per_label": met.per_label})
-    return rows
