@@ -17,9 +17,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -33,7 +32,6 @@ from ..cycle import (
     DeadlineIntent,
     DecisionRecord,
     EgoSim,
-    LogRisk,
     arm_names,
     cycle_step,
     execute,
@@ -45,7 +43,16 @@ from ..intent.protocol import IntentModel
 from ..scenarios import Case, build_case
 from ..types import PerceptionFrame
 from .log import JsonlLog, cycle_log_row, write_json_atomic
-from .summary import ArmRow, check_replay_determinism, format_table, rising_edges, summarize
+from .summary import (
+    Anchors,
+    ArmRow,
+    Experiment,
+    ReplayResult,
+    check_replay_determinism,
+    format_table,
+    rising_edges,
+    summarize,
+)
 
 #: The registered arms, in table order (`intentgate.cycle.arms`).
 ARMS: tuple[str, ...] = arm_names()
@@ -53,31 +60,6 @@ ARMS: tuple[str, ...] = arm_names()
 __all__ = ["ARMS", "Anchors", "ArmRow", "Experiment", "ReplayResult", "SimCycle", "check_replay_determinism",
            "closed_loop", "compute_anchors", "cycle_compute_ms", "format_table", "rising_edges", "run_experiment",
            "run_replay", "summarize", "write_json_atomic"]
-
-
-@dataclass(frozen=True, slots=True)
-class ReplayResult:
-    """Outcome of one replay of one (case, config, arm)."""
-
-    case: str
-    config: str
-    config_hash: str
-    model_id: str
-    arm: str  # arm name (an `Arm` for the built-in arms)
-    cycles: int
-    exited: bool  # executed state left the corridor at some cycle start
-    exit_cycle: int | None
-    gate_cycle: int | None  # first cycle at or after t0 with Red (gated arms act on it)
-    env_cycle: int | None  # first cycle at or after t0 with an envelope rejection
-    decisions: tuple[DecisionRecord, ...]  # per cycle: risk, gated, envelope reject, committed y
-    compute_ms: tuple[float, ...]  # per cycle wall clock, intent + gate + repair
-    env_ms: tuple[float, ...]  # per cycle wall clock of the envelope check
-    executed_t: tuple[float, ...]  # s, executed samples (one per planner step)
-    executed_y: tuple[float, ...]  # m
-    s_bar: tuple[float, ...]  # per cycle smoothed divergence (0 in arms without a gate)
-    risk: tuple[LogRisk, ...]  # per cycle
-    committed: tuple[tuple[float, ...], ...]  # committed lateral horizon per cycle (unrounded)
-    deadline_misses: int
 
 
 def frame_at(frames: Sequence[PerceptionFrame], t: float) -> PerceptionFrame:
@@ -208,15 +190,6 @@ def run_replay(case: Case, cfg: ExperimentConfig, arm: str | ArmSpec, model: Int
                         tuple(acc.committed), acc.misses)
 
 
-@dataclass(frozen=True, slots=True)
-class Anchors:
-    """Replay anchors (s); None where the rule finds no instant."""
-
-    t0_s: float | None
-    drift_onset_s: float | None
-    corridor_exit_s: float | None
-
-
 def compute_anchors(case: Case, baseline: ReplayResult, cfg: ExperimentConfig) -> Anchors:
     """t0 from the frames; drift onset and corridor exit from the Baseline run (SPEC §8)."""
     t0 = case.t0_s
@@ -230,21 +203,6 @@ def compute_anchors(case: Case, baseline: ReplayResult, cfg: ExperimentConfig) -
 
 def _interp(tq: Sequence[float], t: Sequence[float], y: Sequence[float]) -> list[float]:
     return [float(v) for v in np.interp(tq, t, y)]
-
-
-@dataclass(frozen=True, slots=True)
-class Experiment:
-    """A whole replay experiment: case, anchors, table rows, and the raw results per (config, arm)."""
-
-    scenario: str
-    model_id: str
-    anchors: Anchors
-    rows: tuple[ArmRow, ...]
-    results: dict[tuple[str, str], tuple[ReplayResult, ...]]
-
-    def to_json(self) -> dict[str, Any]:
-        return {"scenario": self.scenario, "model": self.model_id,
-                "anchors": asdict(self.anchors), "rows": [asdict(r) for r in self.rows]}
 
 
 def run_experiment(case: Case, configs: Sequence[ExperimentConfig], model: IntentModel, replays: int = 10,

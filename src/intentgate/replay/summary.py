@@ -1,17 +1,52 @@
-"""Outcome-table rows from replay results, and the table as text (the paper's Table I)."""
+"""Replay results, the outcome-table rows summarising them, and the table as text (the paper's Table I).
+
+The result types (`ReplayResult`, `Anchors`, `Experiment`) live here beside their summary, so that the
+harness that produces them (`intentgate.replay.harness`) imports this module and not the other way round.
+"""
 
 from __future__ import annotations
 
 import statistics
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from dataclasses import asdict, dataclass
+from typing import Any
 
 from ..config import ExperimentConfig
-from ..cycle import LogRisk, get_arm
+from ..cycle import DecisionRecord, LogRisk, get_arm
 
-if TYPE_CHECKING:
-    from .harness import Anchors, Experiment, ReplayResult
+
+@dataclass(frozen=True, slots=True)
+class ReplayResult:
+    """Outcome of one replay of one (case, config, arm)."""
+
+    case: str
+    config: str
+    config_hash: str
+    model_id: str
+    arm: str  # arm name (an `Arm` for the built-in arms)
+    cycles: int
+    exited: bool  # executed state left the corridor at some cycle start
+    exit_cycle: int | None
+    gate_cycle: int | None  # first cycle at or after t0 with Red (gated arms act on it)
+    env_cycle: int | None  # first cycle at or after t0 with an envelope rejection
+    decisions: tuple[DecisionRecord, ...]  # per cycle: risk, gated, envelope reject, committed y
+    compute_ms: tuple[float, ...]  # per cycle wall clock, intent + gate + repair
+    env_ms: tuple[float, ...]  # per cycle wall clock of the envelope check
+    executed_t: tuple[float, ...]  # s, executed samples (one per planner step)
+    executed_y: tuple[float, ...]  # m
+    s_bar: tuple[float, ...]  # per cycle smoothed divergence (0 in arms without a gate)
+    risk: tuple[LogRisk, ...]  # per cycle
+    committed: tuple[tuple[float, ...], ...]  # committed lateral horizon per cycle (unrounded)
+    deadline_misses: int
+
+
+@dataclass(frozen=True, slots=True)
+class Anchors:
+    """Replay anchors (s); None where the rule finds no instant."""
+
+    t0_s: float | None
+    drift_onset_s: float | None
+    corridor_exit_s: float | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,6 +75,21 @@ class ArmRow:
     gate_after_t0_ms: float | None = None  # ms from t0 to the start of the acting cycle (the decision; deterministic)
     compute_ms: float | None = None  # ms, median wall clock of the acting cycle over the replays (this CPU's cost)
 
+
+
+@dataclass(frozen=True, slots=True)
+class Experiment:
+    """A whole replay experiment: case, anchors, table rows, and the raw results per (config, arm)."""
+
+    scenario: str
+    model_id: str
+    anchors: Anchors
+    rows: tuple[ArmRow, ...]
+    results: dict[tuple[str, str], tuple[ReplayResult, ...]]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"scenario": self.scenario, "model": self.model_id,
+                "anchors": asdict(self.anchors), "rows": [asdict(r) for r in self.rows]}
 
 def check_replay_determinism(results: Sequence[ReplayResult]) -> bool:
     """True when every replay made the same decisions, cycle for cycle (only wall clock may vary)."""
