@@ -7,6 +7,7 @@ in a ledger beside it: a criterion that failed stays failed for the same inputs 
 redefined afterwards).
 
 >>> import tempfile, pathlib
+>>> from intentgate.evaluate.config import PreregConfig
 >>> p = pathlib.Path(tempfile.mkdtemp()) / "prereg.json"
 >>> register(p, PreregConfig())["a1_max_triggers_per_min"]
 0.5
