@@ -1,7 +1,7 @@
 """An independent, deliberately simple reference implementation of the SPEC §3 labelling rule.
 
 Written from SPEC §3 alone, to check the corpus labels (``tests/test_labels_reference.py``). It shares
-nothing with the fast path (``intentgate.data.descriptors`` / ``labels`` / ``corpus``): it takes a
+nothing with the fast path (``intentgate.data.features`` / ``labels`` / ``corpus``): it takes a
 `Scene` from the readers (world-frame positions only), and for one agent at one time t
 
 - recomputes the ego frame at every future step from the ego's own pose at that step;

@@ -168,7 +168,7 @@ def test_label_windows_writes_v5_record_and_rates():
     from intentgate.config import SerializerConfig
     from intentgate.data.config import SceneConfig
     from intentgate.data.corpus import label_windows
-    from intentgate.data.descriptors import describe, scene_features
+    from intentgate.data.features import describe, scene_features
     from intentgate.data.scene import grid
     from intentgate.serialize import serialize
     from test_data_helpers import make_scene, straight_track

@@ -7,7 +7,7 @@ import numpy as np
 
 from intentgate.data.config import CorpusConfig, LabelConfig, SceneConfig
 from intentgate.data.corpus import label_windows
-from intentgate.data.descriptors import scene_features
+from intentgate.data.features import scene_features
 from intentgate.data.labels import find_duplicates, scene_fingerprint, split_scenes
 from intentgate.data.mining import mine_interactions
 from intentgate.data.scene import Scene, Track, grid, resample_track

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from intentgate.data.config import CorpusConfig
-from intentgate.data.descriptors import scene_features
+from intentgate.data.features import scene_features
 from intentgate.data.readers import Reader, get_reader, reader_names, register_reader
 from intentgate.data.scene import KINDS, to_ego_frame
 from test_data_helpers import DATA, need_data

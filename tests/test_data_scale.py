@@ -12,7 +12,7 @@ import pytest
 
 from intentgate.data.config import CorpusConfig, LabelConfig, SceneConfig
 from intentgate.data.corpus import build_corpus, label_windows, process_item
-from intentgate.data.descriptors import scene_features
+from intentgate.data.features import scene_features
 from intentgate.data.labels import (
     FutureKinematics,
     find_shared_traffic,

@@ -152,7 +152,7 @@ def _synthetic_scene(duration: float = 10.0, v: float = 20.0):
 
 
 def test_fault_injection_synthetic_baseline_exits_full_contains():
-    from intentgate.data.descriptors import scene_features
+    from intentgate.data.features import scene_features
     from intentgate.data.mining import mine_interactions
     from intentgate.evaluate.cases import build_cases, uninjected
     from intentgate.evaluate.faults import GATE_FREE, evaluate_case, run_specs
@@ -183,7 +183,7 @@ def test_fault_injection_synthetic_baseline_exits_full_contains():
 
 
 def test_unusable_interaction_is_skipped_with_reason():
-    from intentgate.data.descriptors import scene_features
+    from intentgate.data.features import scene_features
     from intentgate.data.mining import Interaction
     from intentgate.evaluate.cases import build_cases
 
@@ -278,7 +278,7 @@ def test_cli_bad_input_one_line_errors(tmp_path, capsys):
 def test_step_memo_gives_the_unmemoised_decisions_bit_for_bit():
     """Runs of one case sharing a StepMemo decide exactly what independent runs decide."""
     from intentgate.cycle.memo import StepMemo
-    from intentgate.data.descriptors import scene_features
+    from intentgate.data.features import scene_features
     from intentgate.data.mining import mine_interactions
     from intentgate.evaluate.cases import build_cases, uninjected
     from intentgate.evaluate.faults import run_specs

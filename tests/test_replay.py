@@ -10,7 +10,7 @@ from intentgate.checks import check_case_determinism, check_probabilities
 from intentgate.config import get_config
 from intentgate.intent import create_model
 from intentgate.replay import DeadlineIntent, LayerState, layer_step, run_replay
-from intentgate.replay.descriptors import load_descriptor_case_report
+from intentgate.replay.descriptor_file import load_descriptor_case_report
 from intentgate.scenarios import Case, PerceptionFrame, build_case, case_names
 from intentgate.types import AgentDescriptor, CycleInput, EgoState, RiskState
 

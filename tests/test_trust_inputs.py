@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from intentgate.replay.descriptors import load_descriptor_case_report
+from intentgate.replay.descriptor_file import load_descriptor_case_report
 
 AGENT = {"agent_id": 1, "x": 20.0, "y": 0.0, "closing_speed": 1.0, "heading_offset": 0.0, "lane": "ego",
          "phase": "pre"}

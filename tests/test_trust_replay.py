@@ -20,7 +20,7 @@ from intentgate.cli import main
 from intentgate.intent import register_model
 from intentgate.intent.heuristic import KinematicHeuristic
 from intentgate.replay import cli as replay_cli
-from intentgate.replay.descriptors import DescriptorFileError, load_descriptor_case_report
+from intentgate.replay.descriptor_file import DescriptorFileError, load_descriptor_case_report
 
 AGENT = {"agent_id": "3", "x": 12.0, "y": 0.2, "closing_speed": 1.0, "heading_offset": 0.0, "lane": "ego",
          "occluded": False, "phase": "pre", "length": 4.5, "width": 1.8, "history_s": 1.0, "lateral_rate": 0.0}
@@ -264,7 +264,7 @@ def test_cli_argument_errors(case: str, tmp_path: Path, capsys) -> None:
 
 
 def test_frame_count_is_bounded(tmp_path: Path) -> None:
-    from intentgate.replay.descriptors import DescriptorLimits
+    from intentgate.replay.descriptor_file import DescriptorLimits
 
     p = _write(tmp_path / "d.jsonl")
     with pytest.raises(DescriptorFileError, match=r"more than 10 frames \(line 12\)"):

@@ -1,5 +1,5 @@
 """v5 past-acceleration cues in the non-corpus descriptor sources: synthetic scenarios, the replay file format,
-and the cycle's ego accel (the perception stage is tested in test_perception_descriptors.py)."""
+and the cycle's ego accel (the perception stage is tested in test_perception_measure.py)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ from intentgate.config import get_config
 from intentgate.cycle import CycleState, frame_input
 from intentgate.cycle.step import _keep_speeds, ego_accel
 from intentgate.intent import create_model
-from intentgate.perception import descriptors as desc
+from intentgate.perception import measure as desc
 from intentgate.replay import DeadlineIntent, closed_loop
-from intentgate.replay.descriptors import load_descriptor_case_report
+from intentgate.replay.descriptor_file import load_descriptor_case_report
 from intentgate.scenarios import MAIN_CASE, MERGE_CASE, build_case, true_speeds
 from intentgate.types import RATE_WINDOW_S, AgentDescriptor, EgoSim, PerceptionFrame
 

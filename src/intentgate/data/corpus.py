@@ -37,7 +37,7 @@ from intentgate.types import LABELS, LANES, PHASES
 from ..parallel import pool_map
 from .budget import OVER_BUDGET, item_problem
 from .config import SCHEMA_VERSION, CorpusConfig
-from .descriptors import SceneFeatures, describe, held_state, scene_features
+from .features import SceneFeatures, describe, held_state, scene_features
 from .labels import (
     FutureKinematics,
     TrackPrint,

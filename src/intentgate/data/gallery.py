@@ -157,7 +157,7 @@ class WindowExplainer:
     """The fast path's explanation of the windows of one scene (features and lane paths computed once)."""
 
     def __init__(self, scene: Scene, cfg: CorpusConfig) -> None:
-        from .descriptors import scene_features
+        from .features import scene_features
         from .lanepath import EgoLanePaths
 
         self.scene, self.cfg = scene, cfg

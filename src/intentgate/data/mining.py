@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import CorpusConfig
-from .descriptors import SceneFeatures, held_state
+from .features import SceneFeatures, held_state
 from .lanepath import EgoLanePaths
 from .scene import Scene, position_speed
 

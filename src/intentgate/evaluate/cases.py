@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..data.config import CorpusConfig
-from ..data.descriptors import LaneIndex, SceneFeatures, describe
+from ..data.features import LaneIndex, SceneFeatures, describe
 from ..data.mining import Interaction
 from ..data.scene import Scene
 from ..scenarios import Case
@@ -56,7 +56,7 @@ def case_key(it: Interaction) -> str:
 def ego_lane_known(scene: Scene, f: SceneFeatures, cfg: CorpusConfig) -> np.ndarray:
     """(T,) bool: the ego is matched to a lane (map) or drives straight enough for lane bands (no map).
 
-    Mirrors the ego-lane rule of `data.descriptors.scene_features`.
+    Mirrors the ego-lane rule of `data.features.scene_features`.
     """
     dc, dt = cfg.descriptors, cfg.scene.dt
     ego = scene.ego

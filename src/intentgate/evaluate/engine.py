@@ -171,7 +171,7 @@ def _read(path: Path, expect: str) -> dict[str, Any] | None:
 
 def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
     """All cases and the open-loop scoring of one data file; never raises on bad input."""
-    from ..data.descriptors import scene_features
+    from ..data.features import scene_features
     from ..data.readers import get_reader
     from ..data.scene import SceneError
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..config import ExperimentConfig
 from ..data.config import CorpusConfig
-from ..data.descriptors import SceneFeatures, describe
+from ..data.features import SceneFeatures, describe
 from ..data.scene import Scene
 from ..forecast import ego_forecast
 from ..gate import gate_batch

@@ -112,7 +112,7 @@ def _fig_reliability(ev: Evaluation, path: Path) -> Path:
 def _case_figs(ev: Evaluation, figdir: Path) -> list[Block]:
     """Timelines and bird's-eye views of the best, the worst and a false-trigger case (re-replayed)."""
     from ..data.config import CorpusConfig
-    from ..data.descriptors import scene_features
+    from ..data.features import scene_features
     from ..data.readers import get_reader
     from ..replay.harness import run_experiment
     from ..viz import plot_birdseye, plot_timeline

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from . import descriptors as desc
 from . import lanes as lanes_mod
+from . import measure as desc
 from .config import PerceptionConfig
 from .detect import make_detector
 from .ground import estimate_horizon, make_ground_plane

@@ -163,7 +163,7 @@ RATE_ESTIMATORS: tuple[str, ...] = ("theil-sen", "least-squares")
 
 @dataclass(frozen=True, slots=True)
 class DescriptorConfig(Hashable):
-    """Per-frame descriptors from tracks, lanes and the ground plane (``descriptors.py``)."""
+    """Per-frame descriptors from tracks, lanes and the ground plane (``measure.py``)."""
 
     ego_speed_mps: float = 25.0  # m/s, nominal ego speed (monocular video has no odometry)
     rate_window_s: float = 0.6  # s, window of the least-squares range-rate (closing speed) fit
@@ -174,7 +174,7 @@ class DescriptorConfig(Hashable):
     # m, a box on the left/right/bottom border is `during` only below this contact range (a distant car
     # clipped by the border stays `pre`); None: any range (perception-v1 behaviour)
     during_edge_range_m: float | None = 12.0
-    # lateral contact point of a box beside the image lane centre (see `descriptors.agent_lateral`):
+    # lateral contact point of a box beside the image lane centre (see `measure.agent_lateral`):
     # "outer-corner" = bottom corner farthest from the lane centre (the rear face's outer edge), agent
     # centre half a class width inward; falls back to the inner corner when the outer side is clipped by
     # the border. "inner-corner" = bottom-edge point nearest the lane centre, centre half a width further

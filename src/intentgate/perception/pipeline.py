@@ -7,7 +7,7 @@ descriptor stage and appends one JSON line per frame, flushed each frame, so an 
 leaves a readable prefix. Pictures (overlay figures, annotated MP4) are rendered in pass 2.
 
 Output file ``descriptors.jsonl``: first line ``{"header": {...}}``, then one object per frame
-(see `descriptors.FrameRecord.to_json`).
+(see `measure.FrameRecord.to_json`).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from . import descriptors as desc
 from . import lanes as lanes_mod
+from . import measure as desc
 from .config import PerceptionConfig
 from .detect import Detector
 from .ground import GroundPlane, estimate_horizon, make_ground_plane

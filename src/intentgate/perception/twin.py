@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .descriptors import FrameRecord
+from .measure import FrameRecord
 
 #: BGR colours per lane label.
 LANE_COLOURS: dict[str, tuple[int, int, int]] = {

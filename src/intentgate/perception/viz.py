@@ -20,8 +20,8 @@ from intentgate.serialize import serialize
 from intentgate.types import EgoState
 
 from .config import PerceptionConfig
-from .descriptors import FrameRecord
 from .lanes import LaneFrame
+from .measure import FrameRecord
 from .twin import LANE_COLOURS, TwinView, render_twin
 
 

@@ -1,7 +1,7 @@
 """Deterministic replay of the cycle step with latency anchors (docs/spec.md §8).
 
 The cycle itself is `intentgate.cycle`; this package is the closed loop around it (`harness`), the
-per-cycle logs (`log`), the outcome table (`summary`) and descriptor-file cases (`descriptors`).
+per-cycle logs (`log`), the outcome table (`summary`) and descriptor-file cases (`descriptor_file`).
 """
 
 from ..cycle import DeadlineIntent, LayerOutput, LayerState, layer_step

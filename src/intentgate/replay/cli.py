@@ -182,7 +182,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     _check_out_path("--out", args.out, want_dir=True)
     _check_out_path("--log-dir", args.log_dir, want_dir=True)
     if args.descriptors:
-        from .descriptors import load_descriptor_case_report
+        from .descriptor_file import load_descriptor_case_report
 
         case, report = load_descriptor_case_report(Path(args.descriptors))
         print(report.summary(), file=sys.stderr)

@@ -81,7 +81,7 @@ def pseudo_ego_candidates(tracks: list[Track], lanes: tuple[Lane, ...], cfg: Cor
     Returns:
         (track, reason) pairs; ``reason`` is ``"qualifies"`` or what it lacks.
     """
-    from ..descriptors import LaneIndex
+    from ..features import LaneIndex
 
     pc, dc, dt = cfg.pseudo_ego, cfg.descriptors, cfg.scene.dt
     index = LaneIndex.build(Scene("", "", "", np.zeros(0), tracks[0], (), lanes)) if lanes and tracks else None

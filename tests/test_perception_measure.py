@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from intentgate.perception import descriptors as desc
+from intentgate.perception import measure as desc
 from intentgate.perception.config import DescriptorConfig
 from intentgate.perception.detect import COCO_CLASSES
 from intentgate.perception.ground import GroundPlane

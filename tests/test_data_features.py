@@ -6,7 +6,7 @@ import numpy as np
 
 from intentgate.data.config import CorpusConfig, SceneConfig
 from intentgate.data.corpus import scene_windows
-from intentgate.data.descriptors import (
+from intentgate.data.features import (
     LANE_EGO,
     LANE_LEFT,
     LANE_ONCOMING,
@@ -113,7 +113,7 @@ def _accel_track(tid: str, x0: float, v0: float, a: float, t: np.ndarray, valid:
 
 
 def test_v5_rates_are_past_finite_differences():
-    from intentgate.data.descriptors import rate_lag
+    from intentgate.data.features import rate_lag
     from intentgate.types import RATE_WINDOW_S
 
     t = grid(6.0, SceneConfig())  # 6 s: the braking ego (10 m/s, -1 m/s²) keeps moving
