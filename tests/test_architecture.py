@@ -183,3 +183,15 @@ def test_checks_fail_on_a_cycle_and_on_inference_importing_training(tmp_path: Pa
     assert graph["toy.intent.models"] == {"toy.training.cv"}
     assert cycles(graph) == [["toy.intent", "toy.intent.models", "toy.training.cv"]]
     assert "toy.training.cv" in reachable(graph, "toy.intent")
+
+
+def test_one_base_class_for_hashed_configs() -> None:
+    """`intentgate.config.Hashable` is the only ``content_hash`` method; every hashed config inherits it."""
+    files = module_files()
+    own = []
+    for name, f in files.items():
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ClassDef) and any(
+                    isinstance(b, ast.FunctionDef) and b.name == "content_hash" for b in node.body):
+                own.append(f"{name}.{node.name}")
+    assert own == ["intentgate.config.Hashable"], own

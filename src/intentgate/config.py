@@ -73,8 +73,9 @@ def content_hash(obj: Any) -> str:
 
 
 class Hashable:
-    """Mixin: ``content_hash()`` of a frozen config. Declares no slots of its own, so a ``slots=True``
-    dataclass that inherits it carries no ``__dict__``."""
+    """The base of every hashed config: ``content_hash()`` is `content_hash` of the frozen dataclass (its type
+    name and fields; a field with `ADDED` metadata only when off its default). Declares no slots of its own, so
+    a ``slots=True`` dataclass that inherits it carries no ``__dict__``."""
 
     __slots__ = ()
 

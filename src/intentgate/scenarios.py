@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .anchors import interaction_t0
-from .config import content_hash
+from .config import Hashable, content_hash
 from .types import POST_WINDOW_S, RATE_WINDOW_S, AgentDescriptor, PerceptionFrame
 
 __all__ = ["Case", "CaseParams", "PerceptionFrame", "build_case", "case_names", "generate", "register_case",
@@ -44,7 +44,7 @@ __all__ = ["Case", "CaseParams", "PerceptionFrame", "build_case", "case_names", 
 
 
 @dataclass(frozen=True, slots=True)
-class CaseParams:
+class CaseParams(Hashable):
     """Documented, deterministic parameters of a built-in case (all SI units)."""
 
     kind: str  # "oncoming", "overtake", "merge", "none"
@@ -93,7 +93,7 @@ class Case:
         return interaction_t0(self.frames, self.interaction_agent, self.interaction_kind, self.lane_half_width)
 
     def params_hash(self) -> str:
-        return content_hash(self.params) if self.params is not None else content_hash(self.name)
+        return self.params.content_hash() if self.params is not None else content_hash(self.name)
 
 
 def _agent_world(p: CaseParams, t: float) -> tuple[float, float, float]:

@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
-from ..config import content_hash
+from ..config import Hashable
 
 
 class Arm(StrEnum):
@@ -27,7 +27,7 @@ class Arm(StrEnum):
 
 
 @dataclass(frozen=True, slots=True)
-class ArmSpec:
+class ArmSpec(Hashable):
     """What one arm runs and acts on."""
 
     name: str  # an `Arm` for the built-in arms
@@ -41,9 +41,6 @@ class ArmSpec:
             raise ValueError(f"arm {self.name}: gating and envelope tightening need the decision layer")
         if self.envelope_tightening and not self.envelope:
             raise ValueError(f"arm {self.name}: envelope tightening needs the envelope")
-
-    def content_hash(self) -> str:
-        return content_hash(self)
 
 
 _ARMS: dict[str, ArmSpec] = {}

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..config import SCORE_VARIANTS, content_hash
+from ..config import SCORE_VARIANTS, Hashable
 
 #: The score variants of the paper's ablation (Table IV plus the fused score); variants registered later (ours:
 #: ``geo_d``) enter the operating-point designs, not the ablation replays.
@@ -27,13 +27,8 @@ PRIMARY_CONFIG = "v2b"
 PRIMARY_ARM = "full"
 
 
-class _Hashable:
-    def content_hash(self) -> str:
-        return content_hash(self)
-
-
 @dataclass(frozen=True, slots=True)
-class InjectionConfig(_Hashable):
+class InjectionConfig(Hashable):
     """Post-interaction perception disturbance (docs/spec.md §10.2); defaults reproduce the main case.
 
     The perceived lane centre is displaced by ``offset_lanes`` lane widths toward the interaction side
@@ -70,7 +65,7 @@ class InjectionConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class SweepConfig(_Hashable):
+class SweepConfig(Hashable):
     """θ sweep and operating points of the anticipation evaluation (docs/spec.md §9)."""
 
     theta_min: float = 0.05  # lowest θ_on of the sweep
@@ -87,7 +82,7 @@ class SweepConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class FusedFitConfig(_Hashable):
+class FusedFitConfig(Hashable):
     """Grid fit of the fused score s = (1 − c) + λ·d + w·geo: (λ, w) on train, θ on val."""
 
     lams: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0, 2.0)  # candidate λ
@@ -95,7 +90,7 @@ class FusedFitConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class NominalConfig(_Hashable):
+class NominalConfig(Hashable):
     """Nominal segments for false triggers (docs/spec.md §9): cycles outside every block/merge/yield window."""
 
     excluded_labels: tuple[str, ...] = ("block", "merge", "yield")  # windows that make a cycle non-nominal
@@ -105,7 +100,7 @@ class NominalConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class PreregConfig(_Hashable):
+class PreregConfig(Hashable):
     """Preregistered acceptance thresholds (docs/spec.md §9), frozen before any run."""
 
     a1_max_triggers_per_min: float = 0.5  # A1: v2b false triggers per minute must not exceed this
@@ -115,7 +110,7 @@ class PreregConfig(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class Prereg3Config(_Hashable):
+class Prereg3Config(Hashable):
     """Round-3 preregistration (docs/spec.md §9): the operating point on held-out scenes, frozen before the run.
 
     The design of ours is chosen by ``design_rule`` on the corpus's *train*-split scenes only (traces scored out
@@ -138,7 +133,7 @@ class Prereg3Config(_Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class EvalConfig(_Hashable):
+class EvalConfig(Hashable):
     """Everything that determines the evidence engine's numbers."""
 
     injection: InjectionConfig = field(default_factory=InjectionConfig)

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import content_hash
+from ..config import Hashable
 from ..serialize import parse_record
 from ..types import LABELS, LANES, MODES, PHASES
 from .calibration import check_tau, evaluate_logits, fit_temperature
@@ -109,7 +109,7 @@ def features(records: Sequence[str]) -> np.ndarray:
 
 
 @dataclass(frozen=True, slots=True)
-class ClassicalConfig:
+class ClassicalConfig(Hashable):
     """Which classical model, and its fit settings."""
 
     kind: str = "logreg"  # "logreg" (multinomial logistic regression) or "hgb" (gradient boosting)
@@ -141,7 +141,7 @@ class ClassicalIntentModel:
         self.tau = float(tau)
         self.name = name
         self.source: Path | None = None  # directory it was loaded from (None: fitted in memory)
-        self.model_id = f"classical-{config.kind}+{name}@{content_hash(config)}"
+        self.model_id = f"classical-{config.kind}+{name}@{config.content_hash()}"
 
     @staticmethod
     def fit(records: Sequence[str], labels: np.ndarray, config: ClassicalConfig | None = None) -> ClassicalIntentModel:
@@ -198,7 +198,7 @@ class ClassicalIntentModel:
         """Write ``classical.json`` (+ ``classical_hgb.pkl`` for hgb) into directory ``path``."""
         d = Path(path)
         d.mkdir(parents=True, exist_ok=True)
-        blob = {"config": asdict(self.config), "config_hash": content_hash(self.config),
+        blob = {"config": asdict(self.config), "config_hash": self.config.content_hash(),
                 "features": list(feature_names(self.config.record_column)), "labels": list(LABELS), "tau": self.tau,
                 "mean": self.mean.tolist(), "scale": self.scale.tolist(),
                 "coef": None if self.coef is None else self.coef.tolist(),
@@ -234,7 +234,7 @@ class ClassicalIntentModel:
             raise ValueError(f"classical model {f}: malformed ({type(exc).__name__}: {exc}); {refit}") from None
         if feats != feature_names(cfg.record_column) or labels != LABELS:
             raise ValueError(f"classical model {f} was fitted on another feature set or label order")
-        if content_hash(cfg) != blob.get("config_hash"):
+        if cfg.content_hash() != blob.get("config_hash"):
             raise ValueError(f"classical model {f}: config hash mismatch (edited or corrupt); {refit}")
         n_f, n_l = len(feats), len(LABELS)
         if mean.shape != (n_f,) or scale.shape != (n_f,):
@@ -292,7 +292,7 @@ def fit_on_corpus(corpus: str | os.PathLike[str], config: ClassicalConfig,
     fit = fit_temperature(zv, val.labels)
     m.tau = fit.tau
     m.name = name
-    m.model_id = f"classical-{config.kind}+{name}@{content_hash(config)}"
+    m.model_id = f"classical-{config.kind}+{name}@{config.content_hash()}"
     metrics = evaluate_logits(zv, val.labels, fit.tau).to_dict() | {
         "split": "val", "nll_at_tau1": fit.nll_at_1, "fit_s": round(fit_s, 2),
         "corpus_hash": corpus_hash(corpus), "train_windows": len(tr.records)}

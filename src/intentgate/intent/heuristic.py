@@ -22,13 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import content_hash
+from ..config import Hashable
 from ..serialize import ParsedRecord, parse_record
 from ..types import LABELS
 
 
 @dataclass(frozen=True, slots=True)
-class HeuristicConfig:
+class HeuristicConfig(Hashable):
     """Scales of the rule margins (all margins are clipped to ±margin_clip)."""
 
     uncertain_logit: float = 0.0  # logit of `uncertain`
@@ -56,7 +56,7 @@ class KinematicHeuristic:
         self.config = config or HeuristicConfig()
         self.tau = tau
         self.model_id = "heuristic-kinematic-v1" if self.config == HeuristicConfig() else \
-            f"heuristic-kinematic-v1-{content_hash(self.config)}"
+            f"heuristic-kinematic-v1-{self.config.content_hash()}"
 
     def _margins(self, r: ParsedRecord) -> list[float]:
         c = self.config

@@ -13,13 +13,11 @@ the model importing its training. `RECORD_COLUMNS` maps a corpus record column t
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..config import SerializerConfig, _canonical, content_hash
+from ..config import ADDED, Hashable, SerializerConfig
 from ..types import LABELS
 
 #: Registered name of the embedded default base model.
@@ -38,7 +36,7 @@ def column_serializer(column: str) -> SerializerConfig:
 
 
 @dataclass(frozen=True, slots=True)
-class PromptConfig:
+class PromptConfig(Hashable):
     """The fixed prompt around one record; part of the adapter's configuration hash."""
 
     prefix: str = "Classify the other vehicle's intent as yield, block, merge, pass or uncertain.\n"
@@ -53,9 +51,6 @@ class PromptConfig:
         if self.max_record_tokens < 8:
             raise ValueError("max_record_tokens must be >= 8")
 
-    def content_hash(self) -> str:
-        return content_hash(self)
-
 
 def prompt_from_dict(d: dict[str, Any]) -> PromptConfig:
     """Inverse of ``dataclasses.asdict`` for `PromptConfig` (lists back to tuples)."""
@@ -68,13 +63,15 @@ def prompt_from_dict(d: dict[str, Any]) -> PromptConfig:
 PROMPT_V3 = PromptConfig(cue=" intent:", max_record_tokens=64)
 
 
-#: Distillation teachers (`TrainConfig.teacher`, `train.teacher_targets`).
+#: Distillation teachers (`TrainConfig.teacher`, `training.distill.teacher_targets`).
 TEACHER_KINDS: tuple[str, ...] = ("gbm", "gbm+logreg")
 
 
 @dataclass(frozen=True, slots=True)
-class TrainConfig:
-    """Everything that determines an adapter; its content hash names the adapter."""
+class TrainConfig(Hashable):
+    """Everything that determines an adapter; its content hash names the adapter. The fields added after
+    adapters were shipped (`ADDED` metadata) count in the hash only when off their default, so adapters
+    written before them keep their hash."""
 
     base: str = DEFAULT_BASE  # base model id (DEFAULT_BASE or a local directory's name)
     record_column: str = "record_v1"  # corpus column the model reads (serializer version, RECORD_COLUMNS)
@@ -95,21 +92,29 @@ class TrainConfig:
     checkpoint_every: int = 25  # steps between checkpoints
     autocast_bf16: bool = True  # bf16 autocast where supported (fp32 master weights)
     prompt: PromptConfig = field(default_factory=PromptConfig)
-    lora_layers: int = 0  # LoRA on the top N decoder layers only (0: every layer); backward stops below them
-    base_layers: int = 0  # keep only the bottom N decoder layers of the base (0: all): N/L of the compute
-    jitter: float = 0.0  # train-time noise on the numeric fields, × serialize.JITTER_SD (0: none; v3/v4 only)
-    mirror: float = 0.0  # probability that a sampled compact record is reflected left for right
-    #                      (serialize.mirror_record; the label rule is symmetric), 0: never; v3/v4 only
-    ema: float = 0.0  # decay of an exponential moving average of the LoRA weights, which the adapter,
-    #                   the val evaluations and the best checkpoint use (0: off, the last step's weights)
-    distill: float = 0.0  # weight of the teacher's (`teacher`) soft targets in the loss (train.teacher_targets:
-    #                       out-of-fold over the train split's scenes, temperature-scaled), 0: hard labels only
-    teacher: str = "gbm"  # the distillation teacher (TEACHER_KINDS): "gbm", or "gbm+logreg" (the geometric
-    #                       mean of gradient boosting's and logistic regression's probabilities, equal weights)
-    relabel: bool = False  # the teacher scores each augmented (jittered or mirrored) record itself, with the
-    #                        fold models that did not see its window (Teacher.targets_for), instead of the
-    #                        original window's target passing to it: the student learns the teacher's function
-    #                        around the data, not its values at the data (Bucilă et al., 2006)
+    # fields added after adapters were shipped (`ADDED`: in the hash only when off their default)
+    # LoRA on the top N decoder layers only (0: every layer); backward stops below them
+    lora_layers: int = field(default=0, metadata=ADDED)
+    # keep only the bottom N decoder layers of the base (0: all): N/L of the compute
+    base_layers: int = field(default=0, metadata=ADDED)
+    # train-time noise on the numeric fields, × serialize.JITTER_SD (0: none; v3/v4 only)
+    jitter: float = field(default=0.0, metadata=ADDED)
+    # probability that a sampled compact record is reflected left for right (serialize.mirror_record; the label
+    # rule is symmetric), 0: never; v3/v4 only
+    mirror: float = field(default=0.0, metadata=ADDED)
+    # decay of an exponential moving average of the LoRA weights, which the adapter, the val evaluations and the
+    # best checkpoint use (0: off, the last step's weights)
+    ema: float = field(default=0.0, metadata=ADDED)
+    # weight of the teacher's (`teacher`) soft targets in the loss (training.distill.teacher_targets: out-of-fold
+    # over the train split's scenes, temperature-scaled), 0: hard labels only
+    distill: float = field(default=0.0, metadata=ADDED)
+    # the distillation teacher (TEACHER_KINDS): "gbm", or "gbm+logreg" (the geometric mean of gradient boosting's
+    # and logistic regression's probabilities, equal weights)
+    teacher: str = field(default="gbm", metadata=ADDED)
+    # the teacher scores each augmented (jittered or mirrored) record itself, with the fold models that did not see
+    # its window (Teacher.targets_for), instead of the original window's target passing to it: the student learns
+    # the teacher's function around the data, not its values at the data (Bucilă et al., 2006)
+    relabel: bool = field(default=False, metadata=ADDED)
 
     def __post_init__(self) -> None:
         if self.lora_layers < 0:
@@ -145,16 +150,6 @@ class TrainConfig:
             raise ValueError("target_modules must name at least one projection")
         column_serializer(self.record_column)
 
-    def content_hash(self) -> str:
-        """Hash of the fields; a field added later (`ADDED_FIELDS`) counts only when off its default,
-        so adapters written before it keep their hash."""
-        d = _canonical(self)
-        for name, default in ADDED_FIELDS.items():
-            if getattr(self, name) == default:
-                del d[name]
-        blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(blob.encode()).hexdigest()[:12]
-
     @property
     def serializer(self) -> SerializerConfig:
         """The serializer that wrote the records this adapter reads."""
@@ -179,10 +174,6 @@ class TrainConfig:
             d["prompt"] = prompt_from_dict(d["prompt"])
         return TrainConfig(**d)
 
-
-#: TrainConfig fields added after adapters were shipped, with the default that leaves old hashes unchanged.
-ADDED_FIELDS: dict[str, Any] = {"lora_layers": 0, "base_layers": 0, "jitter": 0.0, "ema": 0.0, "mirror": 0.0,
-                               "distill": 0.0, "teacher": "gbm", "relabel": False}
 
 #: The v3 training preset: compact records, compact cue, unweighted CE (the shipped adapter's recipe).
 TRAIN_V3 = TrainConfig(record_column="record_v3", prompt=PROMPT_V3, class_weighting="none")
