@@ -1,4 +1,4 @@
-"""Dependencies point one way (issue 28): read from every import statement in the package,
+"""Dependencies point one way (../shared/STYLE.md §14, issue 28): read from every import statement,
 deferred ones inside functions included, the inference side never reaches training code and no module
 imports itself back through others.
 
