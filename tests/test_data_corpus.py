@@ -168,7 +168,7 @@ def test_label_windows_writes_v5_record_and_rates():
     from intentgate.config import SerializerConfig
     from intentgate.data.config import SceneConfig
     from intentgate.data.corpus import label_windows
-    from intentgate.data.descriptors import describe, scene_features
+    from intentgate.data.features import describe, scene_features
     from intentgate.data.scene import grid
     from intentgate.serialize import serialize
     from test_data_helpers import make_scene, straight_track
@@ -193,7 +193,7 @@ def test_label_windows_writes_v5_record_and_rates():
 
 
 def test_old_corpus_refuses_record_v5_but_still_derives_v3(tmp_path: Path):
-    from intentgate.intent.train import load_split
+    from intentgate.intent.splits import load_split
     from test_intent_synth import make_corpus
 
     old = make_corpus(tmp_path / "old")  # the pre-v5 schema: no record_v5 column

@@ -1,10 +1,9 @@
 """Deterministic replay of the cycle step with latency anchors (docs/spec.md §8).
 
 The cycle itself is `intentgate.cycle`; this package is the closed loop around it (`harness`), the
-per-cycle logs (`log`), the outcome table (`summary`) and descriptor-file cases (`descriptors`).
+per-cycle logs (`log`), the outcome table (`summary`) and descriptor-file cases (`descriptor_file`).
 """
 
-from ..bench import cycle_compute_ms
 from ..cycle import DeadlineIntent, LayerOutput, LayerState, layer_step
 from .harness import (
     ARMS,
@@ -16,6 +15,7 @@ from .harness import (
     check_replay_determinism,
     closed_loop,
     compute_anchors,
+    cycle_compute_ms,
     format_table,
     run_experiment,
     run_replay,
