@@ -691,7 +691,7 @@ def test_every_shipped_adapter_names_a_configuration_that_hashes_to_its_hash() -
 
     root = Path(intentgate.__file__).resolve().parent / "adapters"
     found = sorted(p.parent for p in root.glob("*/intentgate_adapter.json"))
-    assert {p.name for p in found} >= {"default", "fast8", "fast8kd", "fast8blend"}
+    assert {p.name for p in found} == {"default"}  # the default and the classical model (no LM card) ship
     for d in found:
         meta = read_adapter_meta(d)
         cfg = TrainConfig.from_dict(meta["config"])
