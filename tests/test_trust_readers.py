@@ -256,3 +256,19 @@ def test_discovery_follows_linked_folders_once_and_lists_only_regular_files(tmp_
     (root / "commonroad").mkdir()
     (root / "commonroad" / "dir.xml").mkdir()  # a folder named like a scene file
     assert commonroad.discover(root) == []
+
+
+def test_a_file_in_a_linked_folder_keeps_its_place_under_the_data_root(tmp_path):
+    """The manifest lists data files relative to the root; one reached through a folder linked into the root is
+    listed under the root (not by the link's target), so `report` finds it again."""
+    import os
+
+    from intentgate.data.corpus import relative_to_root
+
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "s.pkl").write_bytes(b"x")
+    root = tmp_path / "root" / "scenarionet"
+    root.mkdir(parents=True)
+    os.symlink(tmp_path / "elsewhere", root / "linked")
+    assert relative_to_root(str(root / "linked" / "s.pkl"), tmp_path / "root") == "scenarionet/linked/s.pkl"
+    assert relative_to_root(str(tmp_path / "elsewhere" / "s.pkl"), tmp_path / "root").endswith("s.pkl")

@@ -364,7 +364,13 @@ def label_diagnostics(scenes: Sequence[SceneResult], before_cap: Sequence[tuple[
     return out
 
 
-def _rel(path: str, root: Path) -> str:
+def relative_to_root(path: str, root: Path) -> str:
+    """``path`` relative to the data root: lexically first (a file inside a folder linked into the root keeps
+    its place under the root), else after resolving links, else as given."""
+    try:
+        return str(Path(os.path.abspath(path)).relative_to(os.path.abspath(root)))
+    except ValueError:
+        pass
     try:
         return str(Path(path).resolve().relative_to(root.resolve()))
     except ValueError:
@@ -413,19 +419,19 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
     seen: set[str] = set()
     for res in results:
         if res.error is not None:
-            skipped.append((_rel(res.item, root), res.error))
+            skipped.append((relative_to_root(res.item, root), res.error))
             if res.damaged:
                 problems.append(f"{res.item}: {res.error}")
             continue
         for sc in res.scenes:
             if sc.scene_id in seen:
-                skipped.append((_rel(sc.path, root), f"duplicate scene id {sc.scene_id}"))
+                skipped.append((relative_to_root(sc.path, root), f"duplicate scene id {sc.scene_id}"))
                 problems.append(f"{sc.path}: duplicate scene id {sc.scene_id}")
                 continue
             seen.add(sc.scene_id)
             scenes.append(sc)
             for msg in sc.issues:
-                issues.append({"file": _rel(sc.path, root), "issue": msg})
+                issues.append({"file": relative_to_root(sc.path, root), "issue": msg})
                 problems.append(f"{sc.path}: {msg}")
     if strict and problems:
         raise CorpusError("strict build failed, nothing written:\n  " + "\n  ".join(problems))
@@ -443,7 +449,7 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
             dropped.add(sid)
     duplicates.sort(key=lambda d: d["scene_id"])
     for d in duplicates:
-        d["file"] = next(_rel(sc.path, root) for sc in scenes if sc.scene_id == d["scene_id"])
+        d["file"] = next(relative_to_root(sc.path, root) for sc in scenes if sc.scene_id == d["scene_id"])
     scenes = [sc for sc in scenes if sc.scene_id not in dropped]  # de-duplicated before the split
     rows = [r for sc in scenes for r in sc.rows]
     if not rows:
@@ -510,7 +516,7 @@ def build_corpus(root: Path, out: Path, cfg: CorpusConfig | None = None, engine:
         "split_groups": dict(sorted(merged.items())),  # scene → the scene whose split it shares (shared traffic)
         "shared_traffic": [p for p in shared if p["scene_id"] not in dropped and p["other"] not in dropped],
         "pseudo_egos": {sc.scene_id: sc.ego_id for sc in scenes if sc.pseudo_ego and sc.scene_id in split},
-        "files": sorted(_rel(it, root) for _, it in items),
+        "files": sorted(relative_to_root(it, root) for _, it in items),
         "skipped": [{"file": f, "reason": r} for f, r in sorted(skipped)],
         "duplicates": duplicates,
         "label_diagnostics": diagnostics,

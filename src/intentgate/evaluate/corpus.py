@@ -90,11 +90,10 @@ def work_items(tables: CorpusTables, root: Path) -> list[tuple[str, str]]:
 
     listed = set(tables.manifest.get("files") or [])
     items = []
+    from ..data.corpus import relative_to_root
+
     for reader, item in discover_all(root):
-        try:
-            rel = str(Path(item).resolve().relative_to(root.resolve()))
-        except ValueError:
-            rel = str(item)
+        rel = relative_to_root(item, root)
         if rel in listed:
             items.append((reader, item))
     return items
