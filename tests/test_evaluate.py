@@ -328,3 +328,45 @@ def test_a_fused_fit_at_the_bottom_of_the_grid_is_a_valid_gate():
     for theta in (0.05, 0.1, 0.2, 0.9):
         g = get_config("v2b").with_gate(score="fused", **FusedFit(0.5, 1.0, theta, 0.3, 0.2).gate_changes()).gate
         assert g.theta_on == theta and math.isclose(g.theta_off, max(theta - 0.1, theta / 2))
+
+
+def test_a_corpus_case_replays_from_the_cli_with_its_cycle_logs(corpus_dir, shared_data, tmp_path, capsys):
+    """`replay --corpus-case KEY --corpus DIR` rebuilds the report's case (the same frames `build_cases` gives on
+    the re-read scene), writes its cycle logs under flat safe names; unknown or ambiguous keys are one line."""
+    from intentgate.cli import main
+    from intentgate.data.config import CorpusConfig
+    from intentgate.data.features import scene_features
+    from intentgate.data.readers import get_reader
+    from intentgate.evaluate.cases import build_cases, case_key
+    from intentgate.evaluate.config import EvalConfig
+    from intentgate.evaluate.corpus import load_corpus_case, read_corpus, resolve_data_root, work_items
+
+    tables = read_corpus(corpus_dir)
+    root = resolve_data_root(tables, shared_data)
+    cfg, inj = CorpusConfig(), EvalConfig().injection
+    built = []
+    for reader, item in work_items(tables, root):
+        for sc in get_reader(reader).read(item, cfg):
+            mine = [it for it in tables.interactions if it.scene_id == sc.scene_id]
+            cases, _ = build_cases(sc, scene_features(sc, cfg), mine, cfg, inj)
+            built += [(c, next(it for it in mine if case_key(it) == c.name)) for c in cases]
+    if not built:
+        pytest.skip("the one-file corpus has no replayable interaction")
+    want, it = built[0]
+    got = load_corpus_case(corpus_dir, case_key(it), shared_data)
+    assert got.name == want.name and got.frames == want.frames
+    ctl = load_corpus_case(corpus_dir, f"{it.scene_id}/{it.agent_id}@{it.t0:g}", shared_data, control=True)
+    assert ctl.name == want.name + "|control" and all(f.lane_center_offset == 0.0 for f in ctl.frames)
+    out = tmp_path / "figs"
+    assert main(["replay", "--corpus-case", case_key(it), "--corpus", str(corpus_dir), "--data", str(shared_data),
+                 "--model", "heuristic", "--config", "xg2", "--replays", "1", "--out", str(out), "--quiet"]) == 0
+    logs = sorted((out / "logs").glob("*.jsonl"))
+    assert len(logs) == 4 and all(set(p.name) <= set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ"
+                                                     "0123456789._-") for p in logs)
+    capsys.readouterr()
+    assert main(["replay", "--corpus-case", f"{it.scene_id}/no-such-agent", "--corpus", str(corpus_dir),
+                 "--data", str(shared_data), "--model", "heuristic"]) == 2
+    err = capsys.readouterr().err
+    assert "no mined interaction" in err and len(err.strip().splitlines()) == 1
+    assert main(["replay", "main-case", "--corpus-case", case_key(it), "--corpus", str(corpus_dir)]) == 2
+    assert main(["replay", "--corpus-case", case_key(it)]) == 2  # needs --corpus

@@ -236,7 +236,8 @@ CLI_CASES: dict[str, tuple[list[str], str]] = {
     "json-a-folder": (["replay", "main-case", "--replays", "1", "--json", "{tmp}"], r"--json .* is a folder"),
     "out-a-file": (["replay", "main-case", "--replays", "1", "--out", "{tmp}/f.txt"], r"--out .*f\.txt is a file"),
     "case-and-descriptors": (["replay", "main-case", "--descriptors", "{tmp}/d.jsonl"],
-                             r"give either a case name \('main-case'\) or --descriptors FILE, not both"),
+                             r"give one of a case name, --descriptors FILE or --corpus-case KEY, not a case name and "
+                             r"--descriptors"),
     "fallback-rate-2": (["replay", "main-case", "--max-fallback-rate", "2"], r"--max-fallback-rate must lie in"),
     "adapter-without-lm": (["replay", "main-case", "--model", "heuristic", "--adapter", "{tmp}"],
                            r"--adapter is for --model lm"),

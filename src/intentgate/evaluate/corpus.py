@@ -104,3 +104,71 @@ def interactions_by_scene(tables: CorpusTables) -> dict[str, list[Interaction]]:
     for it in tables.interactions:
         out[it.scene_id].append(it)
     return dict(out)
+
+
+def load_corpus_case(folder: Path, key: str, data: Path | None = None, control: bool = False,
+                     progress: Any = None) -> Any:
+    """One fault-injection case of ``intentgate report`` rebuilt from a corpus, to replay it with cycle logs.
+
+    ``key`` is ``SOURCE/SCENE/AGENT`` (the scene id and the agent id of a mined interaction), optionally
+    ``@T0`` in seconds when the agent has several interactions, or the report's case key
+    ``SCENE|AGENT|KIND|T0_MS``. The scene is re-read from the data file the corpus lists (scanning that source's files),
+    the case built exactly as the report builds it (`cases.build_cases`); ``control``: its uninjected
+    control. Every failure is a one-line error naming the key.
+    """
+    from ..data.features import scene_features
+    from ..data.readers import get_reader
+    from .cases import build_cases, uninjected
+    from .config import EvalConfig
+
+    if "|" in key:  # the report's case key: SCENE|AGENT|KIND|T0_MS
+        parts = key.split("|")
+        if len(parts) != 4 or not parts[3].lstrip("-").isdigit():
+            raise ValueError(f"corpus case {key!r}: expected SCENE|AGENT|KIND|T0_MS (the report's case key)")
+        base, t_s = f"{parts[0]}/{parts[1]}", f"{int(parts[3]) / 1000:g}"
+    else:
+        base, _, t_s = key.partition("@")
+    scene_id, _, agent = base.rpartition("/")
+    if not scene_id or not agent:
+        raise ValueError(f"corpus case {key!r}: expected SOURCE/SCENE/AGENT[@T0] (e.g. from the report's cases.csv)")
+    tables = read_corpus(Path(folder))
+    cfg = CorpusConfig()
+    check_config(tables, cfg)
+    mine = [it for it in tables.interactions if it.scene_id == scene_id and it.agent_id == agent]
+    if t_s:
+        try:
+            t0 = float(t_s)
+        except ValueError:
+            raise ValueError(f"corpus case {key!r}: T0 {t_s!r} is not a number of seconds") from None
+        mine = [it for it in mine if abs(it.t0 - t0) < 0.051]
+    if not mine:
+        near = sorted({f"{it.scene_id}/{it.agent_id}@{it.t0:g}" for it in tables.interactions
+                       if it.scene_id == scene_id})[:8]
+        raise ValueError(f"corpus case {key!r}: no mined interaction of agent {agent!r} in scene {scene_id!r}"
+                         + (f"; that scene has {', '.join(near)}" if near else f" (no scene {scene_id!r} in "
+                                                                             f"{tables.folder})"))
+    if len(mine) > 1:
+        raise ValueError(f"corpus case {key!r}: {len(mine)} interactions of that agent; add @T0, one of "
+                         + ", ".join(f"{it.t0:g}" for it in mine))
+    it = mine[0]
+    root = resolve_data_root(tables, data)
+    items = work_items(tables, root)
+    cands = [(r, p) for r, p in items if r == it.source.split("-")[0]] or items  # that source's reader first
+    ec = EvalConfig()
+    for r, p in cands:
+        if progress is not None:
+            progress(p)
+        try:
+            scenes = get_reader(r).read(p, cfg)
+        except Exception:  # noqa: BLE001 - a file the corpus skipped: not the one
+            continue
+        for sc in scenes:
+            if sc.scene_id != scene_id:
+                continue
+            built, skipped = build_cases(sc, scene_features(sc, cfg), [it], cfg, ec.injection)
+            if not built:
+                why = skipped[0].reason if skipped else "not built"
+                raise ValueError(f"corpus case {key!r}: the report skips it ({why})")
+            return uninjected(built[0]) if control else built[0]
+    raise FileNotFoundError(f"corpus case {key!r}: scene {scene_id!r} is in the corpus but in none of its data files "
+                            f"under {root} (pass --data DIR: the data it was built from)")

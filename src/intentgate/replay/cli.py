@@ -173,8 +173,14 @@ def _table_with_fallbacks(table: str, exp: Any, fb: list[dict[str, Any]]) -> str
 
 def cmd_replay(args: argparse.Namespace) -> int:
     report = None
-    if args.descriptors and args.case:
-        raise ValueError(f"give either a case name ({args.case!r}) or --descriptors FILE, not both")
+    given = [x for x in (args.case and "a case name", args.descriptors and "--descriptors",
+                         args.corpus_case and "--corpus-case") if x]
+    if len(given) > 1:
+        raise ValueError(f"give one of a case name, --descriptors FILE or --corpus-case KEY, not {' and '.join(given)}")
+    if args.corpus_case and not args.corpus:
+        raise ValueError("--corpus-case needs --corpus DIR (the corpus the report ran on)")
+    if args.control and not args.corpus_case:
+        raise ValueError("--control replays a corpus case's uninjected control: give --corpus-case")
     if not 1 <= args.replays <= MAX_REPLAYS:
         raise ValueError(f"--replays must be between 1 and {MAX_REPLAYS}, got {args.replays}")
     max_rate = 0.0 if args.strict_model else args.max_fallback_rate
@@ -191,10 +197,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if report.problems:
             print(f"intentgate: warning: {args.descriptors}: {report.problems} descriptor problem(s), see the "
                   f"counts above (the JSON's 'descriptors' holds them all)", file=sys.stderr)
+    elif args.corpus_case:
+        from ..evaluate.corpus import load_corpus_case
+
+        case = load_corpus_case(Path(args.corpus), args.corpus_case, Path(args.data) if args.data else None,
+                                args.control)
+        print(f"corpus case {args.corpus_case}{' (uninjected control)' if args.control else ''}: {case.name}, "
+              f"{len(case.frames)} frames", file=sys.stderr)
     elif args.case:
         case = build_case(args.case)
     else:
-        raise ValueError("give a case name (e.g. main-case) or --descriptors FILE")
+        raise ValueError("give a case name (e.g. main-case), --descriptors FILE or --corpus-case KEY")
     names = args.config or (list(MAIN_CONFIGS) if not args.descriptors else ["v2b"])
     cfgs = [resolve_config(n) for n in names]
     arms = args.arm or list(ARMS)
@@ -327,6 +340,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("case", nargs="?", help=f"built-in case: {', '.join(case_names())} (omit with --descriptors)")
     p.add_argument("--descriptors",
                    help="descriptors.jsonl from `intentgate perceive` (video replay; default: none, replay CASE)")
+    p.add_argument("--corpus-case", default=None,
+                   help="replay one fault-injection case of `intentgate report` rebuilt from --corpus: "
+                        "SOURCE/SCENE/AGENT[@T0] or the report's key SCENE|AGENT|KIND|T0_MS (default: not set)")
+    p.add_argument("--corpus", default=None, help="corpus folder of --corpus-case (default: not set)")
+    p.add_argument("--data", default=None, help="data root the corpus was built from (default: found)")
+    p.add_argument("--control", action="store_true", help="with --corpus-case: its uninjected control")
     p.add_argument("--config", action="append", help=f"config preset (repeatable): {', '.join(config_names())}, "
                                                      "or a config file from `intentgate gate calibrate` "
                                                      "(default: v1, v2a, v2b, xg1, xg2; v2b with --descriptors)")

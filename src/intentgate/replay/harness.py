@@ -15,6 +15,7 @@ per-cycle JSONL log); `run_experiment` runs every arm × config × replay and su
 from __future__ import annotations
 
 import math
+import re
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -205,6 +206,13 @@ def _interp(tq: Sequence[float], t: Sequence[float], y: Sequence[float]) -> list
     return [float(v) for v in np.interp(tq, t, y)]
 
 
+def log_name(case: str, config: str, arm: str, replay: int) -> str:
+    """A cycle log's file name: one flat name of safe characters (a corpus case is named
+    ``SOURCE/SCENE|AGENT|KIND|T0_MS``; a derived config ``DESIGN@MODEL``)."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", f"{case}_{config}_{arm}_{replay:02d}")
+    return f"{safe}.jsonl"
+
+
 def run_experiment(case: Case, configs: Sequence[ExperimentConfig], model: IntentModel, replays: int = 10,
                    arms: Sequence[str] = ARMS, realtime: bool = False, log_dir: Path | None = None,
                    progress: Callable[[str], None] | None = None) -> Experiment:
@@ -220,7 +228,7 @@ def run_experiment(case: Case, configs: Sequence[ExperimentConfig], model: Inten
         for arm in arms:
             runs = []
             for i in range(replays):
-                lp = None if log_dir is None else log_dir / f"{case.name}_{cfg.name}_{arm}_{i:02d}.jsonl"
+                lp = None if log_dir is None else log_dir / log_name(case.name, cfg.name, arm, i)
                 runs.append(run_replay(case, cfg, arm, model, realtime=realtime, log_path=lp))
             results[(cfg.name, arm)] = tuple(runs)
             rows.append(summarize(runs, anchors, cfg))
