@@ -370,3 +370,22 @@ def test_a_corpus_case_replays_from_the_cli_with_its_cycle_logs(corpus_dir, shar
     assert "no mined interaction" in err and len(err.strip().splitlines()) == 1
     assert main(["replay", "main-case", "--corpus-case", case_key(it), "--corpus", str(corpus_dir)]) == 2
     assert main(["replay", "--corpus-case", case_key(it)]) == 2  # needs --corpus
+
+
+def test_compare_models_takes_a_model_folder_per_name(corpus_dir, tmp_path):
+    """`--compare-models classical:DIR` (or lm:DIR) loads that folder; a folder for a model without one, or a
+    missing folder, is a one-line error."""
+    from intentgate.evaluate.config import EvalConfig
+    from intentgate.evaluate.corpus import read_corpus
+    from intentgate.evaluate.run import compare_models
+    from intentgate.intent.classical import default_classical_path
+
+    tables = read_corpus(corpus_dir)
+    path = default_classical_path()
+    out = compare_models(tables, [f"classical:{path}"], "all", EvalConfig(), tmp_path, quiet=True)
+    (mid, blob), = out.items()
+    assert mid.startswith("classical") and blob["rows"]
+    with pytest.raises(ValueError, match="only lm, classical take a folder"):
+        compare_models(tables, [f"heuristic:{path}"], "all", EvalConfig(), tmp_path, quiet=True)
+    with pytest.raises(FileNotFoundError, match="is not a folder"):
+        compare_models(tables, [f"lm:{tmp_path / 'nope'}"], "all", EvalConfig(), tmp_path, quiet=True)

@@ -23,7 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--main-replays", type=int, default=10, help="replays of the main case (docs/spec.md §8: 10)")
     p.add_argument("--compare-models", default="classical,gbm,heuristic",
                    help="comma-separated intent models whose anticipation rows are added: lm, classical, "
-                        "gbm (fitted on the corpus), heuristic (default: %(default)s)")
+                        "gbm (fitted on the corpus), heuristic; lm:DIR / classical:DIR name an adapter / model "
+                        "folder, so several LMs compare in one report (default: %(default)s)")
     p.add_argument("--intent-eval", default="auto", choices=("auto", "out_of_fold", "in_sample"),
                    help="out_of_fold: every scene scored by a model fitted on the other scene folds (intent cv's 5 "
                         "folds; cheap models); auto: out_of_fold for classical / gbm / gbm+logreg without --adapter, "

@@ -385,7 +385,8 @@ def compare_models(tables: Any, names: Sequence[str], split: str, ec: EvalConfig
                    quiet: bool = False, corpus: Path | None = None) -> dict[str, dict[str, Any]]:
     """Anticipation rows (and the fused fit) for other intent models, cached per model id under ``cache``.
 
-    ``gbm`` (no model is shipped) is fitted on ``corpus``'s train split first.
+    ``gbm`` (no model is shipped) is fitted on ``corpus``'s train split first. ``lm:DIR`` / ``classical:DIR``
+    name a model by its adapter / model folder, so several LMs compare in one report.
     """
     import json
 
@@ -396,8 +397,15 @@ def compare_models(tables: Any, names: Sequence[str], split: str, ec: EvalConfig
     base = get_config(PRIMARY_CONFIG)
     for name in names:
         t = time.perf_counter()
-        kw = {"corpus": str(corpus)} if name == "gbm" and corpus is not None else {}
-        model = MemoIntent(create_model(name, **kw))
+        kind, _, where = name.partition(":")
+        kw: dict[str, Any] = {"corpus": str(corpus)} if kind == "gbm" and corpus is not None else {}
+        if where:
+            if kind not in MODEL_KWARG:
+                raise ValueError(f"--compare-models {name!r}: only {', '.join(MODEL_KWARG)} take a folder (NAME:DIR)")
+            if not Path(where).is_dir():
+                raise FileNotFoundError(f"--compare-models {name!r}: {where} is not a folder")
+            kw[MODEL_KWARG[kind]] = Path(where)
+        model = MemoIntent(create_model(kind, **kw))
         key = content_hash((model.model_id, tables.config_hash, ec.content_hash(), split))
         path = Path(cache) / "anticipation" / f"{key}.json"
         try:
