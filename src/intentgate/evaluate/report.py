@@ -290,6 +290,15 @@ def _operating_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     return B
 
 
+def _theta_on(cfg: str) -> float:
+    from ..config import get_config
+
+    try:
+        return float(get_config(cfg).gate.theta_on)
+    except KeyError:
+        return float("inf")
+
+
 def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
     """Every section of the report as blocks."""
     figdir.mkdir(parents=True, exist_ok=True)
@@ -394,16 +403,23 @@ def build_blocks(ev: Evaluation, figdir: Path) -> list[Block]:
         rows.append([r["config"], r["variant"], r["triggers"], f"{r['minutes']:.2f}", f"{r['per_minute']:.3f}",
                      _f(r["yellow_frac"], pct=True), _f(r["red_frac"], pct=True), ptxt])
     B.append(("table", ["config", "variant", "triggers", "minutes", "per min", "Yellow", "Red", "paper"], rows))
+    anat = []
     for cfg in ev.extra.get("configs", ("v1", "v2a", "v2b")):
         trig = triggers_of(ev.nominal, cfg, "full", "deployed")
-        routed = sum(t.routed_uncertain for t in trig)
-        B.append(("h3", f"Trigger anatomy: {cfg} (full, deployed): {len(trig)} triggers, {routed} routed through "
-                        f"`uncertain`"))
-        B.append(("table", ["scene", "t s", "agent", "MAP label", "c_t", "π_pred", "s̄", "uncertain in lookback",
-                            "routed uncertain"],
-                  [[t.scene_id, f"{t.t:.1f}", t.agent_id or "–", t.label or "–", f"{t.confidence:.2f}", t.pi_pred,
-                    f"{t.s_bar:.3f}", t.uncertain_before, _f(t.routed_uncertain)] for t in trig]))
-    B.append(("p", "Every trigger of every configuration and variant is listed in `triggers.csv`."))
+        if not trig:
+            anat.append([cfg, 0, "–", "–", "–", "–", "–"])
+            continue
+        conf = sorted(t.confidence for t in trig)
+        labels = Counter(t.label or "none (geometry)" for t in trig).most_common(3)
+        modes = Counter(t.pi_pred for t in trig).most_common(2)
+        anat.append([cfg, len(trig), sum(t.routed_uncertain for t in trig),
+                     ", ".join(f"{k} {v}" for k, v in labels), ", ".join(f"{k} {v}" for k, v in modes),
+                     f"{conf[len(conf) // 2]:.2f}", sum(1 for t in trig if 1.0 - t.confidence >= _theta_on(cfg))])
+    B.append(("h3", "Trigger anatomy (full, deployed): what drives each false Red"))
+    B.append(("table", ["config", "triggers", "routed through `uncertain`", "MAP label (top 3)", "π_pred (top 2)",
+                        "median c_t", "1 − c alone ≥ θ_on"], anat))
+    B.append(("p", "Every trigger of every configuration and variant, with its scene, time, agent, label, c_t, "
+                   "π_pred and s̄, is listed in `triggers.csv`."))
     # anticipation
     B.append(("h2", "Anticipation on tracks (paper Table IV)"))
     a0 = ev.anticipation[0] if ev.anticipation else None
