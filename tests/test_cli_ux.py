@@ -85,8 +85,10 @@ def test_replay_progress_on_stderr(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     real = rcli.ReplayProgress.done
     monkeypatch.setattr(rcli.ReplayProgress, "done", lambda self, label: (seen.append(label), real(self, label)))
     assert main(["replay", "--descriptors", str(_descriptor_file(tmp_path / "d.jsonl")), "--model", "heuristic",
-                 "--replays", "1", "--config", "v1", "--config", "v2b"]) == 0
-    assert seen == [f"{c}/{a}" for c in ("v1", "v2b") for a in ("baseline", "envelope_only", "intent_only", "full")]
+                 "--replays", "2", "--config", "v1", "--config", "v2b"]) == 0
+    # one step per replay (a long LM replay moves the bar), in run order
+    assert seen == [f"{c}/{a} {i}/2" for c in ("v1", "v2b") for a in ("baseline", "envelope_only", "intent_only",
+                                                                      "full") for i in (1, 2)]
 
 
 def test_h264_writer_and_gate_overlay(tmp_path: Path) -> None:

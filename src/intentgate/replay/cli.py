@@ -279,7 +279,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 class ReplayProgress:
     """tqdm bar on stderr over configs × arms × replays, advanced by `run_experiment`'s ``progress`` hook.
 
-    The hook fires after each (config, arm) block of ``replays`` replays; the bar advances by the block.
+    The hook fires after every replay, so a long LM replay moves the bar replay by replay (and the ETA with it).
     """
 
     def __init__(self, n_configs: int, n_arms: int, replays: int, disable: bool = False) -> None:
@@ -290,7 +290,7 @@ class ReplayProgress:
                         unit="replay", file=sys.stderr, disable=True if disable else None, leave=False)
 
     def done(self, label: str) -> None:
-        self.bar.update(self.replays)
+        self.bar.update(1)
         self.bar.set_postfix_str(f"done {label}", refresh=True)
 
     def __enter__(self) -> ReplayProgress:

@@ -216,7 +216,8 @@ def log_name(case: str, config: str, arm: str, replay: int) -> str:
 def run_experiment(case: Case, configs: Sequence[ExperimentConfig], model: IntentModel, replays: int = 10,
                    arms: Sequence[str] = ARMS, realtime: bool = False, log_dir: Path | None = None,
                    progress: Callable[[str], None] | None = None) -> Experiment:
-    """Every arm × config × replay on one case."""
+    """Every arm × config × replay on one case; ``progress`` is called after every replay with
+    ``"CONFIG/ARM i/N"``."""
     if replays < 1:
         raise ValueError("replays must be >= 1")
     results: dict[tuple[str, str], tuple[ReplayResult, ...]] = {}
@@ -230,10 +231,10 @@ def run_experiment(case: Case, configs: Sequence[ExperimentConfig], model: Inten
             for i in range(replays):
                 lp = None if log_dir is None else log_dir / log_name(case.name, cfg.name, arm, i)
                 runs.append(run_replay(case, cfg, arm, model, realtime=realtime, log_path=lp))
+                if progress:
+                    progress(f"{cfg.name}/{arm} {i + 1}/{replays}")
             results[(cfg.name, arm)] = tuple(runs)
             rows.append(summarize(runs, anchors, cfg))
-            if progress:
-                progress(f"{cfg.name}/{arm}")
     return Experiment(case.name, model.model_id, anchors, tuple(rows), results)
 
 
