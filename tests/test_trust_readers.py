@@ -253,6 +253,15 @@ def test_discovery_follows_linked_folders_once_and_lists_only_regular_files(tmp_
     os.symlink(root / "scenarionet", real / "sub" / "loop")  # a cycle through the links
     found = scenarionet.discover(root)
     assert sorted(os.path.basename(f) for f in found) == ["a.pkl", "b.pkl"]
+    # found, then refused with its reason: the linked folder's target lies outside the data root
+    from intentgate.data.budget import item_problem
+
+    assert all("outside the data folder" in (item_problem(f, root) or "") for f in found)
+    inside = root / "scenarionet" / "here"
+    inside.mkdir()
+    (inside / "c.pkl").write_bytes(b"x")
+    os.symlink(inside, root / "scenarionet" / "alias")  # a link that stays inside the root is read
+    assert item_problem(str(root / "scenarionet" / "alias" / "c.pkl"), root) is None
     (root / "commonroad").mkdir()
     (root / "commonroad" / "dir.xml").mkdir()  # a folder named like a scene file
     assert commonroad.discover(root) == []

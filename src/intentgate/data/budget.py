@@ -74,13 +74,17 @@ def file_problem(path: str | os.PathLike[str], budget: ReaderBudget = DEFAULT_BU
                  within: str | os.PathLike[str] | None = None) -> str | None:
     """Why ``path`` may not be read (None: a regular file within the byte budget), from `os.stat` only.
 
-    Refused: a path that is not a regular file (a named pipe, a device, a socket, a folder), a symlink
-    whose target lies outside ``within`` (when given), a file larger than ``budget.max_file_bytes``.
+    Refused: a path that is not a regular file (a named pipe, a device, a socket, a folder), a path that
+    resolves outside ``within`` (when given: a symlink, or a file in a folder linked into the data folder from
+    outside it), a file larger than ``budget.max_file_bytes``.
     """
     p = Path(path)
     try:
         if within is not None and p.is_symlink() and not _inside(p, within):
             return f"symlink to {p.resolve()}, outside the data folder {Path(within).resolve()}"
+        if within is not None and not _inside(p, within):
+            return (f"resolves to {p.resolve()}, outside the data folder {Path(within).resolve()} (a folder "
+                    "linked in from outside it; copy the data in, or give the linked folder as the data root)")
         st = os.stat(p)
     except OSError as exc:
         return f"cannot stat ({exc.strerror or exc})"
@@ -113,7 +117,7 @@ def item_problem(item: str, root: str | os.PathLike[str], budget: ReaderBudget =
     inside the root; its reader checks each file it opens with `checked_file`)."""
     p = Path(item)
     if p.is_dir():
-        if p.is_symlink() and not _inside(p, root):
+        if not _inside(p, root):
             return f"symlink to {p.resolve()}, outside the data folder {Path(root).resolve()}"
         return None
     return file_problem(p, budget, root)
