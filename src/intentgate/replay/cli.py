@@ -230,7 +230,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     with ReplayProgress(len(cfgs), len(arms), args.replays, disable=args.quiet) as bar:
         def _progress(name: str) -> None:
-            marks.append(model.snapshot())
+            done, _, total = name.rpartition(" ")[2].partition("/")
+            if done == total:  # the last replay of a (config, arm) block: the block's fallback counts end here
+                marks.append(model.snapshot())
             bar.done(name)
 
         exp = run_experiment(case, cfgs, model, replays=args.replays, arms=arms,  # type: ignore[arg-type]
