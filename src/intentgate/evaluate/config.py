@@ -133,7 +133,7 @@ class Prereg3Config(Hashable):
 
 
 @dataclass(frozen=True, slots=True)
-class Prereg4Config(Hashable):
+class Prereg4Config(Prereg3Config):
     """Round-4 preregistration (docs/spec.md §9): round 3 with detection that leaves the planner time to repair.
 
     Registered on 2026-12-23 *after* round 3's figures on the shared corpus were read, because they showed a
@@ -142,21 +142,16 @@ class Prereg4Config(Hashable):
     repair: in the main case a gate 200 ms before the exit repairs and 100 ms before does not, under every
     excursion rate tried. The lead (``min_lead_cycles``) comes from the main case's planner, not from corpus
     figures. On the shared corpus round 4 is therefore not confirmatory; on scenes it has not seen, it is.
-    Field names are round 3's, so the same verdict code reads both.
+    Round 3's thresholds (C1, C2, C4 read them as B1, B2, B4 do) are inherited, so the same verdict code reads both.
     """
 
-    b1_max_triggers_per_min: float = 0.5  # C1: held-out false triggers per nominal minute at most
-    b1_min_minutes: float = 30.0  # C1: ... on at least this many nominal minutes
-    b1_min_sources: int = 4  # C1: ... from at least this many sources
-    b2_min_gate_before_exit: float = 0.80  # C2: held-out clean-case gate at least min_lead_cycles before the exit
-    min_lead_cycles: int = 2  # C2 and the design rule: a case counts when its first Red leads the exit by this much
     b3_design: str = "xg2"  # C3: the registered design whose main case must be repaired (every shipped model)
-    b4_min_positive_tracks: int = 300  # C4: matched-FP comparison answered on at least this many positive tracks
     design_rule: str = (
         "round 3's design rule (the same candidate designs, models, bound and tie order), with a clean case counted "
         "as detected only when its first Red at or after t0 comes at least min_lead_cycles cycles before the "
         "Baseline's corridor exit, in the fit and in C2; the winner is registered as b3_design with its classical "
         "train-split fit")
+    min_lead_cycles: int = 2  # C2 and the design rule: a case counts when its first Red leads the exit by this much
 
 
 @dataclass(frozen=True, slots=True)
