@@ -422,3 +422,13 @@ def test_xg2_repairs_the_main_case_and_xg1_does_not_with_every_cheap_model() -> 
         assert rows[("xg1", "full")].exits == 1 and not rows[("xg1", "full")].repaired, m
         cycles[m] = (rows[("xg1", "full")].gate_cycle, rows[("xg2", "full")].gate_cycle)
     assert cycles["heuristic"] == cycles["classical"]
+
+
+def test_gate_calibrate_refuses_a_lead_below_one_cycle(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from intentgate.cli import main
+
+    assert main(["gate", "calibrate", "--report", str(tmp_path), "--min-lead", "0",
+                 "--out", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert "--min-lead must be at least 1 cycle" in err and "Traceback" not in err
+    assert not (tmp_path / "x.json").exists()
