@@ -7,7 +7,7 @@ this scores them and the paired differences with a scene-bootstrap interval.
 
     .venv/bin/python benchmarks/heldout_adapters.py --corpus corpus/ --data ../shared/data \
         --new-folder scenarionet/womd-gpudrive --new-folder scenarionet/womd-noego \
-        --new-folder commonroad/ngsim-2018b --adapter src/intentgate/adapters/fast8blend ...
+        --new-folder commonroad/ngsim-2018b --adapter src/intentgate/adapters/default --cheap gbm+logreg
 """
 
 from __future__ import annotations
@@ -47,6 +47,8 @@ def main() -> int:
     ap.add_argument("--data", required=True)
     ap.add_argument("--new-folder", action="append", required=True)
     ap.add_argument("--adapter", action="append", required=True)
+    ap.add_argument("--cheap", action="append", default=[],
+                    help="a cheap model fitted on the corpus train split, scored on the same windows (e.g. gbm+logreg)")
     ap.add_argument("--split", default="all", choices=("val", "all"))
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -74,6 +76,19 @@ def main() -> int:
                               **{k: m[k] for k in ("accuracy", "nll", "ece")}}
         held[Path(a).name] = HeldOut(("new",), z, labels, tuple(str(x) for x in scenes))
         print(f"{Path(a).name}: {keep.sum()} windows from {len(set(scenes))} new scenes: accuracy {m['accuracy']:.3f}, "
+              f"NLL {m['nll']:.3f}, ECE {m['ece']:.3f}", flush=True)
+    for c in args.cheap:
+        model = create_model(c, corpus=args.corpus)
+        sp = load_split(args.corpus, args.split, model.record_column)
+        keep = np.array([s.split("/", 1)[-1] in new or s in new for s in sp.scenes])
+        recs = [r for r, k in zip(sp.records, keep, strict=True) if k]
+        labels, scenes = np.asarray(sp.labels)[keep], np.asarray(sp.scenes)[keep]
+        z = model.logits(recs)
+        m = evaluate_logits(z, labels, model.tau).to_dict()
+        rows[c] = {"n": int(keep.sum()), "scenes": int(len(set(scenes))), "model": model.model_id,
+                   **{k: m[k] for k in ("accuracy", "nll", "ece")}}
+        held[c] = HeldOut(("new",), z, labels, tuple(str(x) for x in scenes))
+        print(f"{c}: {keep.sum()} windows from {len(set(scenes))} new scenes: accuracy {m['accuracy']:.3f}, "
               f"NLL {m['nll']:.3f}, ECE {m['ece']:.3f}", flush=True)
     names = list(rows)
     for b in names[1:]:
