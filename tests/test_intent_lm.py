@@ -701,3 +701,52 @@ def test_every_shipped_adapter_names_a_configuration_that_hashes_to_its_hash() -
         assert card["config_hash"] == meta["config_hash"] and card["data_sources"], d.name
         assert all(v["licence"] for v in card["data_sources"].values())
         assert ("teacher" in meta) == bool(cfg.distill), d.name
+
+
+def test_early_stopping_watches_held_out_train_scenes(tmp_path, tiny_dir, corpus) -> None:
+    """`TrainConfig.holdout_scenes`: whole train scenes leave training and are evaluated; the adapter is the
+    held-out-best checkpoint (not the last step), training stops after `patience` evaluations without
+    improvement, the val split is never read, a resumed run keeps its patience count, and the fields hash."""
+    from safetensors.torch import load_file
+
+    from intentgate.intent.splits import holdout_partition, load_split
+
+    sp = load_split(corpus, "train", TINY_CFG.record_column)
+    tr, he, scenes = holdout_partition(sp, 0.3, TINY_CFG.seed)
+    assert scenes and len(tr) and len(he) and set(np.array(sp.scenes)[he]) == set(scenes)
+    assert not set(np.array(sp.scenes)[tr]) & set(scenes)  # whole scenes
+    np.testing.assert_array_equal(holdout_partition(sp, 0.3, TINY_CFG.seed)[1], he)
+    # a huge learning rate: the held-out loss rises after the first evaluations, so patience stops the run
+    cfg = dataclasses.replace(TINY_CFG, max_steps=40, checkpoint_every=1, learning_rate=0.5, holdout_scenes=0.3,
+                              holdout_every=2, holdout_windows=8, patience=2)
+    assert cfg.content_hash() != dataclasses.replace(cfg, holdout_scenes=0.0, patience=0).content_hash()
+    assert dataclasses.replace(cfg, holdout_scenes=0.0, patience=0, holdout_every=100, holdout_windows=600
+                               ).content_hash() == dataclasses.replace(TINY_CFG, max_steps=40, checkpoint_every=1,
+                                                                       learning_rate=0.5).content_hash()
+    out = tmp_path / "es"
+    res = train(cfg, corpus, out, base=tiny_dir, progress=False)
+    rows = [json.loads(ln) for ln in (out / "train_log.jsonl").read_text().splitlines()]
+    losses = [r["val_loss"] for r in rows]
+    best = int(np.argmin(losses))
+    assert res.complete and res.steps < cfg.max_steps and len(rows) == best + 1 + cfg.patience
+    assert all(r["eval_set"].startswith("holdout") for r in rows)
+    meta = json.loads((out / "intentgate_adapter.json").read_text())
+    es = meta["early_stop"]
+    assert es["stopped_early"] and es["best_step"] == rows[best]["step"] and es["held_out_scene_ids"] == scenes
+    assert meta["train_windows"] == len(tr)
+    ad = load_file(str(out / "adapter_model.safetensors"))
+    ck = load_file(str(out / "checkpoints" / "best" / "adapter.safetensors"))
+    last = load_file(str(sorted((out / "checkpoints").glob("step-*"))[-1] / "adapter.safetensors"))
+    key = lambda k: k.replace(".default", "")  # noqa: E731
+    ck, last = {key(k): v for k, v in ck.items()}, {key(k): v for k, v in last.items()}
+    for k, v in ad.items():
+        torch.testing.assert_close(v, ck[key(k)])
+    assert any(float((v - last[key(k)]).abs().max()) > 1e-6 for k, v in ad.items())
+    assert "Early stopping" in (out / "README.md").read_text()
+    # a rerun finds its patience spent: it stops at once, no new step
+    again = train(cfg, corpus, out, base=tiny_dir, progress=False)
+    assert again.complete and again.steps == res.steps
+    with pytest.raises(ValueError, match="patience needs holdout_scenes"):
+        TrainConfig(patience=2)
+    with pytest.raises(ValueError, match="holdout_scenes"):
+        TrainConfig(holdout_scenes=0.9)

@@ -115,8 +115,24 @@ class TrainConfig(Hashable):
     # its window (Teacher.targets_for), instead of the original window's target passing to it: the student learns
     # the teacher's function around the data, not its values at the data (Bucilă et al., 2006)
     relabel: bool = field(default=False, metadata=ADDED)
+    # early stopping on scenes the run never trains on (`splits.holdout_partition`): this fraction of each
+    # source's train-split scenes is held out, evaluated every `holdout_every` steps (at most `holdout_windows`
+    # of its windows, a seeded subsample; 0: all), and the adapter is the checkpoint with the lowest held-out
+    # loss; training stops after `patience` evaluations without improvement (0: runs to max_steps). The val
+    # split stays untouched for the figures of record. 0: no hold-out (the adapter is the last step's).
+    holdout_scenes: float = field(default=0.0, metadata=ADDED)
+    holdout_every: int = field(default=100, metadata=ADDED)
+    holdout_windows: int = field(default=600, metadata=ADDED)
+    patience: int = field(default=0, metadata=ADDED)
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.holdout_scenes) and 0.0 <= self.holdout_scenes <= 0.5):
+            raise ValueError(f"holdout_scenes must be a fraction in [0, 0.5], got {self.holdout_scenes}")
+        if self.holdout_every < 1 or self.holdout_windows < 0 or self.patience < 0:
+            raise ValueError(f"holdout_every must be >= 1 and holdout_windows, patience >= 0, got "
+                             f"{self.holdout_every}, {self.holdout_windows}, {self.patience}")
+        if self.patience and not self.holdout_scenes:
+            raise ValueError("patience needs holdout_scenes > 0 (early stopping watches the held-out scenes)")
         if self.lora_layers < 0:
             raise ValueError(f"lora_layers must be >= 0, got {self.lora_layers}")
         if self.base_layers < 0:

@@ -25,8 +25,8 @@ import numpy as np
 from ..types import LABELS
 from .lmconfig import column_serializer
 
-__all__ = ["DATA_COLUMNS", "Split", "corpus_file", "corpus_hash", "data_hash", "group_folds", "load_split",
-           "read_records"]
+__all__ = ["DATA_COLUMNS", "Split", "corpus_file", "corpus_hash", "data_hash", "group_folds", "holdout_partition",
+           "load_split", "read_records"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,6 +129,35 @@ def load_split(corpus: str | os.PathLike[str], split: str = "train", column: str
     return Split(tuple(cols[column][i] for i in keep),
                  np.array([index[cols["label"][i]] for i in keep], dtype=np.int64),
                  tuple(cols["source"][i] for i in keep), tuple(str(cols["scene_id"][i]) for i in keep))
+
+
+def holdout_partition(split: Split, fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """``(train_idx, held_idx, held_scenes)``: a seeded ``fraction`` of each source's scenes held out whole
+    (``round(fraction · n)`` of its ``n`` scenes, none from a source with fewer than 2, never all of a source),
+    so early stopping watches traffic the run never trains on; the rest of the windows train.
+
+    >>> s = Split(tuple("abcdef"), np.zeros(6, int), ("x",) * 4 + ("y",) * 2, ("s1", "s1", "s2", "s3", "t1", "t2"))
+    >>> tr, he, sc = holdout_partition(s, 0.34)
+    >>> len(sc), sorted(np.concatenate([tr, he]).tolist()) == list(range(6))
+    (2, True)
+    """
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"fraction must be in (0, 1), got {fraction}")
+    if not split.scenes:
+        raise ValueError("the split carries no scene ids: a scene hold-out needs them")
+    by_source: dict[str, set[str]] = {}
+    for src, sc in zip(split.sources, split.scenes, strict=True):
+        by_source.setdefault(src, set()).add(sc)
+    held: list[str] = []
+    for src in sorted(by_source):
+        uniq = sorted(by_source[src])
+        k = min(len(uniq) - 1, int(round(fraction * len(uniq)))) if len(uniq) >= 2 else 0
+        key = int(hashlib.sha256(src.encode()).hexdigest()[:8], 16)  # per source, whatever else is present
+        perm = np.random.default_rng([seed, key]).permutation(len(uniq))
+        held += [uniq[j] for j in perm[:k]]
+    hs = set(held)
+    mask = np.array([sc in hs for sc in split.scenes], dtype=bool)
+    return np.flatnonzero(~mask), np.flatnonzero(mask), sorted(held)
 
 
 def group_folds(keys: Sequence[str], by: str, folds: int = 5, seed: int = 0) -> list[list[str]]:

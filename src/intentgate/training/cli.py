@@ -118,6 +118,14 @@ def register(subparsers: Any) -> None:
                         f"{tc.class_weighting} for v1, none for v3/v4)")
     t.add_argument("--checkpoint-every", type=int, default=None,
                    help=f"steps between resumable checkpoints (default: {tc.checkpoint_every})")
+    t.add_argument("--holdout-scenes", type=float, default=None,
+                   help="early stopping: hold this fraction of each source's train scenes out of training, evaluate "
+                        "on them every --eval-every steps (default 100; --eval-windows of their windows, default "
+                        "600) and ship the checkpoint with the lowest held-out loss; the val split is never "
+                        "looked at (default: 0, none)")
+    t.add_argument("--patience", type=int, default=None,
+                   help="with --holdout-scenes: stop after this many evaluations without a lower held-out loss "
+                        "(default: 0, run to --max-steps)")
     t.add_argument("--eval-every", type=int, default=0,
                    help="steps between val-loss lines in train_log.jsonl, 0 = none (default: %(default)s)")
     t.add_argument("--eval-windows", type=int, default=0,
@@ -354,12 +362,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
         os.environ["INTENTGATE_THREADS"] = str(args.threads)  # read by train() and the calibration runtimes
+    if args.holdout_scenes:
+        changes["holdout_scenes"] = args.holdout_scenes
+        if args.eval_every:
+            changes["holdout_every"] = args.eval_every
+        if args.eval_windows:
+            changes["holdout_windows"] = args.eval_windows
+    if args.patience is not None:
+        changes["patience"] = args.patience
     cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], **changes)
     res = train(cfg, args.corpus, args.out, base=args.base, resume=not args.no_resume, eval_every=args.eval_every,
                 eval_windows=args.eval_windows)
     print(f"intentgate: trained {res.steps} steps ({res.s_per_step:.2f} s/step, resumed from {res.resumed_from})"
           f", final loss {res.final_loss:.4f} → {res.out}")
-    if res.steps >= cfg.max_steps and not args.no_calibrate:
+    if res.complete and not args.no_calibrate:
         try:
             _dump(_calibrate_adapter(Path(args.out), args.corpus, args.base, 0, ("torch",)), None)
         except DegenerateFitError as exc:  # the adapter is trained; its τ fit is refused, not reported

@@ -45,7 +45,7 @@ from ..intent.lm import (
     truncate_layers,
 )
 from ..intent.lmconfig import DEFAULT_BASE, TRAIN_PRESETS, TRAIN_V3, TRAIN_V4, PromptConfig, TrainConfig
-from ..intent.splits import Split, corpus_hash, data_hash, load_split
+from ..intent.splits import Split, corpus_hash, data_hash, holdout_partition, load_split
 from ..serialize import jitter_record, mirror_record
 from ..types import LABELS
 from .distill import teacher_targets
@@ -360,6 +360,7 @@ class TrainResult:
     final_loss: float  # mean loss over the last 10 % of steps
     seconds: float  # wall-clock of this invocation, s
     s_per_step: float  # s per optimizer step in this invocation
+    complete: bool = False  # the adapter was written (max_steps reached, or early-stopped)
 
 
 def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os.PathLike[str],
@@ -397,6 +398,15 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
         raise RuntimeError(f"corpus {corpus} changed while it was read; rerun when it is complete")
     if len(split.records) == 0:
         raise ValueError("the train split is empty")
+    holdout: Split | None = None
+    held_scenes: list[str] = []
+    if cfg.holdout_scenes:  # whole scenes out of training, for early stopping (the val split stays untouched)
+        keep, held, held_scenes = holdout_partition(split, cfg.holdout_scenes, cfg.seed)
+        if len(held) == 0 or len(keep) == 0:
+            raise ValueError(f"holdout_scenes={cfg.holdout_scenes} holds out {len(held_scenes)} scenes "
+                             f"({len(held)} windows) of {len(set(split.scenes))}: too few to stop on, or all")
+        split, holdout = split.subset(keep), split.subset(held)
+        eval_every, eval_windows, val_split = cfg.holdout_every, cfg.holdout_windows, holdout
     if cfg.max_train_windows and len(split.records) > cfg.max_train_windows:
         idx = np.sort(np.random.default_rng(cfg.seed).choice(len(split.records), cfg.max_train_windows,
                                                                replace=False))
@@ -439,6 +449,13 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
         val_enc, val_y = encode_records(tok, val.records, cfg.prompt), val.labels
     log_p = out / TRAIN_LOG
     best_val = _best_logged(log_p, start)
+    since_best = _evals_since_best(log_p, start)
+    stopped_early = False
+    eval_set = (f"holdout: {len(held_scenes)} train scenes, {len(val_y)} windows" if holdout is not None
+                else "val")
+    if holdout is not None and progress:
+        print(f"intentgate: early stopping on {len(held_scenes)} held-out train scenes ({len(holdout.records)} "
+              f"windows, {len(val_y)} per evaluation); training on {len(split.records)} windows")
     peft_model.train()
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.max_steps), initial=start, total=cfg.max_steps, disable=not progress,
@@ -446,6 +463,9 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     target_ids = torch.tensor(tokens.ids, device=device)
     for step in bar:
         if stop_after is not None and step - start >= stop_after:
+            break
+        if cfg.patience and since_best >= cfg.patience:
+            stopped_early = True
             break
         idx = batch_indices(len(enc_all), cfg.batch_size, step, cfg.seed)
         y = torch.from_numpy(split.labels[idx]).to(device)
@@ -493,13 +513,14 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
                    "val_accuracy": v_acc, "lr": float(sched.get_last_lr()[0]),
                    "elapsed_s": round(time.perf_counter() - t0, 1),
                    "windows_per_s": round((step + 1 - start) * cfg.batch_size / (time.perf_counter() - t0), 2),
-                   "weights": "ema" if ema is not None else "last"}
+                   "weights": "ema" if ema is not None else "last", "eval_set": eval_set}
             with log_p.open("a") as fh:
                 fh.write(json.dumps(row) + "\n")
             if progress:
                 print(f"intentgate: step {step + 1}: train {row['train_loss']:.4f} val {v_loss:.4f} acc {v_acc:.3f}")
+            since_best += 1
             if v_loss < best_val:
-                best_val = v_loss
+                best_val, since_best = v_loss, 0
                 save_checkpoint(out, step + 1, peft_model, opt, sched, cfg_hash, losses, cfg_dict=cfg.to_dict(),
                                 corpus_hash=c_hash, name="best",
                                 extra={"val_loss": v_loss, "val_accuracy": v_acc} | ck_extra, ema=ema)
@@ -511,19 +532,41 @@ def train(cfg: TrainConfig, corpus: str | os.PathLike[str] | None, out: str | os
     done = len(losses)
     seconds = time.perf_counter() - t0
     n_this = max(1, done - start)
-    if done >= cfg.max_steps:
+    if cfg.patience and since_best >= cfg.patience:
+        stopped_early = True  # also when a resumed run finds its patience already spent
+    complete = done >= cfg.max_steps or stopped_early
+    if complete and holdout is not None:  # the adapter is the held-out-best checkpoint, not the last step
+        best = _ckpt_dir(out) / "best"
+        if not (best / "DONE").is_file():
+            raise CheckpointError(f"{out}: no held-out-best checkpoint was written")
+        all_losses = list(losses)
+        best_step, _ = load_checkpoint(best, peft_model, opt, sched, cfg_hash, c_hash, ema, d_hash)
+        with _averaged(ema):
+            write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, all_losses,
+                          teacher=teacher.summary() if teacher is not None else None, d_hash=d_hash)
+        update_adapter_meta(out, early_stop={"best_step": best_step, "best_holdout_loss": round(best_val, 6),
+                                             "stopped_at": done, "stopped_early": stopped_early,
+                                             "patience": cfg.patience, "every": cfg.holdout_every,
+                                             "holdout_scenes": len(held_scenes),
+                                             "holdout_windows": len(holdout.records),
+                                             "windows_per_eval": len(val_y),
+                                             "held_out_scene_ids": held_scenes})
+        if progress:
+            print(f"intentgate: {'stopped early' if stopped_early else 'finished'} at step {done}; the adapter is "
+                  f"the held-out-best checkpoint of step {best_step} (loss {best_val:.4f})")
+    elif complete:
         with _averaged(ema):
             write_adapter(out, peft_model, tok, cfg, base_id, base_dir, tokens, c_hash, split, losses,
                           teacher=teacher.summary() if teacher is not None else None, d_hash=d_hash)
-    if done < cfg.max_steps and progress:
+    if not complete and progress:
         print(f"intentgate: stopped at step {done}/{cfg.max_steps}; rerun to resume, or export the checkpoint")
     tail = losses[-max(1, len(losses) // 10):] if losses else [float("nan")]
-    return TrainResult(out, done, start, float(np.mean(tail)), seconds, seconds / n_this)
+    return TrainResult(out, done, start, float(np.mean(tail)), seconds, seconds / n_this, complete)
 
 
-def _best_logged(log_p: Path, upto: int) -> float:
-    """Lowest val loss logged at or before step ``upto`` (a resumed run keeps its best), else inf."""
-    best = float("inf")
+def _logged_val_losses(log_p: Path, upto: int) -> list[float]:
+    """The val (or held-out) losses logged at or before step ``upto``, in order (unparsable lines skipped)."""
+    losses: list[float] = []
     if log_p.is_file():
         for line in log_p.read_text().splitlines():
             try:
@@ -531,8 +574,20 @@ def _best_logged(log_p: Path, upto: int) -> float:
             except json.JSONDecodeError:
                 continue
             if row.get("step", 0) <= upto and "val_loss" in row:
-                best = min(best, float(row["val_loss"]))
-    return best
+                losses.append(float(row["val_loss"]))
+    return losses
+
+
+def _evals_since_best(log_p: Path, upto: int) -> int:
+    """Evaluations logged at or before step ``upto`` after the one with the lowest loss (a resumed run keeps its
+    patience count), 0 when none."""
+    losses = _logged_val_losses(log_p, upto)
+    return len(losses) - 1 - int(np.argmin(losses)) if losses else 0
+
+
+def _best_logged(log_p: Path, upto: int) -> float:
+    """Lowest val loss logged at or before step ``upto`` (a resumed run keeps its best), else inf."""
+    return min(_logged_val_losses(log_p, upto), default=float("inf"))
 
 
 def evaluate_loss(peft_model: Any, prefix: Sequence[int], enc: Sequence[Sequence[int]], y: np.ndarray,
@@ -658,7 +713,8 @@ def _loss_figure(curve: list[dict[str, Any]], path: Path) -> None:
     steps = [r["step"] for r in curve]
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.plot(steps, [r["train_loss"] for r in curve], "o-", label="train (mean since last eval)")
-    ax.plot(steps, [r["val_loss"] for r in curve], "s-", label="val")
+    held = str(curve[-1].get("eval_set", "val")).startswith("holdout")
+    ax.plot(steps, [r["val_loss"] for r in curve], "s-", label="held-out train scenes" if held else "val")
     ax.set_xlabel("optimizer step")
     ax.set_ylabel("label cross-entropy (nats)")
     ax2 = ax.twinx()
@@ -721,6 +777,7 @@ def write_model_card(out: Path) -> None:
     curve = [json.loads(ln) for ln in log.read_text().splitlines() if ln.strip()] if log.is_file() else []
     if curve:
         card["val_curve"] = [{k: r[k] for k in ("step", "train_loss", "val_loss", "val_accuracy")} for r in curve]
+        card["val_curve_set"] = curve[-1].get("eval_set", "val")
         _loss_figure(curve, out / "loss_curve.png")
     card["metrics_by_runtime"] = {rt: {k: v[k] for k in ("accuracy", "nll", "ece", "tau")}
                                   for rt, v in (meta.get("metrics_by_runtime") or {}).items()}
@@ -766,5 +823,12 @@ def write_model_card(out: Path) -> None:
     if curve:
         lines += ["", "## Training curve", "", f"![val loss](loss_curve.png) — {len(curve)} evaluations, last at "
                   f"step {curve[-1]['step']}: val loss {curve[-1]['val_loss']:.4f}, val accuracy "
-                  f"{curve[-1]['val_accuracy']:.3f} (on the eval subsample)."]
+                  f"{curve[-1]['val_accuracy']:.3f} (on the eval subsample: {curve[-1].get('eval_set', 'val')})."]
+        if meta.get("early_stop"):
+            es = meta["early_stop"]
+            lines.append(f"Early stopping: the adapter is the checkpoint of step {es['best_step']} (held-out loss "
+                         f"{es['best_holdout_loss']:.4f}), the lowest over evaluations every {es['every']} steps on "
+                         f"{es['holdout_scenes']} train scenes held out of training; "
+                         + (f"stopped at step {es['stopped_at']} after {es['patience']} evaluations without "
+                            "improvement." if es["stopped_early"] else f"ran to step {es['stopped_at']}."))
     (out / "README.md").write_text("\n".join(lines) + "\n")
