@@ -69,8 +69,22 @@ def test_int8_logits_of_a_record_do_not_depend_on_its_batch(cache, adapter_v3, t
     assert q.runtime == "ort-int8"
     recs = _cycle_v3(4)
     alone = np.concatenate([q.logits([r]) for r in recs])
-    np.testing.assert_allclose(q.logits(recs), alone, atol=1e-5)
-    np.testing.assert_allclose(q.logits(recs[::-1])[::-1], alone, atol=1e-5)
+    np.testing.assert_array_equal(q.logits(recs), alone)  # bit for bit: the canonical shapes (_logits_ort)
+    np.testing.assert_array_equal(q.logits(recs[::-1])[::-1], alone)
+    # a lockstep batch: several cycles (other ego blocks, other lengths) mixed, 64 records in all
+    from intentgate.config import SerializerConfig
+    from intentgate.serialize import serialize
+    from intentgate.types import AgentDescriptor, EgoState
+
+    mixed = [serialize(AgentDescriptor(str(i), 3.0 + 7 * i, 0.4 * i - 2.0, 1.5 - 0.3 * i, 2.0 * i, "left", i % 3 == 0,
+                                       "pre"), EgoState(v, off, 0.1), "closes_gap", SerializerConfig(version=3))
+             for v, off in ((14.2, -0.12), (3.1, 0.4), (27.9, -1.5), (9.0, 0.0)) for i in range(12)]
+    mixed += [r for n in (1, 3, 6) for r in _cycle_v3(n)]
+    rng = np.random.default_rng(0).permutation(len(mixed))
+    z = np.empty((len(mixed), 5))
+    z[rng] = q.logits([mixed[i] for i in rng])
+    np.testing.assert_array_equal(z, np.concatenate([q.logits([r]) for r in mixed]))
+    assert 0 < q.ego_split(q.tokenizer(q.adapt_records(recs[:1])[0])["input_ids"]) < 20
 
 
 def test_int8_mode_follows_the_adapter(cache, adapter_v3, tiny_dir, tmp_path) -> None:  # noqa: F811

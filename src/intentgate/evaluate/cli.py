@@ -19,6 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--engine", default="local", choices=("local", "ray"),
                    help="fault-injection replays in a local process pool or as Ray tasks (default: %(default)s)")
     p.add_argument("--workers", type=int, default=None, help="processes / Ray CPUs (default: all cores; lm: 1)")
+    p.add_argument("--lockstep", type=int, default=None,
+                   help="lanes per process: that many data files stepped together, their intent records scored "
+                        "in one batch per lockstep (evaluate/lockstep.py; same results as 0, file by file) "
+                        "(default: 32 for lm, else 0)")
     p.add_argument("--data", default=None, help="data root the corpus was built from (default: found)")
     p.add_argument("--main-replays", type=int, default=10, help="replays of the main case (docs/spec.md §8: 10)")
     p.add_argument("--compare-models", default="classical,gbm,heuristic",
@@ -74,7 +78,7 @@ def _run(args: argparse.Namespace) -> int:
                             args.workers, Path(args.data) if args.data else None, args.main_replays, args.quiet,
                             max_files=args.max_files,
                             compare=tuple(m for m in args.compare_models.split(",") if m),
-                            intent_eval=args.intent_eval)
+                            intent_eval=args.intent_eval, lockstep=args.lockstep)
     except PreregError as exc:
         print(f"intentgate: error: {exc}", file=sys.stderr)
         return 3
@@ -194,3 +198,29 @@ def _select(args: argparse.Namespace) -> int:
             "reports": {m: {"traces_hash": b["hash"], "corpus_hash": b["corpus_hash"], "scored_by": b["scored_by"],
                             "intent_eval": b["intent_eval"]} for m, b in blobs.items()}})
     return 0
+
+
+def register_bench(sub: argparse._SubParsersAction) -> None:
+    b = sub.add_parser("evidence", help="the report's per-file work file by file vs in lockstep: records/s of "
+                                        "each, their ratio, identical results (evaluate/lockbench.py)")
+    b.add_argument("--corpus", required=True, help="corpus folder (intentgate corpus build)")
+    b.add_argument("--data", default=None, help="data root the corpus was built from (default: found)")
+    b.add_argument("--model", default="lm", help="intent model (default: %(default)s, the default adapter)")
+    b.add_argument("--adapter", default=None, help="adapter / model folder for lm or classical")
+    b.add_argument("--files", type=int, default=6, help="data files, spread over the corpus (default: %(default)s)")
+    b.add_argument("--lockstep", type=int, default=32, help="lanes of the lockstep path (default: %(default)s)")
+    b.add_argument("--json", default=None, help="write the figures here")
+    b.set_defaults(func=_bench_evidence)
+
+
+def _bench_evidence(args: argparse.Namespace) -> int:
+    from .lockbench import bench_evidence, pretty
+
+    if args.files < 1 or args.lockstep < 1:
+        raise ValueError(f"--files and --lockstep must be >= 1, got {args.files} and {args.lockstep}")
+    res = bench_evidence(Path(args.corpus), Path(args.data) if args.data else None, args.model, args.adapter,
+                         args.files, args.lockstep)
+    print(pretty(res))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    return 0 if res["identical"] else 1

@@ -16,9 +16,11 @@ import io
 import json
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +30,7 @@ from ..parallel import pool_map
 from .cases import Skipped, build_cases, uninjected
 from .config import EvalConfig
 from .faults import CaseResult, RunSpec, evaluate_case
+from .lockstep import Lockstep
 from .nominal import GateSpec, SceneNominal, score_scene
 
 ENGINES: tuple[str, ...] = ("local", "ray")
@@ -78,6 +81,8 @@ class ItemOutput:
 
 
 _MODELS: dict[tuple[str, tuple[tuple[str, str], ...]], Any] = {}
+_MODELS_LOCK = threading.Lock()  # lockstep lanes are threads: one model per key, loaded once
+_READ_LOCK = threading.Lock()  # one data file read at a time per process (see evaluate_item)
 
 
 def _model(job: EvalJob, scene_id: str | None = None) -> Any:
@@ -93,9 +98,10 @@ def _model(job: EvalJob, scene_id: str | None = None) -> Any:
             raise ValueError("an out-of-fold job scores per scene: name the scene")
         name, kwargs = job.fold_models[job.scene_fold.get(scene_id, 0)]
     key = (name, kwargs)
-    if key not in _MODELS:
-        _MODELS[key] = MemoIntent(create_model(name, **dict(kwargs)))
-    return _MODELS[key]
+    with _MODELS_LOCK:
+        if key not in _MODELS:
+            _MODELS[key] = MemoIntent(create_model(name, **dict(kwargs)))
+        return _MODELS[key]
 
 
 def _key(job_hash: str, kind: str, name: str) -> str:
@@ -169,8 +175,12 @@ def _read(path: Path, expect: str) -> dict[str, Any] | None:
     return d["payload"]
 
 
-def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
-    """All cases and the open-loop scoring of one data file; never raises on bad input."""
+def evaluate_item(job: EvalJob, reader: str, item: str, hub: Lockstep | None = None) -> ItemOutput:
+    """All cases and the open-loop scoring of one data file; never raises on bad input.
+
+    ``hub``: run as a lane of this `lockstep.Lockstep` (intent calls batched with the other lanes'; the same
+    results).
+    """
     from ..data.features import scene_features
     from ..data.readers import get_reader
     from ..data.scene import SceneError
@@ -206,7 +216,9 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
     # 2. compute (reusing any per-case file that is still valid)
     cfg, ec = job.corpus_cfg, job.eval_cfg
     try:
-        with contextlib.redirect_stdout(io.StringIO()):  # some readers' libraries print
+        # some readers' libraries print; sys.stdout is process-wide, so lockstep lanes read one at a time (two
+        # overlapping redirects would restore each other's buffer and leave stdout swallowed)
+        with _READ_LOCK, contextlib.redirect_stdout(io.StringIO()):
             scenes = get_reader(reader).read(item, cfg)
     except SceneError as exc:
         out.error = exc.reason
@@ -219,6 +231,8 @@ def evaluate_item(job: EvalJob, reader: str, item: str) -> ItemOutput:
     model_s = 0.0
     for sc in scenes:
         model = _model(job, sc.scene_id)
+        if hub is not None:
+            model = hub.lane_model(model)
         check = getattr(model.model, "check_held_out", None)
         if check is not None:
             check(sc.scene_id)  # a fold model never scores a scene it was fitted on
@@ -282,13 +296,58 @@ def _bar(total: int, quiet: bool) -> Any:
     return tqdm(total=total, unit="file", desc="evaluate", disable=quiet, file=sys.stderr)
 
 
-def run_local(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet: bool) -> list[ItemOutput]:
-    """Items on a spawn process pool (in-process when ``workers`` ≤ 1), results in item order."""
-    return pool_map(_star, [(job, r, it) for r, it in items], workers, quiet, "evaluate")
+def shards(items: Sequence[tuple[str, str]], lockstep: int) -> list[list[int]]:
+    """Item indices cut into lockstep shards of about ``2 · lockstep`` items, dealt round-robin so that large and
+    small files mix (a shard's lockstep stays full for most of its run).
+
+    >>> shards([("r", str(i)) for i in range(5)], 1)
+    [[0, 3], [1, 4], [2]]
+    """
+    n = max(1, -(-len(items) // max(1, 2 * lockstep)))
+    return [list(range(k, len(items), n)) for k in range(min(n, len(items)))]
 
 
-def run_ray(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet: bool) -> list[ItemOutput]:
-    """Items as Ray tasks (a local Ray instance with ``workers`` CPUs unless one is running)."""
+def evaluate_shard(job: EvalJob, items: Sequence[tuple[str, str]], lockstep: int,
+                   progress: Callable[[int], None] | None = None) -> list[ItemOutput]:
+    """``items`` stepped together on ``lockstep`` lanes of one `lockstep.Lockstep`; results in item order."""
+    hub = Lockstep()
+    return hub.run([partial(evaluate_item, job, r, it, hub) for r, it in items], lockstep, progress)
+
+
+def _star_shard(args: tuple[EvalJob, list[tuple[str, str]], int]) -> list[ItemOutput]:
+    return evaluate_shard(*args)
+
+
+def _gather(n: int, parts: Sequence[list[int]], outs: Sequence[list[ItemOutput]]) -> list[ItemOutput]:
+    res: list[Any] = [None] * n
+    for idx, out in zip(parts, outs, strict=True):
+        for i, o in zip(idx, out, strict=True):
+            res[i] = o
+    return res
+
+
+def run_local(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet: bool,
+              lockstep: int = 0) -> list[ItemOutput]:
+    """Items on a spawn process pool (in-process when ``workers`` ≤ 1), results in item order. ``lockstep`` > 0:
+    shards of items (`shards`), each stepped in lockstep on that many lanes in one process."""
+    if lockstep <= 0:
+        return pool_map(_star, [(job, r, it) for r, it in items], workers, quiet, "evaluate")
+    if workers <= 1:  # one lockstep over every item, a bar per item
+        bar = _bar(len(items), quiet)
+        try:
+            return evaluate_shard(job, items, lockstep, lambda _i: bar.update(1))
+        finally:
+            bar.close()
+    parts = shards(items, lockstep)
+    outs = pool_map(_star_shard, [(job, [items[i] for i in idx], lockstep) for idx in parts], workers, quiet,
+                    "evaluate (shards)")
+    return _gather(len(items), parts, outs)
+
+
+def run_ray(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet: bool,
+            lockstep: int = 0) -> list[ItemOutput]:
+    """Items as Ray tasks (a local Ray instance with ``workers`` CPUs unless one is running); ``lockstep`` > 0:
+    one task per shard of items (`shards`), stepped in lockstep inside it."""
     try:
         import ray
     except ImportError:
@@ -299,16 +358,23 @@ def run_ray(job: EvalJob, items: Sequence[tuple[str, str]], workers: int, quiet:
                  configure_logging=False, logging_level="ERROR")
         started = True
     try:
-        task = ray.remote(num_cpus=1)(evaluate_item)
         ref = ray.put(job)
-        futures = [task.remote(ref, r, it) for r, it in items]
+        parts = shards(items, lockstep) if lockstep > 0 else []
+        futures: list[Any]
+        if lockstep > 0:
+            shard_task = ray.remote(num_cpus=1)(evaluate_shard)
+            futures = [shard_task.remote(ref, [items[i] for i in idx], lockstep) for idx in parts]
+        else:
+            item_task = ray.remote(num_cpus=1)(evaluate_item)
+            futures = [item_task.remote(ref, r, it) for r, it in items]
         bar = _bar(len(futures), quiet)
         pending = list(futures)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             bar.update(len(done))
         bar.close()
-        return list(ray.get(futures))
+        got = list(ray.get(futures))
+        return _gather(len(items), parts, got) if lockstep > 0 else got
     finally:
         if started:
             ray.shutdown()

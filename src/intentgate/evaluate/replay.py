@@ -31,6 +31,14 @@ class MemoIntent:
         self.calls = 0  # records actually sent to the model
         self.hits = 0  # records answered from the cache
 
+    def clear(self) -> None:
+        """Forget every memoised row (a benchmark that times a second path from a cold memo)."""
+        self._cache.clear()
+
+    def holds(self, records: Sequence[str]) -> bool:
+        """Every one of ``records`` is memoised (a call would not reach the model)."""
+        return all(r in self._cache for r in records)
+
     def logits(self, records: Sequence[str]) -> np.ndarray:
         """(n, 5) logits; unseen records go to the model in one batch."""
         miss = [r for r in dict.fromkeys(records) if r not in self._cache]

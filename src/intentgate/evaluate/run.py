@@ -460,16 +460,23 @@ def reliability(windows: Any, model: Any, split: str, bins: int = 10) -> dict[st
     return out
 
 
+#: Lanes per process of the LM's report (`lockstep`): wide enough that a lockstep batch fills the LM's chunks.
+DEFAULT_LOCKSTEP = 32
+
+
 def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapter: str | None = None,
                    split: str = "val", engine: str = "local", workers: int | None = None, data: Path | None = None,
                    main_replays: int = 10, quiet: bool = False, ec: EvalConfig | None = None,
                    max_files: int | None = None, compare: Sequence[str] = (),
-                   intent_eval: str = "auto") -> Evaluation:
+                   intent_eval: str = "auto", lockstep: int | None = None) -> Evaluation:
     """Run every experiment of the report; per-case results are cached under ``out/cache``.
 
     ``intent_eval``: ``out_of_fold`` (every scene of the replays and the nominal set scored by a fold model that
     never saw it: `folds.fit_fold_models`; cheap models only), ``in_sample`` (the model as given), or ``auto``
     (out of fold for the cheap models, else in sample; the heuristic trains on nothing).
+
+    ``lockstep``: lanes per process (`engine.run_local`); None: `DEFAULT_LOCKSTEP` for the LM, else 0 (file by
+    file). The results do not depend on it.
     """
     import os
 
@@ -549,8 +556,12 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
                   PRIMARY_CONFIG, {} if fold_set is None else fold_set.scene_fold,
                   () if fold_set is None else fold_set.models())
     workers = workers or (1 if model_name == "lm" else (os.cpu_count() or 1))
+    if lockstep is None:
+        lockstep = DEFAULT_LOCKSTEP if model_name == "lm" else 0
+    if lockstep < 0:
+        raise ValueError(f"--lockstep must be >= 0, got {lockstep}")
     t = time.perf_counter()
-    outputs: list[ItemOutput] = RUNNERS[engine](job, items, workers, quiet)
+    outputs: list[ItemOutput] = RUNNERS[engine](job, items, workers, quiet, lockstep)
     timings["replays_s"] = time.perf_counter() - t
     cases = sorted((c for o in outputs for c in o.cases), key=lambda c: c.key)
     skipped = sorted((s for o in outputs for s in o.skipped), key=lambda s: (s.scene_id, s.agent_id, s.t0, s.kind))

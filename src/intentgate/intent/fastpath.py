@@ -9,9 +9,13 @@ both files are cached beside the dequantized base under
 ``cache_dir()/onnx/<key>``, where the key hashes the base weights, the adapter weights, the label token
 ids and `EXPORT_VERSION` (never committed; a half-written export is never used).
 
-One cycle then costs two graph runs: the ego block of the cycle's records (their common token prefix)
-on top of the cached instruction prefix, batch 1; then every agent's remainder in one batch on top of
-that cache. Right padding needs no attention mask: a causal query never sees the pads after it.
+One cycle then costs two graph runs (`lm.LMIntentModel._logits_ort`): the cycle's ego block (every record's
+tokens up to the ``|`` that ends it) on top of the cached instruction prefix, batch 1; then the agents'
+remainders on top of that cache, each right-padded to a multiple of `lm.CANON_PAD` tokens of its own length,
+batched by padded width. Right padding needs no attention mask: a causal query never sees the pads after it.
+Because every shape a record meets depends on that record alone, its logits are bit for bit the same alone, in
+its cycle or in a lockstep batch of many cycles (whose distinct ego blocks run batched by length, each remainder
+on its own block's cache).
 
 >>> export_key({"a": "1"}) == export_key({"a": "1"})
 True

@@ -43,6 +43,9 @@ __all__ = ["DEFAULT_BASE", "AdapterError", "ContextLengthError", "LMIntentModel"
 SMOLLM2_GGUF = "SmolLM2-135M-Instruct.Q4_1.gguf"
 #: Metadata file written beside every adapter (base, configs, hashes, tau, metrics).
 ADAPTER_META = "intentgate_adapter.json"
+#: The ONNX path pads a record's remainder to a multiple of this many tokens of its own length (`_logits_ort`):
+#: a canonical shape, so a record's logits never depend on its batch; 4 wastes ~1.5 tokens of ~20 per record.
+CANON_PAD = 4
 
 
 class AdapterError(ValueError):
@@ -490,6 +493,7 @@ class LMIntentModel:
         self._prefix_ids = encode_prefix(self.tokenizer, self.prompt)
         self._prefix_kv: Any = None
         self._ort_prefix: Any = None
+        self._bar_tokens: dict[int, bool] = {}  # token id → holds the "|" that ends the ego block (`ego_split`)
         self._prepare_prefix()
         self.load_s = time.perf_counter() - t0
 
@@ -636,23 +640,71 @@ class LMIntentModel:
             z = h.to(self._label_w.dtype) @ self._label_w.T
         return z.float().cpu().numpy().astype(np.float64)
 
+    def ego_split(self, enc: Sequence[int]) -> int:
+        """Tokens of a record's ego block: up to and including the first token holding the ``|`` that ends it (0:
+        none, or nothing after it). A property of the record alone, so the split never depends on its batch."""
+        for i, t in enumerate(enc[:-1]):
+            bar = self._bar_tokens.get(t)
+            if bar is None:
+                bar = self._bar_tokens[t] = "|" in self.tokenizer.decode([t])
+            if bar:
+                return i + 1
+        return 0
+
     def _logits_ort(self, records: Sequence[str]) -> np.ndarray:
-        """ONNX Runtime path: ego block (common token prefix) once, batch 1; the agents' rest in one batch."""
+        """ONNX Runtime path, *canonical*: every record is computed in shapes that depend on it alone, so its logits
+        are bit for bit the same alone, beside its cycle's other agents or in any mixed batch (a lockstep).
+
+        Its ego block (`ego_split`) runs once per distinct block on the cached instruction, in batches of equal
+        block length; its remainder runs on top of that block's cache, right-padded to a multiple of `CANON_PAD`
+        tokens of its own length (a causal query never sees the pads after it), in batches of equal (block length,
+        padded width). Padding to the batch's longest record instead would change the length of every other row's
+        attention reduction with its neighbours, and with it the last bits of their logits.
+        """
         enc = encode_records(self.tokenizer, records, self.prompt)
-        kv = self._ort_prefix
-        c = common_prefix_len(enc) if len(enc) > 1 else 0
-        if c > 0:
-            _, kv = self._ort.run(np.array([enc[0][:c]], dtype=np.int64), kv)
-            enc = [e[c:] for e in enc]
-        ids, _, last = pad_right(enc, self.pad_id)
-        z, _ = self._ort.run(ids, kv, want_cache=False)
-        return z[np.arange(len(enc)), last].astype(np.float64)
+        out = np.empty((len(enc), len(LABELS)), dtype=np.float64)
+        split = [self.ego_split(e) for e in enc]
+        blocks = [tuple(e[:c]) for e, c in zip(enc, split, strict=True)]
+        by_len: dict[int, list[tuple[int, ...]]] = {}
+        for b in dict.fromkeys(b for b in blocks if b):
+            by_len.setdefault(len(b), []).append(b)
+        cache: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+        for group in by_len.values():
+            _, kv = self._ort.run(np.array(group, dtype=np.int64), self._ort_prefix)
+            for j, b in enumerate(group):
+                cache[b] = (kv[0][:, j:j + 1], kv[1][:, j:j + 1])
+        rows: dict[tuple[int, int], list[int]] = {}
+        for i, (e, c) in enumerate(zip(enc, split, strict=True)):
+            rows.setdefault((c, -(-(len(e) - c) // CANON_PAD) * CANON_PAD), []).append(i)
+        for (c, width), idx in rows.items():
+            ids = np.full((len(idx), width), self.pad_id, dtype=np.int64)
+            last = np.zeros(len(idx), dtype=np.int64)
+            for r, i in enumerate(idx):
+                rest = enc[i][c:]
+                ids[r, :len(rest)] = rest
+                last[r] = len(rest) - 1
+            if c == 0:
+                past = self._ort_prefix
+            elif len({blocks[i] for i in idx}) == 1:
+                past = cache[blocks[idx[0]]]  # one cycle's agents: its block's cache, broadcast
+            else:
+                past = (np.concatenate([cache[blocks[i]][0] for i in idx], axis=1),
+                        np.concatenate([cache[blocks[i]][1] for i in idx], axis=1))
+            z, _ = self._ort.run(ids, past, want_cache=False)
+            out[idx] = z[np.arange(len(idx)), last]
+        return out
 
     def tokens_per_record(self, records: Sequence[str]) -> tuple[float, float]:
         """(mean tokens of record + cue, mean tokens run per cycle after the cached instruction) of one cycle."""
         enc = encode_records(self.tokenizer, self.adapt_records(records), self.prompt)
-        c = common_prefix_len(enc) if len(enc) > 1 else 0
-        return float(np.mean([len(e) for e in enc])), float(c + sum(len(e) - c for e in enc))
+        if self._ort is None:  # the torch path shares the batch's common token prefix
+            c = common_prefix_len(enc) if len(enc) > 1 else 0
+            return float(np.mean([len(e) for e in enc])), float(c + sum(len(e) - c for e in enc))
+        split = [self.ego_split(e) for e in enc]  # the ONNX path: each distinct ego block once, padded remainders
+        blocks = {tuple(e[:c]) for e, c in zip(enc, split, strict=True)}
+        run = sum(len(b) for b in blocks) + sum(-(-(len(e) - c) // CANON_PAD) * CANON_PAD
+                                                for e, c in zip(enc, split, strict=True))
+        return float(np.mean([len(e) for e in enc])), float(run)
 
     def logits_naive(self, records: Sequence[str]) -> np.ndarray:
         """(n, 5) logits the plain way: one full ``model(**inputs)`` per record, no batching or cache.
