@@ -560,8 +560,15 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
         lockstep = DEFAULT_LOCKSTEP if model_name == "lm" else 0
     if lockstep < 0:
         raise ValueError(f"--lockstep must be >= 0, got {lockstep}")
+    share = model_name == "lm" and workers > 1 and "INTENTGATE_THREADS" not in os.environ
+    if share:  # each pool worker loads its own LM: share the cores between them instead of oversubscribing
+        os.environ["INTENTGATE_THREADS"] = str(max(1, (os.cpu_count() or 1) // workers))
     t = time.perf_counter()
-    outputs: list[ItemOutput] = RUNNERS[engine](job, items, workers, quiet, lockstep)
+    try:
+        outputs: list[ItemOutput] = RUNNERS[engine](job, items, workers, quiet, lockstep)
+    finally:
+        if share:
+            del os.environ["INTENTGATE_THREADS"]
     timings["replays_s"] = time.perf_counter() - t
     cases = sorted((c for o in outputs for c in o.cases), key=lambda c: c.key)
     skipped = sorted((s for o in outputs for s in o.skipped), key=lambda s: (s.scene_id, s.agent_id, s.t0, s.kind))
