@@ -196,3 +196,25 @@ def test_report_in_lockstep_local_shards_and_ray_gives_the_same_contract(lock_co
                                       **kw).contract()) == base
     with pytest.raises(ValueError, match="lockstep"):
         run_evaluation(lock_corpus, tmp_path / "bad", workers=1, lockstep=-1, **kw)
+
+
+def test_wrappers_keep_the_record_layout_the_layer_serializes_for() -> None:
+    """`layer.model_serializer` reads a model's ``record_layout`` / ``record_column``: a v5 model behind the
+    evaluation's memo (and a lockstep lane) still gets v5 records, not the config's v1."""
+    from intentgate.config import SerializerConfig
+    from intentgate.cycle.layer import model_serializer
+
+    class V5(CountingModel):
+        record_column = "record_v5"
+
+    class Layout5(CountingModel):
+        record_layout = 5
+
+    hub = Lockstep()
+    for m in (V5(), Layout5()):
+        memo = MemoIntent(m)
+        assert model_serializer(memo, SerializerConfig(version=1)).version == 5
+        assert model_serializer(hub.lane_model(memo), SerializerConfig(version=1)).version == 5
+    plain = MemoIntent(CountingModel())
+    assert model_serializer(plain, SerializerConfig(version=1)).version == 1
+    assert not hasattr(plain, "record_column")

@@ -75,6 +75,9 @@ class LaneModel:
         self.model_id = shared.model_id
         self.tau = shared.tau
         self.seconds = 0.0
+        for name in ("record_layout", "record_column"):  # read by `layer.model_serializer`
+            if hasattr(shared, name):
+                setattr(self, name, getattr(shared, name))
 
     def logits(self, records: Sequence[str]) -> np.ndarray:
         return self.hub.request(self, list(records))

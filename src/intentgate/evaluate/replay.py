@@ -25,6 +25,10 @@ class MemoIntent:
         self.model = model
         self.model_id = model.model_id
         self.tau = model.tau
+        # what `layer.model_serializer` reads: a model of v5 records must get v5 records through the memo too
+        for name in ("record_layout", "record_column"):
+            if hasattr(model, name):
+                setattr(self, name, getattr(model, name))
         self._cache: dict[str, np.ndarray] = {}
         self.max_entries = max_entries
         self.seconds = 0.0  # s, wall clock spent inside the wrapped model
