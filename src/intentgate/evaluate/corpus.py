@@ -106,6 +106,15 @@ def interactions_by_scene(tables: CorpusTables) -> dict[str, list[Interaction]]:
     return dict(out)
 
 
+def windows_by_scene(tables: CorpusTables) -> dict[str, list[tuple[float, str]]]:
+    """(t, label) of every labelled window, per scene id (what the open-loop scoring excludes and counts)."""
+    out: dict[str, list[tuple[float, str]]] = defaultdict(list)
+    for sid, tt, lab in zip(tables.windows["scene_id"].tolist(), tables.windows["t"].tolist(),
+                            tables.windows["label"].tolist(), strict=True):
+        out[sid].append((float(tt), lab))
+    return dict(out)
+
+
 def load_corpus_case(folder: Path, key: str, data: Path | None = None, control: bool = False,
                      progress: Any = None) -> Any:
     """One fault-injection case of ``intentgate report`` rebuilt from a corpus, to replay it with cycle logs.

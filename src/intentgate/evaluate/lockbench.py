@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import tempfile
 import time
-from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from functools import partial
@@ -22,7 +21,14 @@ from typing import Any
 from ..data.config import CorpusConfig
 from .anticipation import FusedFit
 from .config import PRIMARY_CONFIG, EvalConfig
-from .corpus import check_config, interactions_by_scene, read_corpus, resolve_data_root, work_items
+from .corpus import (
+    check_config,
+    interactions_by_scene,
+    read_corpus,
+    resolve_data_root,
+    windows_by_scene,
+    work_items,
+)
 from .engine import _MODELS, EvalJob, ItemOutput, evaluate_item
 from .faults import run_specs
 from .lockstep import Lockstep
@@ -94,12 +100,8 @@ def bench_job(corpus: Path, data: Path | None, model_name: str, kwargs: tuple[tu
                       fused.gate_changes(ec.sweep.yellow_offset))
     from .run import _gate_specs
 
-    wins: dict[str, list[tuple[float, str]]] = defaultdict(list)
-    for sid, tt, lab in zip(tables.windows["scene_id"].tolist(), tables.windows["t"].tolist(),
-                            tables.windows["label"].tolist(), strict=True):
-        wins[sid].append((float(tt), lab))
     job = EvalJob(ccfg, ec, model_name, kwargs, model_id, tuple(specs), tuple(_gate_specs(ec, fused)),
-                  interactions_by_scene(tables), dict(wins), str(cache), PRIMARY_CONFIG)
+                  interactions_by_scene(tables), windows_by_scene(tables), str(cache), PRIMARY_CONFIG)
     return job, items
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections import Counter, defaultdict
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,7 +21,14 @@ from ..data.config import CorpusConfig
 from .anticipation import AnticipationRow, FusedFit, anticipation_table, fit_fused, track_set
 from .cases import Skipped
 from .config import PRIMARY_ARM, PRIMARY_CONFIG, EvalConfig, Prereg3Config, Prereg4Config, PreregConfig
-from .corpus import check_config, interactions_by_scene, read_corpus, resolve_data_root, work_items
+from .corpus import (
+    check_config,
+    interactions_by_scene,
+    read_corpus,
+    resolve_data_root,
+    windows_by_scene,
+    work_items,
+)
 from .engine import RUNNERS, EvalJob, ItemOutput
 from .faults import GATE_FREE, CaseResult, red_at_t0, run_specs
 from .metrics import SweepPoint, median_or_none, rate
@@ -547,12 +554,9 @@ def run_evaluation(corpus: Path, out: Path, model_name: str = "classical", adapt
     specs = run_specs(ec.configs, ec.ablation_config, ec.variants, ec.eligibilities,
                       fused.gate_changes(ec.sweep.yellow_offset))
     gspecs = _gate_specs(ec, fused)
-    wins: dict[str, list[tuple[float, str]]] = defaultdict(list)
-    for sid, tt, lab in zip(tables.windows["scene_id"].tolist(), tables.windows["t"].tolist(),
-                            tables.windows["label"].tolist(), strict=True):
-        wins[sid].append((float(tt), lab))
     job = EvalJob(ccfg, ec, model_name, kwargs, model.model_id if fold_set is None else fold_set.model_id,
-                  tuple(specs), tuple(gspecs), interactions_by_scene(tables), dict(wins), str(out / "cache"),
+                  tuple(specs), tuple(gspecs), interactions_by_scene(tables), windows_by_scene(tables),
+                  str(out / "cache"),
                   PRIMARY_CONFIG, {} if fold_set is None else fold_set.scene_fold,
                   () if fold_set is None else fold_set.models())
     workers = workers or (1 if model_name == "lm" else (os.cpu_count() or 1))
