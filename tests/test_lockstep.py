@@ -218,3 +218,13 @@ def test_wrappers_keep_the_record_layout_the_layer_serializes_for() -> None:
     plain = MemoIntent(CountingModel())
     assert model_serializer(plain, SerializerConfig(version=1)).version == 1
     assert not hasattr(plain, "record_column")
+
+
+def test_bench_evidence_refuses_bad_sizes_in_one_line(tmp_path, capsys) -> None:
+    from intentgate.cli import main
+
+    assert main(["bench", "evidence", "--corpus", str(tmp_path), "--files", "0"]) == 2
+    assert "--files and --lockstep must be >= 1" in capsys.readouterr().err
+    assert main(["bench", "evidence", "--corpus", str(tmp_path), "--lockstep", "0"]) == 2
+    assert main(["bench", "evidence", "--corpus", str(tmp_path / "missing")]) == 2  # no corpus: a clear error
+    assert "Traceback" not in capsys.readouterr().err
