@@ -273,3 +273,18 @@ def test_lm_cv_reuses_folds_on_a_rebuild_with_the_same_data(tmp_path, tiny_setup
         (out / "fold0" / FOLD_JSON).write_text(bad)
         with pytest.raises(ValueError, match=msg):
             lm_grouped_cv(corpus, adapter, out, **kw)
+
+
+def test_cv_line_pools_a_rare_label_over_the_folds_that_hold_it() -> None:
+    """Leave one dataset out: a source without merge windows has merge accuracy NaN on n 0; the pooled merge figure
+    is over the folds that have merges, never NaN (the 2026-12-23 `--by source` run printed ``merge nan of 352``)."""
+    from intentgate.training.cli import cv_line
+
+    def row(src: str, merge_n: int, merge_acc: float) -> dict:
+        per = {lab: {"n": 0, "accuracy": float("nan")} for lab in LABELS}
+        per["yield"] = {"n": 4, "accuracy": 0.25}
+        per["merge"] = {"n": merge_n, "accuracy": merge_acc}
+        return {"held_out": [src], "n": 10, "accuracy": 0.8, "nll": 0.5, "ece": 0.05, "per_label": per}
+
+    line = cv_line("gbm", "source", [row("a", 0, float("nan")), row("b", 3, 1 / 3), row("c", 1, 1.0)])
+    assert "merge 0.500 of 4" in line and "yield 0.250 of 12" in line and "nan" not in line

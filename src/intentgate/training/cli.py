@@ -651,7 +651,7 @@ def cv_line(name: str, by: str, rows: Sequence[dict[str, Any]]) -> str:
         k = sum(r.get("per_label", {}).get(lab, {}).get("n", 0) for r in rows)
         if k:
             hit = sum(r["per_label"][lab]["accuracy"] * r["per_label"][lab]["n"] for r in rows
-                      if lab in r.get("per_label", {}))
+                      if r.get("per_label", {}).get(lab, {}).get("n", 0))  # a fold without the label: NaN × 0
             rare.append(f"{lab} {hit / k:.3f} of {k}")
     return (f"{name}: grouped-by-{by} CV accuracy {pooled:.3f} pooled, {np.mean(accs):.3f} ± {np.std(accs):.3f} "
             f"over {len(rows)} folds (n {n}; NLL {nll:.3f}, ECE {ece:.3f}, n-weighted" +
