@@ -773,8 +773,35 @@ def cmd_bench(args: argparse.Namespace) -> int:
            "naive_tokens_per_record": naive_tokens,
            "naive": "per-agent torch forward of prefix + v1 record + cue, no batching or cache",
            "load_avg_1min": _loadavg()}
+    print(bench_summary(out))
     _dump(out, args.json)
     return 0
+
+
+def bench_summary(b: dict[str, Any]) -> str:
+    """The human lines of `bench intent`: medians, the ratio to the naive path measured in the same run, the conditions.
+
+    >>> lines = bench_summary({"model": "m", "runtime": "ort-int8", "threads": 1, "calls": 200, "agents_per_call": 4,
+    ...                        "median_ms": 30.0, "p90_ms": 40.0, "naive_median_ms": 600.0, "naive_calls": 30,
+    ...                        "speedup_vs_naive": 20.0, "cycle_median_ms": 14.5, "tokens_per_record": 30.1,
+    ...                        "tokens_per_cycle": 128.0, "load_s": 2.5, "records": "corpus",
+    ...                        "load_avg_1min": 0.4}).splitlines()
+    >>> head = lines[0]
+    >>> head.split(": ", 1)[0], "median 30.0 ms (p90 40.0)" in head, head.endswith("600.0 ms (30 calls): 20.0x")
+    ('m (ort-int8, 1 thread)', True, True)
+    >>> lines[1].startswith("cycle (intent + gate + repair) median 14.5 ms; 30.1 tokens per record, 128.0 run per call")
+    True
+    """
+    lines = [f"{b['model']} ({b['runtime']}, {b['threads']} thread{'s' if b['threads'] != 1 else ''}): "
+             f"{b['agents_per_call']} agents per call, median {b['median_ms']:.1f} ms (p90 {b['p90_ms']:.1f}) over "
+             f"{b['calls']} calls; naive per-agent path {b['naive_median_ms']:.1f} ms ({b['naive_calls']} calls): "
+             f"{b['speedup_vs_naive']:.1f}x",
+             f"cycle (intent + gate + repair) median {b['cycle_median_ms']:.1f} ms; "
+             f"{b['tokens_per_record']:.1f} tokens per record, {b['tokens_per_cycle']:.1f} run per call; "
+             f"{b['records']} records; load {b['load_s']:.1f} s; load average {b['load_avg_1min']}"]
+    if b.get("fallback_reason"):
+        lines.append(f"runtime fell back: {b['fallback_reason']}")
+    return "\n".join(lines)
 
 
 def _loadavg() -> float | None:
