@@ -200,3 +200,34 @@ def test_old_corpus_refuses_record_v5_but_still_derives_v3(tmp_path: Path):
     with pytest.raises(ValueError, match=r"predates record_v5.*rebuild it with `intentgate corpus build`"):
         load_split(old, "train", "record_v5")
     assert len(load_split(old, "train", "record_v3").records) == len(load_split(old, "train").records) > 0
+
+
+def test_bench_corpus_compares_the_engines_outputs(subset: Path, built: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str],
+                                                   monkeypatch: pytest.MonkeyPatch):
+    """`bench corpus` prints windows/s per engine and whether their outputs are byte-identical (the SHA-256 of every
+    data file); outputs that differ are named and exit 1."""
+    import intentgate.data.cli as dcli
+
+    j = tmp_path / "b.json"
+    assert main(["bench", "corpus", str(subset), "--engines", "local,local", "--workers", "1", "--json", str(j)]) == 0
+    res = json.loads(j.read_text())
+    want = json.loads((built / "manifest.json").read_text())["content_sha256"]
+    assert res["identical"] is True and res["local#1"]["content_sha256"] == want == res["local#2"]["content_sha256"]
+    assert res["local#1"]["windows_per_s"] > 0
+    assert "outputs identical across local#1, local#2" in capsys.readouterr().out
+
+    real, calls = dcli.build_corpus, []
+
+    def flaky(data: Path, out: Path, **kw):  # the second build's windows differ
+        rep = real(data, out, **kw)
+        calls.append(out)
+        if len(calls) == 2:
+            m = json.loads((out / "manifest.json").read_text())
+            m["content_sha256"]["windows.parquet"] = "0" * 64
+            (out / "manifest.json").write_text(json.dumps(m))
+        return rep
+
+    monkeypatch.setattr(dcli, "build_corpus", flaky)
+    assert main(["bench", "corpus", str(subset), "--engines", "local,local", "--workers", "1"]) == 1
+    assert "outputs DIFFER across local#1, local#2: windows.parquet" in capsys.readouterr().out

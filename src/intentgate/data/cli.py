@@ -75,27 +75,41 @@ def _gallery(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    """Build the corpus with each engine, print windows/s for each and their ratio, and compare the engines'
+    outputs byte for byte (the SHA-256 of every data file the manifest lists); exit 1 when they differ."""
     import tempfile
 
     from .readers import discover_all
+    from .store import CONTENT_KEY
 
     items = discover_all(Path(args.data))
     if args.limit:
         items = items[: args.limit]
     out: dict[str, Any] = {}
-    for engine in args.engines.split(","):
+    digests: dict[str, dict[str, str]] = {}
+    engines = args.engines.split(",")
+    for i, engine in enumerate(engines):
+        name = engine if engines.count(engine) == 1 else f"{engine}#{engines[:i + 1].count(engine)}"
         with tempfile.TemporaryDirectory() as tmp:
             rep = build_corpus(Path(args.data), Path(tmp), engine=engine, workers=args.workers, items=items,
                                quiet=True)
-        out[engine] = {"windows": rep.windows, "seconds": round(rep.seconds, 3),
-                       "windows_per_s": round(windows_per_second(rep), 1)}
-        print(f"{engine:>6}: {rep.windows} windows in {rep.seconds:.2f} s = "
+            digests[name] = dict(json.loads((Path(tmp) / "manifest.json").read_text())[CONTENT_KEY])
+        out[name] = {"windows": rep.windows, "seconds": round(rep.seconds, 3),
+                     "windows_per_s": round(windows_per_second(rep), 1), "content_sha256": digests[name]}
+        print(f"{name:>6}: {rep.windows} windows in {rep.seconds:.2f} s = "
               f"{windows_per_second(rep):.0f} windows/s ({args.workers} workers, {len(items)} files)")
     if "local" in out and "ray" in out:
         print(f"ray / local throughput: {out['ray']['windows_per_s'] / out['local']['windows_per_s']:.2f}")
+    first, *rest = digests
+    differ = sorted({name for e in rest for name in digests[first].keys() | digests[e].keys()
+                     if digests[first].get(name) != digests[e].get(name)})
+    out["identical"] = not differ
+    if rest:
+        print(f"outputs {'identical' if not differ else 'DIFFER'} across {', '.join(digests)}"
+              + (f": {', '.join(differ)}" if differ else " (SHA-256 of every data file)"))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
-    return 0
+    return 0 if not differ else 1
 
 
 def register(sub: Any) -> None:
